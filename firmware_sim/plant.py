@@ -1,0 +1,157 @@
+"""The arm's rigid-body dynamics with its actuators (paper eq. 1–2).
+
+``H(q) q̈ + C(q, q̇) q̇ + F q̇ + f_c(q̇) + g(q) = τ`` with ``τ_i = T_i sat(u_i/T_i)``,
+integrated with classic RK4 in ``substeps`` fixed steps per call; torque is
+held constant over a call (zero-order hold, as a drive's current loop would).
+Model: Reyes & Kelly (2001), the paper's ref. [29]; written in plain floats
+because it runs once per control period in the demo and the benchmarks.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+
+from hil.config import PlantParams
+
+
+class Plant(ABC):
+    """A simulated mechanism: torque in, joint positions out."""
+
+    n: int
+
+    def __init__(self, torque_bounds: Sequence[float]) -> None:
+        self.torque_bounds = [float(t) for t in torque_bounds]
+        self.q = [0.0] * self.n
+        self.dq = [0.0] * self.n
+        self.tau = [0.0] * self.n
+        self.time = 0.0
+
+    def reset(self, q0: Sequence[float], dq0: Sequence[float] | None = None) -> None:
+        self.q[:] = [float(v) for v in q0]
+        self.dq[:] = [float(v) for v in dq0] if dq0 is not None else [0.0] * self.n
+        self.tau[:] = [0.0] * self.n
+        self.time = 0.0
+
+    def apply(self, u: Sequence[float]) -> None:
+        """Set the held torque through the actuator bound ``τ_i = T_i sat(u_i/T_i)``."""
+        for i, ui in enumerate(u):
+            t = self.torque_bounds[i]
+            self.tau[i] = t if ui > t else (-t if ui < -t else float(ui))
+
+    @abstractmethod
+    def advance(self, dt: float) -> None:
+        """Integrate the dynamics over ``dt`` with the held torque."""
+
+    @abstractmethod
+    def positions(self) -> list[float]:
+        """What the encoders read (quantized when configured)."""
+
+
+class Arm2DofPlant(Plant):
+    """The paper's 2-DOF direct-drive arm."""
+
+    n = 2
+
+    def __init__(self, params: PlantParams, torque_bounds: Sequence[float]) -> None:
+        super().__init__(torque_bounds)
+        p = params
+        self.params = p
+        self.substeps = p.substeps
+        self.a11 = p.m1 * p.lc1**2 + p.m2 * (p.l1**2 + p.lc2**2) + p.I1 + p.I2
+        self.a_cos = 2.0 * p.m2 * p.l1 * p.lc2
+        self.a12 = p.m2 * p.lc2**2 + p.I2
+        self.a12_cos = p.m2 * p.l1 * p.lc2
+        self.a22 = p.m2 * p.lc2**2 + p.I2
+        self.h0 = p.m2 * p.l1 * p.lc2
+        self.theta = ((p.m1 * p.lc1 + p.m2 * p.l1) * p.g, p.m2 * p.lc2 * p.g)
+        self.f1, self.f2 = p.viscous
+        self.c1, self.c2 = p.coulomb if p.coulomb_enabled else (0.0, 0.0)
+        self.v_scale = p.coulomb_velocity_scale
+        self.counts = p.encoder_counts_per_rev
+
+    def inertia(self, q: Sequence[float]) -> tuple[tuple[float, float], tuple[float, float]]:
+        c2 = math.cos(q[1])
+        h11 = self.a11 + self.a_cos * c2
+        h12 = self.a12 + self.a12_cos * c2
+        return ((h11, h12), (h12, self.a22))
+
+    def gravity(self, q: Sequence[float]) -> tuple[float, float]:
+        s12 = math.sin(q[0] + q[1])
+        return (self.theta[0] * math.sin(q[0]) + self.theta[1] * s12, self.theta[1] * s12)
+
+    def energy(self) -> float:
+        """Kinetic plus potential energy, zero hanging at rest."""
+        (h11, h12), (_, h22) = self.inertia(self.q)
+        v1, v2 = self.dq
+        kin = 0.5 * (h11 * v1 * v1 + 2.0 * h12 * v1 * v2 + h22 * v2 * v2)
+        q1, q2 = self.q
+        pot = self.theta[0] * (1.0 - math.cos(q1)) + self.theta[1] * (1.0 - math.cos(q1 + q2))
+        return kin + pot
+
+    def _accel(
+        self, q1: float, q2: float, v1: float, v2: float, t1: float, t2: float
+    ) -> tuple[float, float]:
+        c2 = math.cos(q2)
+        s2 = math.sin(q2)
+        s12 = math.sin(q1 + q2)
+        h11 = self.a11 + self.a_cos * c2
+        h12 = self.a12 + self.a12_cos * c2
+        h22 = self.a22
+        h = -self.h0 * s2
+        th2s = self.theta[1] * s12
+        # C(q, q̇) q̇ with C = [[h q̇2, h (q̇1 + q̇2)], [−h q̇1, 0]]
+        r1 = (
+            t1
+            - (h * v2 * v1 + h * (v1 + v2) * v2)
+            - self.f1 * v1
+            - self.theta[0] * math.sin(q1)
+            - th2s
+        )
+        r2 = t2 + h * v1 * v1 - self.f2 * v2 - th2s
+        if self.c1 or self.c2:
+            vs = self.v_scale
+            r1 -= self.c1 * math.tanh(v1 / vs)
+            r2 -= self.c2 * math.tanh(v2 / vs)
+        det = h11 * h22 - h12 * h12
+        return ((h22 * r1 - h12 * r2) / det, (h11 * r2 - h12 * r1) / det)
+
+    def advance(self, dt: float) -> None:
+        q1, q2 = self.q
+        v1, v2 = self.dq
+        t1, t2 = self.tau
+        h = dt / self.substeps
+        acc = self._accel
+        for _ in range(self.substeps):
+            a1, a2 = acc(q1, q2, v1, v2, t1, t2)
+            b1, b2 = acc(
+                q1 + 0.5 * h * v1, q2 + 0.5 * h * v2, v1 + 0.5 * h * a1, v2 + 0.5 * h * a2, t1, t2
+            )
+            w1, w2 = v1 + 0.5 * h * a1, v2 + 0.5 * h * a2
+            c1, c2 = acc(
+                q1 + 0.5 * h * w1, q2 + 0.5 * h * w2, v1 + 0.5 * h * b1, v2 + 0.5 * h * b2, t1, t2
+            )
+            x1, x2 = v1 + 0.5 * h * b1, v2 + 0.5 * h * b2
+            d1, d2 = acc(q1 + h * x1, q2 + h * x2, v1 + h * c1, v2 + h * c2, t1, t2)
+            y1, y2 = v1 + h * c1, v2 + h * c2
+            q1 += h / 6.0 * (v1 + 2.0 * w1 + 2.0 * x1 + y1)
+            q2 += h / 6.0 * (v2 + 2.0 * w2 + 2.0 * x2 + y2)
+            v1 += h / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+            v2 += h / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+        self.q[0] = q1
+        self.q[1] = q2
+        self.dq[0] = v1
+        self.dq[1] = v2
+        self.time += dt
+
+    def positions(self) -> list[float]:
+        if not self.counts:
+            return list(self.q)
+        step = 2.0 * math.pi / self.counts
+        return [round(v / step) * step for v in self.q]
+
+    def position_counts(self, counts_per_rev: int) -> list[int]:
+        """Encoder counts of an absolute encoder with ``counts_per_rev`` (used by the drives)."""
+        scale = counts_per_rev / (2.0 * math.pi)
+        return [round(v * scale) for v in self.q]

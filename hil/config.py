@@ -1,0 +1,476 @@
+"""Configuration: frozen dataclasses loaded from TOML and validated on load.
+
+Every file is read by one generic loader driven by the dataclasses' type hints,
+so unknown keys, missing keys and wrong types are reported the same way
+everywhere: one :class:`ConfigError` naming the file and the dotted key.
+Files reference each other by paths relative to the referring file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import sys
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+from .errors import ConfigError
+
+T = TypeVar("T")
+Vec = tuple[float, ...]
+Mat = tuple[tuple[float, ...], ...]
+
+_UNION_TYPES: tuple[Any, ...] = (typing.Union, types.UnionType)
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except PermissionError:
+        raise ConfigError(f"{path}: permission denied reading the config file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, expected a TOML file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a UTF-8 text file") from None
+
+
+def _type_name(tp: Any) -> str:
+    origin = get_origin(tp)
+    if origin is tuple:
+        args = get_args(tp)
+        return f"list of {_type_name(args[0])}"
+    if origin in _UNION_TYPES:
+        return " or ".join(_type_name(a) for a in get_args(tp) if a is not type(None))
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return "one of " + ", ".join(repr(m.value) for m in tp)
+    if dataclasses.is_dataclass(tp):
+        return "table"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(tp: Any, value: Any, where: str) -> Any:
+    """Check ``value`` against ``tp`` and convert it (lists become tuples)."""
+    origin = get_origin(tp)
+    if origin in _UNION_TYPES:
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(arg, value, where)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise ConfigError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise ConfigError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+        return value
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        _, vt = get_args(tp)
+        return {str(k): _convert(vt, v, f"{where}.{k}") for k, v in value.items()}
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return _build(typing.cast(type, tp), value, where)
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        try:
+            return tp(value)
+        except ValueError:
+            raise ConfigError(f"{where}: expected {_type_name(tp)}, got {value!r}") from None
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if tp is Any:
+        return value
+    raise TypeError(f"unsupported config type {tp!r} at {where}")  # a bug in this package
+
+
+def _build(cls: type[T], table: Mapping[str, Any], where: str) -> T:
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(fields))})"
+        )
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        key = f"{where}.{name}" if where else name
+        if name in table:
+            kwargs[name] = _convert(hints[name], table[name], key)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"{key}: missing required key")
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}" if where else str(exc)) from None
+
+
+def load_section(cls: type[T], table: Mapping[str, Any], source: Path | str, key: str = "") -> T:
+    """Build ``cls`` from a TOML table; errors name ``source`` and the key path."""
+    try:
+        return _build(cls, table, key)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def load_file(cls: type[T], path: Path, key: str) -> T:
+    """Load the ``[key]`` table of ``path`` as ``cls``; other top-level tables are refused."""
+    data = read_toml(path)
+    extra = sorted(set(data) - {key})
+    if extra:
+        raise ConfigError(f"{path}: unknown top-level key {extra[0]!r} (expected only [{key}])")
+    if key not in data:
+        raise ConfigError(f"{path}: missing table [{key}]")
+    return load_section(cls, data[key], path, key)
+
+
+def require(cond: bool, msg: str) -> None:
+    """Validation helper for ``__post_init__``: raise :class:`ConfigError` when false."""
+    if not cond:
+        raise ConfigError(msg)
+
+
+def same_length(n: int, **vectors: tuple[Any, ...]) -> None:
+    for name, vec in vectors.items():
+        require(len(vec) == n, f"{name} must have {n} entries (one per joint), got {len(vec)}")
+
+
+def all_positive(**vectors: tuple[float, ...]) -> None:
+    for name, vec in vectors.items():
+        require(all(v > 0 for v in vec), f"{name} must be all positive, got {list(vec)}")
+
+
+# --------------------------------------------------------------------------- robot
+
+
+@dataclass(frozen=True)
+class Property1:
+    """Bounds of the inertia, Coriolis and friction terms (paper Property 1)."""
+
+    mu_m: float
+    mu_M: float
+    k_c: float
+    f_m: float
+    f_M: float
+
+    def __post_init__(self) -> None:
+        require(0 < self.mu_m <= self.mu_M, "need 0 < mu_m <= mu_M")
+        require(self.k_c >= 0, "need k_c >= 0")
+        require(0 < self.f_m <= self.f_M, "need 0 < f_m <= f_M")
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """The physical arm, used only by the simulator (Reyes & Kelly 2001)."""
+
+    m1: float
+    l1: float
+    lc1: float
+    I1: float
+    m2: float
+    lc2: float
+    I2: float
+    g: float
+    viscous: Vec
+    coulomb: Vec
+    coulomb_enabled: bool = False
+    coulomb_velocity_scale: float = 0.01
+    substeps: int = 2
+    encoder_counts_per_rev: int = 0
+
+    def __post_init__(self) -> None:
+        same_length(2, viscous=self.viscous, coulomb=self.coulomb)
+        all_positive(
+            masses_and_inertias=(self.m1, self.m2, self.I1, self.I2),
+            lengths=(self.l1, self.lc1, self.lc2),
+        )
+        require(self.substeps >= 1, "substeps must be >= 1")
+        require(self.encoder_counts_per_rev >= 0, "encoder_counts_per_rev must be >= 0 (0 = off)")
+        require(self.coulomb_velocity_scale > 0, "coulomb_velocity_scale must be positive")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """What the controller may know of the robot, plus the simulator's plant."""
+
+    model: Literal["arm2dof"]
+    joints: tuple[str, ...]
+    torque_bounds: Vec
+    q_star_deg: Vec
+    theta: Vec
+    regressor_bounds: Mat
+    property1: Property1
+    plant: PlantParams
+    theta_max: Vec | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.joints)
+        same_length(n, torque_bounds=self.torque_bounds, q_star_deg=self.q_star_deg)
+        all_positive(torque_bounds=self.torque_bounds)
+        p = len(self.theta)
+        require(len(self.regressor_bounds) == n, f"regressor_bounds must have {n} rows")
+        require(
+            all(len(r) == p for r in self.regressor_bounds),
+            f"regressor_bounds rows must have {p} entries (one per parameter)",
+        )
+        if self.theta_max is not None:
+            require(len(self.theta_max) == p, f"theta_max must have {p} entries")
+
+    @property
+    def n(self) -> int:
+        return len(self.joints)
+
+    @property
+    def p(self) -> int:
+        return len(self.theta)
+
+
+# --------------------------------------------------------------------------- controllers
+
+
+@dataclass(frozen=True)
+class SpsdcGaGains:
+    """SP-SDc-ga (paper eq. 4, 6, 7, 15)."""
+
+    kind: Literal["spsdc-ga"]
+    K_P: Vec
+    K_D: Vec
+    A: Vec
+    B: Vec
+    Gamma: Vec
+    epsilon: float
+    M_P: Vec
+    M_D: Vec
+    M_a: Vec
+    L_a_fraction: float = 0.9
+    sat_P: Literal["sat", "tanh"] = "sat"
+    sat_D: Literal["sat", "tanh"] = "sat"
+    sat_a: Literal["lintanh", "tanh"] = "lintanh"
+
+    def __post_init__(self) -> None:
+        n = len(self.K_P)
+        same_length(n, K_D=self.K_D, A=self.A, B=self.B, M_P=self.M_P, M_D=self.M_D)
+        require(len(self.Gamma) == len(self.M_a), "Gamma and M_a need one entry per parameter")
+        all_positive(
+            K_P=self.K_P,
+            K_D=self.K_D,
+            A=self.A,
+            B=self.B,
+            Gamma=self.Gamma,
+            M_P=self.M_P,
+            M_D=self.M_D,
+            M_a=self.M_a,
+            epsilon=(self.epsilon,),
+        )
+        require(0 < self.L_a_fraction < 1, "L_a_fraction must be in (0, 1)")
+
+
+@dataclass(frozen=True)
+class L00Gains:
+    """L00, ref. [16] of the paper (eq. 16)."""
+
+    kind: Literal["l00"]
+    k_P: float
+    k_D: float
+    lam: float
+    delta: float
+    k: float
+    alpha: float
+    beta: float
+    eta: float
+    mu: float
+
+    def __post_init__(self) -> None:
+        all_positive(
+            gains=(
+                self.k_P,
+                self.k_D,
+                self.lam,
+                self.delta,
+                self.k,
+                self.alpha,
+                self.beta,
+                self.eta,
+                self.mu,
+            )
+        )
+
+
+@dataclass(frozen=True)
+class Sk97Gains:
+    """SK97, ref. [8] of the paper (eq. 17), with a biased parameter guess."""
+
+    kind: Literal["sk97"]
+    K_P: Vec
+    K_D: Vec
+    A: Vec
+    B: Vec
+    M_P: Vec
+    M_D: Vec
+    theta_bias: float = 1.2
+
+    def __post_init__(self) -> None:
+        n = len(self.K_P)
+        same_length(n, K_D=self.K_D, A=self.A, B=self.B, M_P=self.M_P, M_D=self.M_D)
+        all_positive(K_P=self.K_P, K_D=self.K_D, A=self.A, B=self.B, M_P=self.M_P, M_D=self.M_D)
+
+
+ControllerGains = SpsdcGaGains | L00Gains | Sk97Gains
+_GAINS_BY_KIND: dict[str, type] = {"spsdc-ga": SpsdcGaGains, "l00": L00Gains, "sk97": Sk97Gains}
+CONTROLLER_NAMES = tuple(_GAINS_BY_KIND)
+
+
+def load_robot(path: Path) -> RobotConfig:
+    return load_file(RobotConfig, path, "robot")
+
+
+def load_controller(path: Path) -> ControllerGains:
+    data = read_toml(path)
+    extra = sorted(set(data) - {"controller"})
+    if extra:
+        raise ConfigError(
+            f"{path}: unknown top-level key {extra[0]!r} (expected only [controller])"
+        )
+    table = data.get("controller")
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: missing table [controller]")
+    kind = table.get("kind")
+    if not isinstance(kind, str) or kind not in _GAINS_BY_KIND:
+        raise ConfigError(
+            f"{path}: controller.kind: expected one of {', '.join(map(repr, _GAINS_BY_KIND))}, "
+            f"got {kind!r}"
+        )
+    return typing.cast(
+        ControllerGains, load_section(_GAINS_BY_KIND[kind], table, path, "controller")
+    )
+
+
+def check_dimensions(robot: RobotConfig, gains: ControllerGains, source: Path | str) -> None:
+    """A controller file must fit the robot it drives."""
+    if isinstance(gains, L00Gains):
+        return
+    if len(gains.K_P) != robot.n:
+        raise ConfigError(f"{source}: controller has {len(gains.K_P)} joints, robot has {robot.n}")
+    if isinstance(gains, SpsdcGaGains) and len(gains.M_a) != robot.p:
+        raise ConfigError(
+            f"{source}: controller has {len(gains.M_a)} parameters, robot has {robot.p}"
+        )
+
+
+# --------------------------------------------------------------------------- experiment
+
+
+@dataclass(frozen=True)
+class ExperimentSection:
+    robot: str
+    controllers: dict[str, str]
+    q_d_deg: Vec
+    q0_deg: Vec
+    duration_s: float
+    period_s: float = 0.0025
+    settle_band_deg: float = 1.0
+
+    def __post_init__(self) -> None:
+        require(self.duration_s > 0, "duration_s must be positive")
+        require(0 < self.period_s <= 0.1, "period_s must be in (0, 0.1] s")
+        require(self.settle_band_deg > 0, "settle_band_deg must be positive")
+        require(len(self.controllers) > 0, "controllers must name at least one controller file")
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """An experiment with its referenced files resolved."""
+
+    path: Path
+    robot: RobotConfig
+    controllers: dict[str, ControllerGains]
+    q_d: Vec
+    q0: Vec
+    duration_s: float
+    period_s: float
+    settle_band_deg: float
+    files: tuple[Path, ...] = field(default=())
+
+
+def _resolve(base: Path, ref: str) -> Path:
+    p = Path(ref)
+    return p if p.is_absolute() else (base.parent / p)
+
+
+def load_experiment(path: Path) -> Experiment:
+    sec = load_file(ExperimentSection, path, "experiment")
+    robot_path = _resolve(path, sec.robot)
+    robot = load_robot(robot_path)
+    for key, vec in (("q_d_deg", sec.q_d_deg), ("q0_deg", sec.q0_deg)):
+        if len(vec) != robot.n:
+            raise ConfigError(f"{path}: experiment.{key} must have {robot.n} entries")
+    controllers: dict[str, ControllerGains] = {}
+    files = [path, robot_path]
+    for name, ref in sec.controllers.items():
+        cpath = _resolve(path, ref)
+        gains = load_controller(cpath)
+        if gains.kind != name:
+            raise ConfigError(
+                f"{path}: experiment.controllers.{name} points to a {gains.kind!r} controller"
+            )
+        check_dimensions(robot, gains, cpath)
+        controllers[name] = gains
+        files.append(cpath)
+    return Experiment(
+        path=path,
+        robot=robot,
+        controllers=controllers,
+        q_d=tuple(math.radians(v) for v in sec.q_d_deg),
+        q0=tuple(math.radians(v) for v in sec.q0_deg),
+        duration_s=sec.duration_s,
+        period_s=sec.period_s,
+        settle_band_deg=sec.settle_band_deg,
+        files=tuple(files),
+    )

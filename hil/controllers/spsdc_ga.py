@@ -1,0 +1,76 @@
+"""SP-SDc-ga: López-Araujo, Zavala-Río, Santibáñez, Reyes, eq. (4), (6), (7)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from ..config import SpsdcGaGains
+from ..model import RobotModel
+from ..saturation import Saturation, make_saturation
+from .base import Controller
+
+
+class SpsdcGa(Controller):
+    """Saturated P + saturated dirty-derivative D + bounded adaptive gravity compensation.
+
+    ``u = −s_P(K_P q̄) − s_D(K_D ϑ) + G(q) θ̂`` with ``ϑ = q_c + B q̄``,
+    ``q̇_c = −A K_D⁻¹ s_D(K_D ϑ)``, ``φ̇_c = −ε Γ Gᵀ(q) s_P(K_P q̄)`` and
+    ``θ̂ = s_a(φ_c − Γ ϒᵀ(q))``. ``θ̂`` is an output, so it stays in ``[−M_a, M_a]``
+    whatever ``φ_c`` does, and ``|u_i| ≤ M_Pi + M_Di + Σ_j B_Gij M_aj`` always.
+    """
+
+    name = "spsdc-ga"
+
+    def __init__(
+        self, model: RobotModel, gains: SpsdcGaGains, period_s: float, q_d: Sequence[float]
+    ) -> None:
+        super().__init__(model, period_s, q_d)
+        self.gains = gains
+        self.K_P = list(gains.K_P)
+        self.K_D = list(gains.K_D)
+        self.B = list(gains.B)
+        self.Gamma = list(gains.Gamma)
+        self.eps = gains.epsilon
+        # q̇_c = −(A/K_D) s_D(.): precompute the per-joint factor times T_s.
+        self._qc_gain = [period_s * a / kd for a, kd in zip(gains.A, gains.K_D)]
+        self._phi_gain = [period_s * gains.epsilon * g for g in gains.Gamma]
+        self.s_P: list[Saturation] = [make_saturation(gains.sat_P, m) for m in gains.M_P]
+        self.s_D: list[Saturation] = [make_saturation(gains.sat_D, m) for m in gains.M_D]
+        self.s_a: list[Saturation] = [
+            make_saturation(gains.sat_a, m, gains.L_a_fraction) for m in gains.M_a
+        ]
+        self._sp = [0.0] * self.n
+
+    def step(self, q: Sequence[float]) -> list[float]:
+        n, p = self.n, self.p
+        G, Y, sp, u = self._G, self._Y, self._sp, self.u
+        self.model.regressor_into(q, G)
+        self.model.potential_into(q, Y)
+        th = self.theta_hat
+        for j in range(p):
+            th[j] = self.s_a[j](self.phi_c[j] - self.Gamma[j] * Y[j])
+        for i in range(n):
+            e = q[i] - self.q_d[i]
+            self.q_err[i] = e
+            v = self.q_c[i] + self.B[i] * e
+            self.vartheta[i] = v
+            spi = self.s_P[i](self.K_P[i] * e)
+            sdi = self.s_D[i](self.K_D[i] * v)
+            sp[i] = spi
+            Gi = G[i]
+            gc = 0.0
+            for j in range(p):
+                gc += Gi[j] * th[j]
+            u[i] = -spi - sdi + gc
+            self.q_c[i] -= self._qc_gain[i] * sdi
+        for j in range(p):
+            acc = 0.0
+            for i in range(n):
+                acc += G[i][j] * sp[i]
+            self.phi_c[j] -= self._phi_gain[j] * acc
+        self.steps += 1
+        return u
+
+    def output_bound(self) -> list[float]:
+        bg = self.model.gravity_bound([s.bound for s in self.s_a])
+        return [sp.bound + sd.bound + b for sp, sd, b in zip(self.s_P, self.s_D, bg)]

@@ -1,0 +1,76 @@
+"""The paper's experiment without CAN: controller and plant in one sampled loop.
+
+This is the reference the CAN stack is compared against: same controller
+object, same plant, same sampling, and optionally the wire's quantization, so a
+lockstep run over CAN must reproduce it exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+from .config import ControllerGains, Experiment
+from .controllers import Controller, make_controller
+from .model import make_model
+from .plugin import PlantLike, load_simulator
+from .trajectory import Trajectory
+
+Quantizer = Callable[[float], float]
+
+
+def quantizer(step: float) -> Quantizer:
+    """Round to a multiple of ``step`` (what an encoder count or a torque LSB does)."""
+
+    def q(v: float) -> float:
+        return round(v / step) * step
+
+    return q
+
+
+def closed_loop(
+    controller: Controller,
+    plant: PlantLike,
+    q0: Sequence[float],
+    steps: int,
+    torque_bounds: Sequence[float],
+    position_quantizer: Quantizer | None = None,
+    torque_quantizer: Quantizer | None = None,
+) -> Trajectory:
+    """Sample, compute, hold, integrate: ``steps`` periods from rest at ``q0``."""
+    n, p, Ts = controller.n, controller.p, controller.period_s
+    traj = Trajectory.allocate(controller.name, Ts, steps, n, p, tuple(torque_bounds))
+    plant.reset(q0)
+    tau_cmd = [0.0] * n
+    for k in range(steps):
+        q = plant.positions()
+        if position_quantizer is not None:
+            q = [position_quantizer(v) for v in q]
+        u = controller.step(q)
+        for i in range(n):
+            tau_cmd[i] = u[i] if torque_quantizer is None else torque_quantizer(u[i])
+        plant.apply(tau_cmd)
+        traj.q[k] = q
+        traj.q_d[k] = controller.q_d
+        traj.u[k] = u
+        traj.tau[k] = plant.tau
+        traj.theta_hat[k] = controller.theta_hat
+        traj.phi_c[k] = controller.phi_c
+        traj.q_c[k] = controller.q_c
+        traj.vartheta[k] = controller.vartheta
+        plant.advance(Ts)
+    return traj
+
+
+def run_experiment(
+    exp: Experiment,
+    name: str,
+    gains: ControllerGains | None = None,
+    duration_s: float | None = None,
+) -> Trajectory:
+    """Run one controller of ``exp`` on the simulated arm."""
+    model = make_model(exp.robot)
+    ctrl = make_controller(model, gains or exp.controllers[name], exp.period_s, exp.q_d)
+    plant = load_simulator().make_plant(exp.robot)
+    steps = math.ceil((duration_s or exp.duration_s) / exp.period_s - 1e-9)
+    return closed_loop(ctrl, plant, exp.q0, steps, exp.robot.torque_bounds)

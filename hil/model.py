@@ -1,0 +1,96 @@
+"""What a controller may know of the robot: the gravity regressor and its bounds.
+
+The full dynamics (inertia, Coriolis, friction) are the simulator's business;
+the controllers of the paper need only ``G(q)``, ``ϒ(q)`` and bounds
+(paper Properties 1–4).
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+
+from .config import Property1, RobotConfig
+from .errors import ConfigError
+
+
+class RobotModel(ABC):
+    """Gravity regressor ``g(q) = G(q) θ`` and potential ``U(q) = ϒ(q) θ`` (Property 3)."""
+
+    n: int
+    p: int
+
+    def __init__(self, cfg: RobotConfig) -> None:
+        self.cfg = cfg
+        self.torque_bounds: tuple[float, ...] = cfg.torque_bounds
+        self.regressor_bounds: tuple[tuple[float, ...], ...] = cfg.regressor_bounds
+        self.property1: Property1 = cfg.property1
+        self.theta: tuple[float, ...] = cfg.theta
+        self.q_star = tuple(math.radians(v) for v in cfg.q_star_deg)
+
+    @abstractmethod
+    def regressor_into(self, q: Sequence[float], out: list[list[float]]) -> None:
+        """Write ``G(q)`` (n×p) into ``out`` without allocating (hot path)."""
+
+    @abstractmethod
+    def potential_into(self, q: Sequence[float], out: list[float]) -> None:
+        """Write ``ϒ(q)`` (p) into ``out``; ``ϒ(q*) = 0``."""
+
+    def regressor(self, q: Sequence[float]) -> list[list[float]]:
+        out = [[0.0] * self.p for _ in range(self.n)]
+        self.regressor_into(q, out)
+        return out
+
+    def potential(self, q: Sequence[float]) -> list[float]:
+        out = [0.0] * self.p
+        self.potential_into(q, out)
+        return out
+
+    def gravity(self, q: Sequence[float], theta: Sequence[float]) -> list[float]:
+        G = self.regressor(q)
+        return [sum(Gi[j] * theta[j] for j in range(self.p)) for Gi in G]
+
+    def gravity_bound(self, bounds: Sequence[float]) -> list[float]:
+        """``B_gi = Σ_j B_Gij |y_j|``: a valid bound of ``|G_i(x) y|`` for ``|y_j| <= bounds_j``.
+
+        The paper's choice for ``B^Ma_gi`` (section 3 after (3b), and section 5).
+        """
+        return [sum(bij * abs(b) for bij, b in zip(row, bounds)) for row in self.regressor_bounds]
+
+
+class Arm2Dof(RobotModel):
+    """The 2-DOF direct-drive arm of the paper's experiment (eq. 14), ``q = 0`` hanging down."""
+
+    n = 2
+    p = 2
+
+    def regressor_into(self, q: Sequence[float], out: list[list[float]]) -> None:
+        s12 = math.sin(q[0] + q[1])
+        r0 = out[0]
+        r1 = out[1]
+        r0[0] = math.sin(q[0])
+        r0[1] = s12
+        r1[0] = 0.0
+        r1[1] = s12
+
+    def potential_into(self, q: Sequence[float], out: list[float]) -> None:
+        qs = self.q_star
+        out[0] = math.cos(qs[0]) - math.cos(q[0])
+        out[1] = math.cos(qs[0] + qs[1]) - math.cos(q[0] + q[1])
+
+
+_MODELS: dict[str, type[RobotModel]] = {"arm2dof": Arm2Dof}
+
+
+def make_model(cfg: RobotConfig) -> RobotModel:
+    try:
+        cls = _MODELS[cfg.model]
+    except KeyError:
+        raise ConfigError(f"unknown robot model {cfg.model!r}") from None
+    if cfg.n != cls.n or cfg.p != cls.p:
+        raise ConfigError(
+            f"robot model {cfg.model!r} has {cls.n} joints and {cls.p} parameters, "
+            f"config gives {cfg.n} and {cfg.p}"
+        )
+    return cls(cfg)

@@ -1,0 +1,107 @@
+"""A run's per-cycle signals as arrays, and the summary the paper's claims are checked on.
+
+Both the CAN-free experiment and log replay produce a :class:`Trajectory`, so
+the summary (`hil paper`, `hil replay`) is computed by one function.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class Trajectory:
+    """Per-sample signals, row ``k`` at ``t[k] = k T_s``; angles in rad, torques in N m."""
+
+    controller: str
+    period_s: float
+    t: np.ndarray
+    q: np.ndarray
+    q_d: np.ndarray
+    u: np.ndarray
+    tau: np.ndarray
+    theta_hat: np.ndarray
+    phi_c: np.ndarray
+    q_c: np.ndarray
+    vartheta: np.ndarray
+    torque_bounds: tuple[float, ...]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def q_err(self) -> np.ndarray:
+        return self.q - self.q_d
+
+    @classmethod
+    def allocate(
+        cls,
+        controller: str,
+        period_s: float,
+        steps: int,
+        n: int,
+        p: int,
+        torque_bounds: tuple[float, ...],
+    ) -> Trajectory:
+        z = np.zeros
+        return cls(
+            controller=controller,
+            period_s=period_s,
+            t=np.arange(steps) * period_s,
+            q=z((steps, n)),
+            q_d=z((steps, n)),
+            u=z((steps, n)),
+            tau=z((steps, n)),
+            theta_hat=z((steps, p)),
+            phi_c=z((steps, p)),
+            q_c=z((steps, n)),
+            vartheta=z((steps, n)),
+            torque_bounds=torque_bounds,
+        )
+
+
+def settle_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
+    """Earliest time from which on every ``|err_i| <= band``; None if the last sample is outside."""
+    inside = np.all(np.abs(err) <= band, axis=1)
+    if len(inside) == 0 or not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    return float(t[0]) if len(outside) == 0 else float(t[outside[-1] + 1])
+
+
+def summarize(traj: Trajectory, settle_band_deg: float = 1.0) -> dict[str, Any]:
+    """The figures `hil paper` and `hil replay` report (keys are a contract)."""
+    bounds = np.asarray(traj.torque_bounds)
+    err = traj.q_err
+    st = settle_time(traj.t, err, math.radians(settle_band_deg))
+    n_samples = len(traj.t)
+    return {
+        "settle_time_s": st,
+        "final_error_deg": [float(math.degrees(v)) for v in err[-1]] if n_samples else [],
+        "max_abs_u": [float(v) for v in np.max(np.abs(traj.u), axis=0)] if n_samples else [],
+        "torque_bounds": [float(v) for v in bounds],
+        "clamp_events": int(np.count_nonzero(np.any(np.abs(traj.u) > bounds, axis=1))),
+        "theta_hat_final": [float(v) for v in traj.theta_hat[-1]] if n_samples else [],
+        "duration_s": float(n_samples * traj.period_s),
+    }
+
+
+def format_table(summaries: dict[str, dict[str, Any]]) -> str:
+    """A readable table of several summaries, one row per controller."""
+    head = (
+        f"{'controller':<10} {'settle [s]':>10} {'final err [deg]':>18} {'max|u| [N m]':>17} "
+        f"{'bounds T':>12} {'clamps':>6} {'theta_hat final':>18}"
+    )
+    lines = [head, "-" * len(head)]
+    for name, s in summaries.items():
+        st = "never" if s["settle_time_s"] is None else f"{s['settle_time_s']:.3f}"
+        fe = ", ".join(f"{v:+.3f}" for v in s["final_error_deg"])
+        mu = ", ".join(f"{v:.2f}" for v in s["max_abs_u"])
+        tb = ", ".join(f"{v:g}" for v in s["torque_bounds"])
+        th = ", ".join(f"{v:.3f}" for v in s["theta_hat_final"])
+        lines.append(
+            f"{name:<10} {st:>10} {fe:>18} {mu:>17} {tb:>12} {s['clamp_events']:>6} {th:>18}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,110 @@
+"""Config loading: every mistake is one ConfigError naming the file and the key."""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hil.config import load_controller, load_experiment, load_robot
+from hil.errors import ConfigError
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_paper_configs_load(paper_experiment):
+    exp = paper_experiment
+    assert set(exp.controllers) == {"spsdc-ga", "l00", "sk97"}
+    assert exp.period_s == 0.0025
+    assert exp.q_d == pytest.approx((0.7853981633974483,) * 2)
+
+
+@pytest.mark.parametrize(
+    ("replace", "by", "expected"),
+    [
+        (
+            "K_P = [2100.0, 225.0]",
+            "K_P = [2100.0, 225.0]\nK_I = 3",
+            "controller: unknown key 'K_I'",
+        ),
+        ("epsilon = 3.0", "", "controller.epsilon: missing required key"),
+        ("epsilon = 3.0", 'epsilon = "3"', "controller.epsilon: expected a number"),
+        ("K_D = [50.0, 8.0]", "K_D = [50.0, true]", "controller.K_D[1]: expected a number"),
+        ('sat_P = "sat"', 'sat_P = "cubic"', "controller.sat_P: expected one of 'sat', 'tanh'"),
+        ("M_P = [30.0, 3.0]", "M_P = [30.0]", "M_P must have 2 entries"),
+        ("A = [80.0, 60.0]", "A = [80.0, -60.0]", "A must be all positive"),
+        ("K_P = [2100.0, 225.0]", "K_P = [2100.0, 225.0", "malformed TOML"),
+    ],
+)
+def test_controller_file_errors_name_file_and_key(tmp_path, root, replace, by, expected):
+    text = (root / "config/spsdc_ga.toml").read_text()
+    assert replace in text
+    p = write(tmp_path, "c.toml", text.replace(replace, by))
+    with pytest.raises(ConfigError) as ei:
+        load_controller(p)
+    assert str(p) in str(ei.value)
+    assert expected in str(ei.value)
+
+
+def test_robot_file_errors(tmp_path, root):
+    text = (root / "config/robot_arm2dof.toml").read_text()
+    p = write(tmp_path, "r.toml", text.replace("mu_M = 2.533", "mu_M = 0.01"))
+    with pytest.raises(ConfigError, match=r"robot.property1: need 0 < mu_m <= mu_M"):
+        load_robot(p)
+    p = write(tmp_path, "r.toml", text.replace("[robot.plant]", "[robot.plant]\nmass3 = 1"))
+    with pytest.raises(ConfigError, match=r"robot.plant: unknown key 'mass3'"):
+        load_robot(p)
+    p = write(tmp_path, "r.toml", text + "\n[extra]\nx = 1\n")
+    with pytest.raises(ConfigError, match="unknown top-level key 'extra'"):
+        load_robot(p)
+
+
+def test_missing_and_mismatched_references(tmp_path, root):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_experiment(tmp_path / "nope.toml")
+    exp = (root / "config/experiment_paper.toml").read_text()
+    cfg = (root / "config").as_posix()
+    exp = exp.replace('"robot_arm2dof.toml"', f'"{cfg}/robot_arm2dof.toml"')
+    p = write(tmp_path, "e.toml", exp.replace('"spsdc_ga.toml"', f'"{cfg}/l00.toml"'))
+    with pytest.raises(ConfigError, match="points to a 'l00' controller"):
+        load_experiment(p)
+
+
+@settings(max_examples=60, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.text(max_size=300))
+def test_config_fuzz_raises_only_config_errors(tmp_path, text):
+    p = tmp_path / "fuzz.toml"
+    p.write_text(text)
+    for loader in (load_controller, load_robot, load_experiment):
+        with contextlib.suppress(ConfigError):
+            loader(p)
+
+
+@settings(max_examples=60, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    st.dictionaries(
+        st.sampled_from(["kind", "K_P", "K_D", "A", "B", "Gamma", "epsilon", "M_P", "M_D", "M_a"]),
+        st.one_of(
+            st.just("spsdc-ga"),
+            st.floats(allow_nan=False),
+            st.integers(),
+            st.lists(st.floats(min_value=-10, max_value=10), max_size=3),
+            st.booleans(),
+        ),
+    )
+)
+def test_structured_fuzz_raises_only_config_errors(tmp_path, table):
+    import json
+
+    lines = ["[controller]"] + [f"{k} = {json.dumps(v)}" for k, v in table.items()]
+    p = tmp_path / "fuzz.toml"
+    p.write_text("\n".join(lines).replace("Infinity", "inf"))
+    with contextlib.suppress(ConfigError):
+        load_controller(p)
