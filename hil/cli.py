@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from . import __version__
-from .config import ConfigError, load_experiment
+from .config import CONTROLLER_NAMES, ConfigError, load_experiment
 from .errors import HilError, LogError
+
+if TYPE_CHECKING:
+    from .rig import RunReport
+    from .runconfig import RunConfig
 
 DEFAULT_EXPERIMENT = Path("config/experiment_paper.toml")
 
@@ -65,6 +71,131 @@ def cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_DEMO = Path("config/demo.toml")
+
+
+def _run_config(args: argparse.Namespace, default: Path | None = None) -> RunConfig:
+    from .runconfig import load_run_config
+
+    path = args.config if args.config is not None else default
+    if path is None:
+        raise ConfigError("--config FILE is required")
+    cfg = load_run_config(path)
+    run: dict[str, object] = {}
+    if getattr(args, "duration", None) is not None:
+        if args.duration < 0:
+            raise ConfigError(f"--duration must be >= 0, got {args.duration:g}")
+        run["duration_s"] = args.duration
+    if getattr(args, "lockstep", False):
+        run["lockstep"] = True
+    if getattr(args, "dry_run", False):
+        run["dry_run"] = True
+    log: dict[str, object] = {}
+    if getattr(args, "out", None) is not None:
+        log["path"] = str(args.out)
+        log["enabled"] = True
+    if getattr(args, "no_log", False):
+        log["enabled"] = False
+    telemetry: dict[str, object] = {}
+    if getattr(args, "no_telemetry", False):
+        telemetry["enabled"] = False
+    if getattr(args, "controller", None) is not None:
+        from .config import load_controller
+
+        ref = {"spsdc-ga": "spsdc_ga.toml", "l00": "l00.toml", "sk97": "sk97.toml"}[args.controller]
+        gains = load_controller(cfg.path.parent / ref)
+        cfg = dataclasses.replace(cfg, gains=gains)
+    return cfg.with_overrides(run=run, log=log, telemetry=telemetry)
+
+
+def _finish(cfg: RunConfig, report: RunReport) -> int:
+    from .rig import exit_status, summary_lines
+
+    print("\n".join(summary_lines(cfg, report)))
+    return exit_status(report)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .rig import run
+
+    cfg = _run_config(args, DEFAULT_DEMO)
+    if cfg.bus.interface != "virtual":
+        raise ConfigError(f"{cfg.path}: hil demo runs on the 'virtual' bus; use hil run + hil sim")
+    return _finish(cfg, run(cfg, with_sim=True, quiet=args.quiet))
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .rig import run
+
+    cfg = _run_config(args)
+    return _finish(cfg, run(cfg, with_sim=False, quiet=args.quiet))
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from .bus import open_bus
+    from .plugin import load_simulator
+
+    cfg = _run_config(args)
+    lockstep = True if args.lockstep else None
+    bus = open_bus(cfg.bus)
+    node = load_simulator().make_node(cfg, bus, lockstep=lockstep)
+    import signal
+
+    def stop(signum: int, frame: object) -> None:
+        node.stop()
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    mode = "lockstep" if (lockstep or cfg.sim.time_mode == "lockstep") else "realtime"
+    print(
+        f"hil sim: {len(cfg.protocol.node_ids)} drives (nodes "
+        f"{', '.join(map(str, cfg.protocol.node_ids))}) on {cfg.bus.interface}:{cfg.bus.channel},"
+        f" {mode}",
+        flush=True,
+    )
+    try:
+        node.run()
+    finally:
+        bus.shutdown()
+    print("hil sim: stopped", flush=True)
+    return 0
+
+
+def cmd_reset(args: argparse.Namespace) -> int:
+    from .bus import open_bus
+    from .rig import make_io
+
+    cfg = _run_config(args)
+    bus = open_bus(cfg.bus)
+    try:
+        io = make_io(cfg, bus)
+        io.wait_until(lambda: all(io.heard), cfg.run.startup_timeout_s)
+        io.reset(cfg.run.startup_timeout_s)
+        print(
+            "drives reset: "
+            + ", ".join(f"joint {i + 1} {s.name}" for i, s in enumerate(io.drive_state))
+        )
+    finally:
+        bus.shutdown()
+    return 0
+
+
+def _add_run_options(p: argparse.ArgumentParser, config_required: bool) -> None:
+    p.add_argument(
+        "--config", type=Path, required=config_required, default=None, help="run config (TOML)"
+    )
+    p.add_argument("--duration", type=float, default=None, help="seconds (0: until Ctrl-C)")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="no real time: one period per SYNC, as fast as possible",
+    )
+    p.add_argument("--out", type=Path, default=None, help="MCAP log path")
+    p.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
+    p.add_argument("--no-telemetry", action="store_true", help="do not publish on Zenoh")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="hil", description="HIL stack for bounded-input robot control over CAN"
@@ -81,6 +212,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="seconds (default: config)")
     p.add_argument("--out", type=Path, default=Path("out/paper"))
     p.set_defaults(func=cmd_paper)
+
+    p = sub.add_parser("demo", help="the simulated rig in one process, on the virtual bus")
+    _add_run_options(p, config_required=False)
+    p.add_argument("--controller", choices=CONTROLLER_NAMES, default=None)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("run", help="the control loop against drives on a CAN bus")
+    _add_run_options(p, config_required=True)
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="commissioning: drives stay disabled, no torque is sent; u is logged",
+    )
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("sim", help="the simulated drives and arm, on a CAN bus")
+    p.add_argument("--config", type=Path, required=True)
+    p.add_argument("--lockstep", action="store_true")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("reset", help="clear the drives' latched faults")
+    p.add_argument("--config", type=Path, required=True)
+    p.set_defaults(func=cmd_reset)
     return ap
 
 

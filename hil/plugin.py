@@ -9,10 +9,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from importlib.metadata import entry_points
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from .config import RobotConfig
 from .errors import HilError
+
+if TYPE_CHECKING:
+    from .runconfig import RunConfig
 
 
 class PlantLike(Protocol):
@@ -28,8 +31,19 @@ class PlantLike(Protocol):
     def positions(self) -> list[float]: ...
 
 
+class SimNodeLike(Protocol):
+    """A simulated drive node serving a bus (``firmware_sim.node.SimNode``)."""
+
+    plant: Any
+    drives: Any
+
+    def run(self) -> None: ...
+    def stop(self) -> None: ...
+
+
 class SimulatorPlugin(Protocol):
     def make_plant(self, robot: RobotConfig) -> PlantLike: ...
+    def make_node(self, cfg: RunConfig, bus: Any, lockstep: bool | None = None) -> SimNodeLike: ...
 
 
 def load_simulator(name: str = "default") -> SimulatorPlugin:

@@ -1,0 +1,265 @@
+"""The simulated drive node: every joint's drive over one plant, on a CAN bus.
+
+Real-time mode integrates the plant over wall-clock time with the torque held
+from each set-point's arrival. Lockstep mode advances the plant by exactly the
+SYNC counter's increment times the period on each SYNC, so a whole CAN-stack
+run is deterministic and as fast as the CPU allows; a wall-clock silence
+timeout still trips the drives' watchdogs when the host vanishes.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import can
+
+from hil.errors import ProtocolError
+from hil.wire import (
+    Codec,
+    DriveCommand,
+    DriveState,
+    Emergency,
+    FaultCode,
+    FrameKind,
+    Heartbeat,
+    JointState,
+    TorqueCommand,
+)
+
+from .drive import COMMAND_EVENTS, Drive, Event
+from .plant import Plant
+
+
+class TimeMode(enum.Enum):
+    REALTIME = "realtime"
+    LOCKSTEP = "lockstep"
+
+
+@dataclass
+class NodeCounters:
+    syncs: int = 0
+    bad_frames: int = 0
+    foreign_frames: int = 0
+    rejected_setpoints: int = 0
+    send_errors: int = 0
+
+
+class SimNode:
+    """Serves ``drives[i]`` (joint ``i``) over ``plant``; :meth:`run` in a thread or process."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        codec: Codec,
+        plant: Plant,
+        watchdog_s: float,
+        period_s: float,
+        mode: TimeMode,
+        heartbeat_period_s: float = 0.1,
+        silence_timeout_s: float = 1.0,
+        encoder_counts_per_rev: int = 0,
+    ) -> None:
+        self.bus = bus
+        self.codec = codec
+        self.plant = plant
+        self.period_s = period_s
+        self.mode = mode
+        self.heartbeat_period_s = heartbeat_period_s
+        self.silence_timeout_s = silence_timeout_s
+        nodes = codec.cfg.node_ids
+        self.drives = [Drive(n, t, watchdog_s) for n, t in zip(nodes, plant.torque_bounds)]
+        self._by_node = {d.node: d for d in self.drives}
+        self.counters = NodeCounters()
+        self._sim_time = 0.0
+        self._last_cycle: int | None = None
+        self._wall_last_rx = time.monotonic()
+        self._wall_t0 = time.monotonic()
+        self._next_hb = 0.0
+        self._hb_counter = 0
+        self._step = 2 * math.pi / encoder_counts_per_rev if encoder_counts_per_rev else 0.0
+        self._stop = threading.Event()
+        self._tx = [can.Message(arbitration_id=0, is_extended_id=False, dlc=8) for _ in nodes]
+        #: Fault injection: ``(cycle, joint, counts) -> counts`` to alter, or None to drop.
+        self.state_hook: Callable[[int, int, int], int | None] | None = None
+
+    # ---------------------------------------------------------------- time
+    def now(self) -> float:
+        """The drives' time base: simulated seconds in lockstep, wall seconds in real time."""
+        if self.mode is TimeMode.LOCKSTEP:
+            return self._sim_time
+        return time.monotonic() - self._wall_t0
+
+    def _advance_realtime(self) -> None:
+        now = self.now()
+        dt = now - self.plant.time
+        while dt > 1e-9:  # a stalled node catches up in steps no longer than a period
+            h = min(dt, self.period_s)
+            self.plant.advance(h)
+            dt -= h
+
+    # ---------------------------------------------------------------- frames out
+    def _send(self, arb: int, data: bytes, slot: int | None = None) -> None:
+        msg = self._tx[slot] if slot is not None else can.Message(is_extended_id=False)
+        msg.arbitration_id = arb
+        msg.data = bytearray(data)
+        msg.dlc = len(data)
+        try:
+            self.bus.send(msg, timeout=0.01)
+        except can.CanError:
+            self.counters.send_errors += 1
+
+    def send_heartbeats(self) -> None:
+        self._hb_counter = (self._hb_counter + 1) & 0xFF
+        for d in self.drives:
+            arb, data = self.codec.encode(Heartbeat(d.node, d.state, d.fault, self._hb_counter))
+            self._send(arb, data)
+
+    def _emergency(self, d: Drive, code: FaultCode, data: int = 0) -> None:
+        arb, payload = self.codec.encode(Emergency(d.node, code, d.state, data))
+        self._send(arb, payload)
+
+    # ---------------------------------------------------------------- frame handling
+    def boot(self) -> None:
+        now = self.now()
+        for d in self.drives:
+            d.handle(Event.BOOTED, now)
+        self.send_heartbeats()
+
+    def _apply_torques(self) -> None:
+        self.plant.apply([d.torque for d in self.drives])
+
+    def _check_watchdogs(self, now: float) -> None:
+        for d in self.drives:
+            if d.watchdog_expired(now):
+                self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, now)
+
+    def _fault(self, d: Drive, event: Event, code: FaultCode, now: float) -> None:
+        if d.handle(event, now, code):
+            self._apply_torques()
+            self._emergency(d, code)
+            self.send_heartbeats()
+
+    def inject_fault(self, joint: int, code: FaultCode = FaultCode.INTERNAL) -> None:
+        """A drive-internal fault, as a real drive would report it (for tests)."""
+        self._fault(self.drives[joint], Event.FAULT, code, self.now())
+
+    def _on_sync(self, cycle: int) -> None:
+        self.counters.syncs += 1
+        if self.mode is TimeMode.LOCKSTEP:
+            if self._last_cycle is not None:
+                periods = (cycle - self._last_cycle) & 0xFFFFFFFF
+                if periods:
+                    self.plant.advance(periods * self.period_s)
+                    self._sim_time += periods * self.period_s
+            self._last_cycle = cycle
+        else:
+            self._advance_realtime()
+        now = self.now()
+        self._check_watchdogs(now)
+        q = self.plant.q
+        c16 = cycle & 0xFFFF
+        step = self._step
+        codec = self.codec
+        for i, d in enumerate(self.drives):
+            d.on_sync(c16)
+            pos = round(q[i] / step) * step if step else q[i]
+            counts: int | None = codec.rad_to_counts(pos)
+            if self.state_hook is not None:
+                counts = self.state_hook(cycle, i, counts)  # type: ignore[arg-type]
+                if counts is None:
+                    continue
+            arb, data = codec.encode(JointState(d.node, counts, c16, d.state, d.flags))
+            self._send(arb, data, slot=i)
+
+    def _on_torque(self, node: int, data: bytes | bytearray) -> None:
+        msg = self.codec.decode(self.codec.torque_id(node), data)
+        assert isinstance(msg, TorqueCommand)
+        if self.mode is TimeMode.REALTIME:
+            self._advance_realtime()
+        d = self._by_node[node]
+        if d.setpoint(self.codec.raw_to_torque(msg.raw), msg.cycle, self.now()):
+            self._apply_torques()
+        else:
+            self.counters.rejected_setpoints += 1
+
+    def _on_command(self, data: bytes | bytearray) -> None:
+        msg = self.codec.decode(self.codec.cfg.command_id, data)
+        assert isinstance(msg, DriveCommand)
+        event = COMMAND_EVENTS[msg.command]
+        now = self.now()
+        changed = False
+        for d in self.drives:
+            if msg.node in (0, d.node):
+                was_fault = d.state in (DriveState.FAULT, DriveState.TIMEOUT)
+                if d.handle(event, now):
+                    changed = True
+                    if was_fault:
+                        self._emergency(d, FaultCode.NONE)  # "fault cleared"
+        if changed:
+            self._apply_torques()
+        self.send_heartbeats()  # always answer a command, so the host sees the outcome
+
+    def handle(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.counters.foreign_frames += 1
+            return
+        try:
+            kind, node = self.codec.node_of(msg.arbitration_id)
+            if kind is FrameKind.SYNC:
+                if len(msg.data) != 4:
+                    raise ProtocolError("SYNC: expected 4 bytes")
+                self._on_sync(int.from_bytes(msg.data, "little"))
+            elif kind is FrameKind.TORQUE:
+                self._on_torque(node, msg.data)
+            elif kind is FrameKind.COMMAND:
+                self._on_command(msg.data)
+            # STATE / HEARTBEAT / EMCY are other drives' frames: not ours to obey.
+        except ProtocolError:
+            self.counters.bad_frames += 1
+
+    # ---------------------------------------------------------------- main loop
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> None:
+        """Serve the bus until :meth:`stop`; heartbeats keep going while the host is silent."""
+        self.boot()
+        poll = min(0.05, self.heartbeat_period_s / 2, self.drives[0].watchdog_s / 4)
+        hb_wall = time.monotonic() + self.heartbeat_period_s
+        hb_sim = self.heartbeat_period_s
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(timeout=poll)
+            except can.CanError:
+                self.counters.bad_frames += 1
+                continue
+            wall = time.monotonic()
+            if msg is not None:
+                self._wall_last_rx = wall
+                self.handle(msg)
+            elif (
+                self.mode is TimeMode.LOCKSTEP
+                and wall - self._wall_last_rx > self.silence_timeout_s
+            ):
+                for d in self.drives:
+                    if d.state is DriveState.ENABLED:
+                        self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, self.now())
+            if self.mode is TimeMode.REALTIME:
+                self._check_watchdogs(self.now())
+            if wall >= hb_wall or (self.mode is TimeMode.LOCKSTEP and self._sim_time >= hb_sim):
+                self.send_heartbeats()
+                hb_wall = wall + self.heartbeat_period_s
+                hb_sim = self._sim_time + self.heartbeat_period_s
+
+    def start_thread(self) -> threading.Thread:
+        t = threading.Thread(target=self.run, name="firmware-sim", daemon=True)
+        t.start()
+        return t
+
+    def positions(self) -> Sequence[float]:
+        return self.plant.q

@@ -1,0 +1,72 @@
+"""Opening a python-can bus from config, with one clear line when it cannot be opened."""
+
+from __future__ import annotations
+
+import errno
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from .config import require
+from .errors import BusError
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Any python-can interface by name; ``options`` go to ``can.Bus`` as keyword arguments."""
+
+    interface: str = "virtual"
+    channel: str = "hil0"
+    bitrate: int | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        require(bool(self.interface), "bus.interface must not be empty")
+        require(self.bitrate is None or self.bitrate > 0, "bus.bitrate must be positive")
+        require(
+            self.interface != "udp_multicast",
+            "bus.interface 'udp_multicast' sends to the real network; it is not allowed here",
+        )
+
+
+def _hint(cfg: BusConfig, exc: BaseException) -> str:
+    err = getattr(exc, "errno", None)
+    if err is None and isinstance(exc.__cause__, OSError):
+        err = exc.__cause__.errno
+    text = str(exc) or type(exc).__name__
+    if cfg.interface == "socketcan":
+        if err == errno.EAFNOSUPPORT or "Address family not supported" in text:
+            return (
+                "this kernel has no SocketCAN (AF_CAN); use interface 'virtual' "
+                "or a CAN-enabled kernel"
+            )
+        if err == errno.ENODEV or "No such device" in text:
+            return (
+                f"channel {cfg.channel!r} does not exist; for a virtual one: "
+                f"ip link add dev {cfg.channel} type vcan && ip link set up {cfg.channel}"
+            )
+        if err == errno.ENETDOWN or "Network is down" in text:
+            return f"channel {cfg.channel!r} is down: ip link set up {cfg.channel}"
+        if err in (errno.EPERM, errno.EACCES):
+            return "permission denied opening the CAN socket"
+    return text
+
+
+def open_bus(cfg: BusConfig, receive_own_messages: bool = False) -> can.BusABC:
+    """Open the configured bus or raise :class:`BusError` naming interface, channel and fix."""
+    if cfg.interface not in can.interfaces.VALID_INTERFACES:
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        raise BusError(f"unknown CAN interface {cfg.interface!r} (python-can knows: {known})")
+    kwargs: dict[str, Any] = dict(cfg.options)
+    if cfg.bitrate is not None:
+        kwargs["bitrate"] = cfg.bitrate
+    if receive_own_messages:
+        kwargs["receive_own_messages"] = True
+    try:
+        return can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
+    except Exception as exc:  # python-can raises many types (CanError, OSError, ImportError...)
+        raise BusError(
+            f"cannot open CAN interface {cfg.interface!r} channel {cfg.channel!r}: "
+            f"{_hint(cfg, exc)}"
+        ) from None

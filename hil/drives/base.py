@@ -1,0 +1,158 @@
+"""The joint-I/O boundary between the control loop and a rig's drives.
+
+A profile turns "start cycle k", "collect positions", "apply these torques"
+into frames of one protocol (the default protocol, CANopen CiA 402, ...). The
+loop sees only this interface, so the same loop runs on the simulated rig and
+on real drives. Shared bookkeeping (freshness, counters, events, drive faults)
+lives here; profiles only encode and decode.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import can
+
+from ..errors import BusError
+from ..wire import DriveState
+
+
+@dataclass(frozen=True)
+class DriveFault:
+    joint: int
+    node: int
+    state: DriveState
+    code: int
+    text: str
+
+
+@dataclass
+class IOCounters:
+    stale_frames: int = 0  # a position answering an older SYNC
+    foreign_frames: int = 0  # ids that are not ours to read
+    bad_frames: int = 0  # ours, but undecodable
+    error_frames: int = 0  # CAN error frames
+    send_errors: int = 0
+    rx_frames: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+class JointIO(ABC):
+    """Positions in, torques out, for ``n`` joints; never blocks past the deadline it is given."""
+
+    def __init__(self, bus: can.BusABC, n: int) -> None:
+        self.bus = bus
+        self.n = n
+        self.q = [0.0] * n
+        self.fresh = [False] * n
+        self.drive_state = [DriveState.BOOT] * n
+        self.heard = [False] * n  # any heartbeat or state since start-up began
+        self.counters = IOCounters()
+        self.events: deque[tuple[str, str, str]] = deque(maxlen=256)
+        self.drive_fault: DriveFault | None = None
+        self.bus_off = False
+        self._send_fail_run = 0
+
+    # ---------------------------------------------------------------- shared helpers
+    def event(self, level: str, code: str, text: str) -> None:
+        self.events.append((level, code, text))
+
+    def report_drive_state(self, joint: int, node: int, state: DriveState, code: int) -> None:
+        """Record a drive's state; FAULT or TIMEOUT becomes :attr:`drive_fault` (first wins)."""
+        self.drive_state[joint] = state
+        self.heard[joint] = True
+        if state in (DriveState.FAULT, DriveState.TIMEOUT) and self.drive_fault is None:
+            what = "timed out (its watchdog expired)" if state is DriveState.TIMEOUT else "faulted"
+            self.drive_fault = DriveFault(
+                joint,
+                node,
+                state,
+                code,
+                f"drive of joint {joint + 1} (node {node}) {what}, code {code:#06x}",
+            )
+
+    def error_frame(self, msg: can.Message) -> None:
+        self.counters.error_frames += 1
+        if msg.arbitration_id & 0x40:  # CAN_ERR_BUSOFF (linux/can/error.h)
+            self.bus_off = True
+        self.event("warning", "can_error_frame", f"CAN error frame, class {msg.arbitration_id:#x}")
+
+    def send(self, msg: can.Message) -> bool:
+        """Send without blocking the loop; failures are counted, never raised per frame."""
+        try:
+            self.bus.send(msg, timeout=0.0005)
+        except (can.CanError, OSError) as exc:
+            self.counters.send_errors += 1
+            self._send_fail_run += 1
+            if self._send_fail_run in (1, 100):
+                self.event("error", "send_failed", f"CAN send failed: {exc}")
+            return False
+        self._send_fail_run = 0
+        return True
+
+    @property
+    def send_failing(self) -> int:
+        return self._send_fail_run
+
+    def clear_fault(self) -> None:
+        self.drive_fault = None
+        self.bus_off = False
+
+    def missing_joints(self) -> str:
+        return ", ".join(f"joint {i + 1}" for i, f in enumerate(self.fresh) if not f) or "none"
+
+    def wait_until(self, pred: object, timeout_s: float) -> bool:
+        """Receive and dispatch frames until ``pred()`` holds or ``timeout_s`` passes (start-up)."""
+        assert callable(pred)
+        end = time.monotonic() + timeout_s
+        while not pred():
+            remaining = end - time.monotonic()
+            if remaining <= 0:
+                return False
+            self.receive(min(remaining, 0.05))
+        return True
+
+    # ---------------------------------------------------------------- the profile's part
+    @abstractmethod
+    def receive(self, timeout_s: float) -> bool:
+        """Dispatch at most one frame, waiting up to ``timeout_s``; True if one came."""
+
+    @abstractmethod
+    def startup(self, timeout_s: float, enable: bool) -> None:
+        """Wait for every drive and a valid position; enable them unless ``enable`` is False.
+
+        Raises :class:`StartupError` naming the drive that is missing or not ready.
+        """
+
+    @abstractmethod
+    def begin_cycle(self, cycle: int) -> None:
+        """Send SYNC ``cycle`` and mark every position stale."""
+
+    @abstractmethod
+    def collect(self, cycle: int, timeout_s: float) -> bool:
+        """Receive until every joint has a position answering ``cycle``; False at the deadline."""
+
+    @abstractmethod
+    def send_torques(self, tau: Sequence[float], cycle: int) -> None:
+        """One torque set-point per joint, answering ``cycle``."""
+
+    @abstractmethod
+    def enable(self, timeout_s: float) -> None: ...
+
+    @abstractmethod
+    def disable(self, timeout_s: float) -> None:
+        """Torque off on every drive; best effort, never raises on a dead bus."""
+
+    @abstractmethod
+    def reset(self, timeout_s: float) -> None:
+        """Clear latched drive faults (the operator's explicit reset)."""
+
+    def close(self) -> None:
+        try:
+            self.bus.shutdown()
+        except (can.CanError, OSError) as exc:  # pragma: no cover - depends on the interface
+            raise BusError(f"closing the CAN bus failed: {exc}") from None

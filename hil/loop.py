@@ -1,0 +1,367 @@
+"""The fixed-rate control loop: SYNC, collect, compute, clamp, send, record.
+
+Runs in its own thread (the caller's main thread does the UI and signals).
+Time slots are on absolute deadlines ``t0 + k T_s``: the loop sleeps, then
+spins the last part; a slot whose start was missed is counted and skipped,
+never caught up in a burst. The cycle counter is the slot number, so a
+skipped slot shows on the wire too. Nothing in a cycle allocates beyond a few
+floats, blocks past the cycle's receive deadline, or holds the GIL for long:
+records go to a shared-memory ring read by another process.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from array import array
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from .clock import Clock
+from .controllers import Controller
+from .drives.base import JointIO
+from .record import LoopState, RecordLayout, RecordRing
+from .safety import FaultReason, Safety
+from .wire import DriveState
+
+EventSink = Callable[[float, str, str, str], None]
+
+
+@dataclass(frozen=True)
+class LoopTiming:
+    period_s: float
+    rx_deadline_fraction: float = 0.6  # positions must arrive this far into the period
+    lockstep: bool = False
+    lockstep_rx_timeout_s: float = 0.25
+    shutdown_timeout_s: float = 0.5
+    exit_on_fault: bool = True
+    dry_run: bool = False
+
+
+@dataclass
+class LoopStats:
+    """What the loop measured; read by the UI thread while it runs (plain attributes)."""
+
+    cycles: int = 0
+    missed: int = 0  # slots skipped plus cycles that ended after their slot
+    stale_cycles: int = 0
+    clamp_events: int = 0
+    max_abs_u: list[float] = field(default_factory=list)
+    min_margin: list[float] = field(default_factory=list)
+    t: float = 0.0
+    state: LoopState = LoopState.STARTING
+    fault: str = ""
+    fault_reason: FaultReason = FaultReason.NONE
+    fault_cycle: int = -1
+    lateness_us: Any = None  # array('d') ring of the last N cycles
+    latency_us: Any = None  # SYNC sent -> last torque frame sent
+    compute_us: Any = None
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        controller: Controller,
+        io: JointIO,
+        safety: Safety,
+        clock: Clock,
+        timing: LoopTiming,
+        torque_bounds: tuple[float, ...],
+        ring: RecordRing | None = None,
+        on_event: EventSink | None = None,
+        history: int = 1 << 16,
+    ) -> None:
+        self.controller = controller
+        self.io = io
+        self.safety = safety
+        self.clock = clock
+        self.timing = timing
+        self.n = controller.n
+        self.torque_bounds = list(torque_bounds)
+        self.ring = ring
+        self._on_event = on_event
+        self.layout = RecordLayout(controller.n, controller.p)
+        self._off = self.layout.offsets
+        self.tau = [0.0] * self.n
+        self.velocity = [0.0] * self.n
+        self._q_last = [0.0] * self.n
+        self.stats = LoopStats(max_abs_u=[0.0] * self.n, min_margin=list(torque_bounds))
+        self.history = history
+        self.stats.lateness_us = array("d", bytes(8 * history))
+        self.stats.latency_us = array("d", bytes(8 * history))
+        self.stats.compute_us = array("d", bytes(8 * history))
+        self.events: deque[tuple[float, str, str, str]] = deque(maxlen=1024)
+        self._stop = threading.Event()
+        self._reset_requested = threading.Event()
+        self._disabled_after_fault = False
+        self._last_event_t: dict[str, float] = {}
+
+    # ---------------------------------------------------------------- control from outside
+    def stop(self) -> None:
+        self._stop.set()
+
+    def request_reset(self) -> None:
+        """The operator's explicit reset: clear latched faults and re-enable (next cycle)."""
+        self._reset_requested.set()
+
+    def event(self, t: float, level: str, code: str, text: str, every_s: float = 0.0) -> None:
+        """Queue an event for the UI and the log; ``every_s`` rate-limits a recurring code."""
+        if every_s:
+            last = self._last_event_t.get(code)
+            if last is not None and t - last < every_s:
+                return
+            self._last_event_t[code] = t
+        self.events.append((t, level, code, text))
+        if self._on_event is not None:
+            self._on_event(t, level, code, text)
+
+    # ---------------------------------------------------------------- the cycle
+    def _trip(self, reason: FaultReason, text: str, t: float, cycle: int) -> None:
+        self.safety.trip(reason, text)
+        self._report_fault(t, cycle)
+
+    def _report_fault(self, t: float, cycle: int) -> None:
+        """Publish a newly latched fault once: stats, state, event."""
+        s = self.safety
+        if not s.faulted or self.stats.fault:
+            return
+        self.stats.fault = s.detail
+        self.stats.fault_reason = s.reason
+        self.stats.fault_cycle = cycle
+        self.stats.state = LoopState.FAULT
+        self.event(t, "error", f"fault_{s.reason.name.lower()}", s.detail)
+
+    def _record(
+        self,
+        t: float,
+        cycle: int,
+        u: list[float],
+        lateness_us: float,
+        compute_us: float,
+        rx_us: float,
+        missed: int,
+        stale: int,
+    ) -> None:
+        ring = self.ring
+        if ring is None:
+            return
+        base = ring.claim()
+        if base < 0:
+            return
+        d = ring.data
+        off = self._off
+        c = self.controller
+        n = self.n
+        d[base + off["t"][0]] = t
+        d[base + off["cycle"][0]] = cycle
+        o_q, o_qd, o_u = base + off["q"][0], base + off["q_d"][0], base + off["u"][0]
+        o_tau, o_cl, o_m = base + off["tau"][0], base + off["clamped"][0], base + off["margin"][0]
+        o_qc, o_v = base + off["q_c"][0], base + off["vartheta"][0]
+        q = self.io.q
+        clamped = self.safety.clamped
+        for i in range(n):
+            d[o_q + i] = q[i]
+            d[o_qd + i] = c.q_d[i]
+            d[o_u + i] = u[i]
+            d[o_tau + i] = self.tau[i]
+            d[o_cl + i] = 1.0 if clamped[i] else 0.0
+            d[o_m + i] = self.torque_bounds[i] - abs(u[i])
+            d[o_qc + i] = c.q_c[i]
+            d[o_v + i] = c.vartheta[i]
+        o_th, o_phi = base + off["theta_hat"][0], base + off["phi_c"][0]
+        for j in range(c.p):
+            d[o_th + j] = c.theta_hat[j]
+            d[o_phi + j] = c.phi_c[j]
+        d[base + off["lateness_us"][0]] = lateness_us
+        d[base + off["compute_us"][0]] = compute_us
+        d[base + off["rx_wait_us"][0]] = rx_us
+        d[base + off["missed"][0]] = missed
+        d[base + off["stale"][0]] = stale
+        d[base + off["state"][0]] = int(self.stats.state)
+        ring.publish()
+
+    def _handle_reset(self, t: float) -> None:
+        self._reset_requested.clear()
+        io = self.io
+        try:
+            io.reset(self.timing.shutdown_timeout_s * 4)
+            if not self.timing.dry_run:
+                io.enable(self.timing.shutdown_timeout_s * 4)
+        except Exception as exc:  # a failed reset leaves the fault latched
+            self.event(t, "error", "reset_failed", f"reset failed: {exc}")
+            return
+        self.safety.reset()
+        self._disabled_after_fault = False
+        self.stats.fault = ""
+        self.stats.fault_reason = FaultReason.NONE
+        self.stats.state = LoopState.DRY_RUN if self.timing.dry_run else LoopState.RUNNING
+        self.event(t, "info", "reset", "fault reset by the operator; drives re-enabled")
+
+    def run(self, duration_s: float | None = None) -> LoopStats:
+        """Run until :meth:`stop`, the duration, or (with ``exit_on_fault``) a fault."""
+        tm = self.timing
+        Ts = tm.period_s
+        clock, io, safety, ctrl, stats = (
+            self.clock,
+            self.io,
+            self.safety,
+            self.controller,
+            self.stats,
+        )
+        n = self.n
+        tau = self.tau
+        zero_u = [0.0] * n
+        lat, latency, comp = stats.lateness_us, stats.latency_us, stats.compute_us
+        hist = self.history
+        end_slot = math.inf if duration_s is None else round(duration_s / Ts)
+        stats.state = LoopState.DRY_RUN if tm.dry_run else LoopState.RUNNING
+        perf = time.perf_counter
+        slot = 0
+        t0 = clock.now()
+        self.event(
+            0.0,
+            "info",
+            "start",
+            f"loop started at {1 / Ts:g} Hz"
+            + (" (dry run: drives disabled, no torque)" if tm.dry_run else ""),
+        )
+        have_q = False
+        while not self._stop.is_set() and slot < end_slot:
+            target = t0 + slot * Ts
+            if not tm.lockstep:
+                clock.sleep_until(target)
+            now = clock.now()
+            late = now - target
+            missed_now = 0
+            if late >= Ts:  # this slot's start was missed: skip to the current one
+                skipped = int(late // Ts)
+                slot += skipped
+                missed_now = skipped
+                stats.missed += skipped
+                target = t0 + slot * Ts
+                late = now - target
+                if slot >= end_slot:
+                    break
+            safety.check_overrun(missed_now > 0)
+            t = slot * Ts
+            if self._reset_requested.is_set():
+                self._handle_reset(t)
+            t_sync = perf()
+            io.begin_cycle(slot)
+            if tm.lockstep:
+                rx_timeout = tm.lockstep_rx_timeout_s
+            else:
+                rx_timeout = target + tm.rx_deadline_fraction * Ts - clock.now()
+            all_fresh = io.collect(slot, rx_timeout)
+            t_rx = perf()
+            if not all_fresh:
+                stats.stale_cycles += 1
+            safety.check_feedback(io.q, all_fresh, io.missing_joints() if not all_fresh else "")
+            if all_fresh:
+                if have_q:
+                    for i in range(n):
+                        self.velocity[i] = (io.q[i] - self._q_last[i]) / Ts
+                self._q_last[:] = io.q
+                have_q = True
+            self._report_fault(t, slot)
+            if io.drive_fault is not None and not safety.faulted:
+                f = io.drive_fault
+                reason = (
+                    FaultReason.DRIVE_TIMEOUT
+                    if f.state is DriveState.TIMEOUT
+                    else FaultReason.DRIVE_FAULT
+                )
+                self._trip(reason, f.text, t, slot)
+            if io.bus_off and not safety.faulted:
+                self._trip(FaultReason.BUS_ERROR, "CAN bus-off", t, slot)
+            if io.send_failing >= safety.cfg.stale_limit and not safety.faulted:
+                self._trip(
+                    FaultReason.BUS_ERROR, f"CAN send failing for {io.send_failing} frames", t, slot
+                )
+            while io.events:
+                level, code, text = io.events.popleft()
+                self.event(t, level, code, text, every_s=1.0)
+            if not safety.faulted:
+                u = ctrl.step(io.q)
+                if not ctrl.is_finite():
+                    self._trip(
+                        FaultReason.CONTROLLER_STATE,
+                        "controller state is not finite (q_c, phi_c, theta_hat or u)",
+                        t,
+                        slot,
+                    )
+                    u = zero_u
+                if tm.dry_run:
+                    for i in range(n):
+                        tau[i] = 0.0
+                else:
+                    safety.clamp_into(u, tau)
+                    self._report_fault(t, slot)
+            else:
+                u = zero_u
+                active = safety.reaction_into(self.velocity if all_fresh else None, tau)
+                if not active and not self._disabled_after_fault:
+                    io.disable(0.0)
+                    self._disabled_after_fault = True
+                    self.event(
+                        t,
+                        "warning",
+                        "drives_disabled",
+                        f"fault reaction over; drives disabled ({safety.detail})",
+                    )
+                    if tm.exit_on_fault:
+                        io.send_torques(tau, slot)
+                        break
+            if not tm.dry_run:
+                io.send_torques(tau, slot)
+            t_done = perf()
+            if not tm.lockstep and clock.now() > target + Ts:
+                stats.missed += 1
+                missed_now += 1
+            h = stats.cycles % hist
+            lat_us = late * 1e6
+            comp_us = (t_done - t_rx) * 1e6
+            lat[h] = lat_us
+            latency[h] = (t_done - t_sync) * 1e6
+            comp[h] = comp_us
+            for i in range(n):
+                a = abs(u[i])
+                if a > stats.max_abs_u[i]:
+                    stats.max_abs_u[i] = a
+                m = self.torque_bounds[i] - a
+                if m < stats.min_margin[i]:
+                    stats.min_margin[i] = m
+            stats.clamp_events = safety.clamp_events
+            self._record(
+                t,
+                slot,
+                u,
+                lat_us,
+                comp_us,
+                (t_rx - t_sync) * 1e6,
+                missed_now,
+                0 if all_fresh else 1,
+            )
+            stats.cycles += 1
+            stats.t = t
+            slot += 1
+        return stats
+
+    def shutdown(self) -> None:
+        """Zero torque, disable the drives; best effort on a dead bus."""
+        self.stats.state = LoopState.STOPPING
+        for i in range(self.n):
+            self.tau[i] = 0.0
+        try:
+            self.io.disable(self.timing.shutdown_timeout_s)  # the drives zero their torque
+        finally:
+            self.stats.state = LoopState.STOPPED
+            self.event(
+                self.stats.t,
+                "info",
+                "stop",
+                f"stopped after {self.stats.cycles} cycles; drives disabled",
+            )

@@ -1,0 +1,169 @@
+"""The hand-off from the control loop to everything that is not control.
+
+The loop writes one fixed-width row of float64 per cycle into a ring in shared
+memory and moves on: no allocation, no lock, no pickling, nothing that can
+block. A consumer in another process (recorder, telemetry) turns rows into
+messages. A full ring drops the row and counts it; the loop never waits.
+
+Single producer, single consumer. The producer writes the row, then bumps the
+write counter; the consumer reads rows below it, then bumps the read counter.
+Each counter has one writer, and x86's store order makes the row visible
+before the counter (the platform this runs on; documented, not hidden).
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Iterator
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from typing import Any
+
+_HEADER = 8  # int64 words: write count, read count, dropped, producer-closed, spare
+
+
+class LoopState(enum.IntEnum):
+    """The loop's state as carried in each record's ``state`` field."""
+
+    STARTING = 0
+    RUNNING = 1
+    FAULT = 2
+    STOPPING = 3
+    DRY_RUN = 4
+    STOPPED = 5
+
+
+@dataclass(frozen=True)
+class RecordLayout:
+    """Where each field of a cycle's record lives in a row (a contract with the sinks)."""
+
+    n: int
+    p: int
+
+    def fields(self) -> list[tuple[str, int]]:
+        n, p = self.n, self.p
+        return [
+            ("t", 1), ("cycle", 1), ("q", n), ("q_d", n), ("u", n), ("tau", n),
+            ("clamped", n), ("margin", n), ("theta_hat", p), ("phi_c", p), ("q_c", n),
+            ("vartheta", n), ("lateness_us", 1), ("compute_us", 1), ("rx_wait_us", 1),
+            ("missed", 1), ("stale", 1), ("state", 1),
+        ]  # fmt: skip
+
+    @property
+    def offsets(self) -> dict[str, tuple[int, int]]:
+        out, off = {}, 0
+        for name, width in self.fields():
+            out[name] = (off, width)
+            off += width
+        return out
+
+    @property
+    def width(self) -> int:
+        return sum(w for _, w in self.fields())
+
+    def unpack(self, row: Any) -> dict[str, Any]:
+        """A row as a dict of floats / lists of floats (consumer side, allocates)."""
+        d: dict[str, Any] = {}
+        for name, (off, w) in self.offsets.items():
+            if name in SCALAR_FIELDS:
+                d[name] = float(row[off])
+            else:
+                d[name] = [float(v) for v in row[off : off + w]]
+        return d
+
+
+SCALAR_FIELDS = frozenset(
+    {"t", "cycle", "lateness_us", "compute_us", "rx_wait_us", "missed", "stale", "state"}
+)
+
+
+class RecordRing:
+    """A shared-memory ring of ``capacity`` rows of ``layout.width`` float64."""
+
+    def __init__(self, layout: RecordLayout, capacity: int = 4096, name: str | None = None) -> None:
+        self.layout = layout
+        self.capacity = capacity
+        self.width = layout.width
+        size = 8 * (_HEADER + capacity * self.width)
+        self._owner = name is None
+        if name is None:
+            self.shm = shared_memory.SharedMemory(create=True, size=size)
+        else:
+            self.shm = shared_memory.SharedMemory(name=name)
+            _untrack(self.shm)
+        buf = self.shm.buf
+        assert buf is not None
+        self._hdr: memoryview = buf[: 8 * _HEADER].cast("q")
+        self.data: Any = buf[8 * _HEADER : size].cast("d")
+        if self._owner:
+            for i in range(_HEADER):
+                self._hdr[i] = 0
+        self._slot_base = 0
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    # ---------------------------------------------------------------- producer
+    def claim(self) -> int:
+        """Base index of the next free row, or -1 when full (the row is then dropped)."""
+        w = self._hdr[0]
+        if w - self._hdr[1] >= self.capacity:
+            self._hdr[2] += 1
+            return -1
+        base = (w % self.capacity) * self.width
+        self._slot_base = base
+        return base
+
+    def publish(self) -> None:
+        self._hdr[0] += 1
+
+    def close_producer(self) -> None:
+        """Tell the consumer no more rows will come."""
+        self._hdr[3] = 1
+
+    @property
+    def dropped(self) -> int:
+        return int(self._hdr[2])
+
+    @property
+    def written(self) -> int:
+        return int(self._hdr[0])
+
+    @property
+    def producer_closed(self) -> bool:
+        return bool(self._hdr[3])
+
+    # ---------------------------------------------------------------- consumer
+    def available(self) -> int:
+        return int(self._hdr[0] - self._hdr[1])
+
+    def drain(self, limit: int | None = None) -> Iterator[Any]:
+        """Yield each unread row (a view valid until the next iteration), then free them."""
+        r = self._hdr[1]
+        w = self._hdr[0]
+        if limit is not None:
+            w = min(w, r + limit)
+        width = self.width
+        while r < w:
+            base = (r % self.capacity) * width
+            yield self.data[base : base + width]
+            r += 1
+            self._hdr[1] = r
+
+    def close(self) -> None:
+        self._hdr.release()
+        self.data.release()
+        self.shm.close()
+        if self._owner:
+            self.shm.unlink()
+
+
+def _untrack(shm: shared_memory.SharedMemory) -> None:
+    """An attaching process must not unlink the owner's segment at exit (bpo-39959)."""
+    try:
+        from multiprocessing import resource_tracker
+
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    except Exception:  # pragma: no cover - tracker internals differ across versions
+        pass

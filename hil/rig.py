@@ -1,0 +1,309 @@
+"""Putting a run together: bus, drive profile, controller, safety, loop, telemetry, UI.
+
+``hil demo`` (loop and simulated drives in one process), ``hil run`` (the loop
+alone, against ``hil sim`` or real drives) and the benchmarks all go through
+:func:`run`, so there is one start-up and one shutdown sequence to trust.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from . import __version__
+from .bus import open_bus
+from .clock import Clock, ManualClock, MonotonicClock
+from .controllers import make_controller
+from .drives.base import JointIO
+from .drives.default import HilProtocolIO
+from .errors import ConfigError, FaultError
+from .loop import ControlLoop, LoopStats, LoopTiming
+from .model import make_model
+from .record import LoopState
+from .runconfig import RunConfig
+from .safety import Safety
+from .tuning import check
+from .wire import Codec
+
+
+def make_io(cfg: RunConfig, bus: Any) -> JointIO:
+    if cfg.run.profile == "hil":
+        return HilProtocolIO(bus, Codec(cfg.protocol))
+    raise ConfigError(f"{cfg.path}: drive profile {cfg.run.profile!r} is not available")
+
+
+def git_revision() -> str | None:
+    try:
+        r = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=2,
+            cwd=Path(__file__).resolve().parent,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() or None if r.returncode == 0 else None
+
+
+def run_meta(cfg: RunConfig, start_ns: int) -> dict[str, Any]:
+    return {
+        "controller": cfg.gains.kind,
+        "rig": cfg.telemetry.rig,
+        "rate_hz": 1.0 / cfg.run.period_s,
+        "period_s": cfg.run.period_s,
+        "package_version": __version__,
+        "git_revision": git_revision(),
+        "host": socket.gethostname(),
+        "python": platform.python_version(),
+        "start_time_ns": start_ns,
+        "start_time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start_ns / 1e9)),
+        "torque_bounds": list(cfg.robot.torque_bounds),
+        "lockstep": cfg.run.lockstep,
+        "dry_run": cfg.run.dry_run,
+        "config": cfg.resolved(),
+    }
+
+
+@dataclass
+class RunReport:
+    stats: LoopStats
+    log_path: Path | None = None
+    telemetry: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def faulted(self) -> bool:
+        return bool(self.stats.fault)
+
+
+class StatusPrinter:
+    """The live status line and the event lines, printed from the main thread only."""
+
+    def __init__(self, loop: ControlLoop, out: TextIO, period_s: float, quiet: bool) -> None:
+        self.loop = loop
+        self.out = out
+        self.period_s = period_s
+        self.quiet = quiet
+        self.tty = out.isatty()
+        self._seen = 0
+        self._last_line = 0.0
+
+    def _events(self) -> None:
+        evs = list(self.loop.events)
+        for t, level, code, text in evs[self._seen :] if len(evs) >= self._seen else evs:
+            if self.tty:
+                self.out.write("\r\x1b[2K")
+            self.out.write(f"[{t:8.3f} s] {level.upper():7} {code}: {text}\n")
+        self._seen = len(evs)
+
+    def line(self) -> str:
+        lp = self.loop
+        c = lp.controller
+        s = lp.stats
+        err = " ".join(f"{math.degrees(e):+7.2f}" for e in c.q_err)
+        tau = " ".join(f"{v:+7.2f}" for v in lp.tau)
+        th = " ".join(f"{v:7.3f}" for v in c.theta_hat)
+        k = min(s.cycles, lp.history)
+        lat = sorted(s.lateness_us[:k]) if k else [0.0]
+        p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))]
+        return (
+            f"t={s.t:7.2f} s  err[deg]={err}  tau[Nm]={tau}  theta_hat={th}  "
+            f"missed={s.missed} stale={s.stale_cycles} clamps={s.clamp_events} "
+            f"late p99={p99:6.0f} us  {s.state.name}"
+        )
+
+    def tick(self, final: bool = False) -> None:
+        self._events()
+        if self.quiet:
+            return
+        now = time.monotonic()
+        if self.tty:
+            self.out.write("\r\x1b[2K" + self.line() + ("\n" if final else ""))
+        elif final or now - self._last_line >= 1.0:
+            self.out.write(self.line() + "\n")
+            self._last_line = now
+        self.out.flush()
+
+
+@contextmanager
+def _signals_stop(stop: Callable[[], None]) -> Iterator[None]:
+    """Ctrl-C and SIGTERM end the run cleanly (zero torque, disable, flush)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum: int, frame: object) -> None:
+        stop()
+
+    for s in old:
+        signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def preflight(cfg: RunConfig) -> list[str]:
+    """Refuse what must not start; return warnings for what may (e.g. ε > ε_M)."""
+    report = check(cfg.robot, cfg.gains)
+    return list(report.warnings)
+
+
+def run(
+    cfg: RunConfig,
+    *,
+    with_sim: bool = False,
+    out: TextIO | None = None,
+    quiet: bool = False,
+    record: bool = True,
+    on_loop: Callable[[ControlLoop], None] | None = None,
+    sim_hook: Callable[[Any], None] | None = None,
+    ring: Any = None,
+) -> RunReport:
+    """Start everything, run the loop in its own thread, shut down cleanly whatever happens."""
+    out = out or sys.stdout
+    warnings = preflight(cfg)
+    lockstep = cfg.run.lockstep
+    model = make_model(cfg.robot)
+    controller = make_controller(model, cfg.gains, cfg.run.period_s, cfg.q_d)
+    safety = Safety(cfg.safety, cfg.run.period_s)
+    clock: Clock = ManualClock() if lockstep else MonotonicClock(cfg.run.spin_s)
+    timing = LoopTiming(
+        period_s=cfg.run.period_s,
+        rx_deadline_fraction=cfg.run.rx_deadline_fraction,
+        lockstep=lockstep,
+        lockstep_rx_timeout_s=cfg.run.lockstep_rx_timeout_s,
+        shutdown_timeout_s=cfg.run.shutdown_timeout_s,
+        exit_on_fault=cfg.run.exit_on_fault,
+        dry_run=cfg.run.dry_run,
+    )
+    telemetry = None
+    if record and (cfg.log.enabled or cfg.telemetry.enabled):
+        from .record import RecordLayout
+        from .telemetry.process import TelemetryProcess
+
+        attachments = {}
+        for f in cfg.files:
+            try:
+                attachments[f.name] = f.read_bytes()
+            except OSError as exc:
+                raise ConfigError(f"{f}: cannot read for the log: {exc.strerror}") from None
+        start_ns = time.time_ns()
+        telemetry = TelemetryProcess(
+            RecordLayout(model.n, model.p),
+            cfg.log,
+            cfg.telemetry,
+            run_meta(cfg, start_ns),
+            attachments,
+        )
+        warnings += telemetry.start()
+    for w in warnings:
+        print(f"warning: {w}", file=out)
+    bus = sim_bus = node = sim_thread = None
+    loop: ControlLoop | None = None
+    report = RunReport(stats=LoopStats(), warnings=warnings)
+    t_wall = time.perf_counter()
+    try:
+        bus = open_bus(cfg.bus)
+        if with_sim:
+            from .plugin import load_simulator
+
+            sim_bus = open_bus(cfg.bus)
+            node = load_simulator().make_node(cfg, sim_bus, lockstep=lockstep)
+            if sim_hook is not None:
+                sim_hook(node)
+            sim_thread = threading.Thread(target=node.run, name="firmware-sim", daemon=True)
+            sim_thread.start()
+        io = make_io(cfg, bus)
+        io.startup(cfg.run.startup_timeout_s, enable=not cfg.run.dry_run)
+        loop = ControlLoop(
+            controller,
+            io,
+            safety,
+            clock,
+            timing,
+            cfg.robot.torque_bounds,
+            ring=telemetry.ring if telemetry else ring,
+            on_event=telemetry.event if telemetry else None,
+        )
+        if on_loop is not None:
+            on_loop(loop)
+        printer = StatusPrinter(loop, out, cfg.run.status_period_s, quiet)
+        result: dict[str, BaseException] = {}
+
+        def body() -> None:
+            assert loop is not None
+            try:
+                loop.run(cfg.run.duration_s or None)
+            except BaseException as exc:  # surfaced to the main thread below
+                result["error"] = exc
+
+        worker = threading.Thread(target=body, name="control-loop")
+        with _signals_stop(loop.stop):
+            worker.start()
+            while worker.is_alive():
+                worker.join(cfg.run.status_period_s)
+                printer.tick()
+        loop.shutdown()
+        printer.tick(final=True)
+        report.stats = loop.stats
+        if "error" in result:
+            raise result["error"]
+    finally:
+        report.wall_s = time.perf_counter() - t_wall
+        if loop is not None and loop.stats.state is not LoopState.STOPPED:
+            with contextlib.suppress(Exception):  # bus gone: the drives' watchdogs take over
+                loop.shutdown()
+        if node is not None:
+            node.stop()
+        if sim_thread is not None:
+            sim_thread.join(2.0)
+        for b in (bus, sim_bus):
+            if b is not None:
+                b.shutdown()
+        if telemetry is not None:
+            report.telemetry = telemetry.stop()
+            report.log_path = telemetry.path
+    return report
+
+
+def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
+    s = report.stats
+    bound = ", ".join(f"{b:g}" for b in cfg.robot.torque_bounds)
+    lines = [
+        f"cycles {s.cycles} ({s.cycles * cfg.run.period_s:.2f} s at {1 / cfg.run.period_s:g} Hz"
+        f", wall {report.wall_s:.2f} s)",
+        f"missed deadlines {s.missed}, stale cycles {s.stale_cycles}, clamp events "
+        f"{s.clamp_events}",
+        "max |u| [N m] " + ", ".join(f"{v:.2f}" for v in s.max_abs_u) + f" (bounds T {bound});"
+        " min margin " + ", ".join(f"{v:.2f}" for v in s.min_margin),
+    ]
+    if s.fault:
+        lines.append(f"FAULT latched ({s.fault_reason.name}) at cycle {s.fault_cycle}: {s.fault}")
+    if report.log_path is not None:
+        lines.append(f"log {report.log_path}")
+    if report.telemetry.get("dropped"):
+        lines.append(f"dropped records {report.telemetry['dropped']}")
+    return lines
+
+
+def exit_status(report: RunReport) -> int:
+    if report.faulted:
+        raise FaultError(f"run ended in a latched fault: {report.stats.fault}")
+    return 0

@@ -1,0 +1,197 @@
+"""The host's safety layer: clamp, plausibility, latched faults and the fault reaction.
+
+Whatever the controller asks, the torque that goes on the wire is finite and
+within ``τ_max,i ≤ T_i``. Stale feedback, implausible jumps, soft-limit
+violations, non-finite values and drive faults latch a fault; once latched,
+the configured reaction is applied and nothing moves again until
+:meth:`Safety.reset` is called explicitly.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from .config import Vec, require
+
+
+class FaultReason(enum.IntEnum):
+    NONE = 0
+    FEEDBACK_LOST = 1
+    NON_FINITE = 2
+    POSITION_JUMP = 3
+    SOFT_LIMIT = 4
+    DRIVE_FAULT = 5
+    DRIVE_TIMEOUT = 6
+    OVERRUN = 7
+    BUS_ERROR = 8
+    CONTROLLER_STATE = 9
+    DRIVE_STATE = 10
+
+
+class FaultReaction(enum.Enum):
+    ZERO = "zero"  # zero torque, then disable
+    DAMPING = "damping"  # bounded viscous braking from the measured motion, then disable
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    tau_max: Vec
+    soft_limits_deg: tuple[tuple[float, float], ...]
+    stale_limit: int = 3
+    max_speed_deg_s: float = 1000.0
+    fault_reaction: FaultReaction = FaultReaction.ZERO
+    damping: Vec = ()
+    damping_torque_max: Vec = ()
+    reaction_time_s: float = 0.25
+    overrun_limit: int = 0
+
+    def __post_init__(self) -> None:
+        n = len(self.tau_max)
+        require(all(t > 0 for t in self.tau_max), "safety.tau_max must be all positive")
+        require(len(self.soft_limits_deg) == n, f"safety.soft_limits_deg needs {n} [lo, hi] pairs")
+        require(
+            all(len(lim) == 2 and lim[0] < lim[1] for lim in self.soft_limits_deg),
+            "safety.soft_limits_deg entries must be [lo, hi] with lo < hi",
+        )
+        require(self.stale_limit >= 1, "safety.stale_limit must be >= 1 cycle")
+        require(self.max_speed_deg_s > 0, "safety.max_speed_deg_s must be positive")
+        require(self.reaction_time_s >= 0, "safety.reaction_time_s must be >= 0")
+        require(self.overrun_limit >= 0, "safety.overrun_limit must be >= 0 (0 = count only)")
+        if self.fault_reaction is FaultReaction.DAMPING:
+            require(
+                len(self.damping) == n and len(self.damping_torque_max) == n,
+                f"safety.damping and safety.damping_torque_max need {n} entries for 'damping'",
+            )
+            require(
+                all(0 < d <= t for d, t in zip(self.damping_torque_max, self.tau_max)),
+                "safety.damping_torque_max must be in (0, tau_max]",
+            )
+
+
+class Safety:
+    """Per-cycle checks in plain floats; the first fault wins and stays latched."""
+
+    def __init__(self, cfg: SafetyConfig, period_s: float) -> None:
+        self.cfg = cfg
+        self.n = len(cfg.tau_max)
+        self.tau_max = list(cfg.tau_max)
+        self.lo = [math.radians(a) for a, _ in cfg.soft_limits_deg]
+        self.hi = [math.radians(b) for _, b in cfg.soft_limits_deg]
+        self.period_s = period_s
+        self.max_step = math.radians(cfg.max_speed_deg_s) * period_s
+        self.reason = FaultReason.NONE
+        self.detail = ""
+        self.clamp_events = 0
+        self.stale_run = 0
+        self.overrun_run = 0
+        self.clamped = [False] * self.n
+        self._q_prev: list[float] | None = None
+        self._fault_cycles = 0
+
+    @property
+    def faulted(self) -> bool:
+        return self.reason is not FaultReason.NONE
+
+    def trip(self, reason: FaultReason, detail: str) -> bool:
+        """Latch ``reason`` unless a fault is already latched; True when newly latched."""
+        if self.faulted:
+            return False
+        self.reason = reason
+        self.detail = detail
+        self._fault_cycles = 0
+        return True
+
+    def reset(self) -> None:
+        self.reason = FaultReason.NONE
+        self.detail = ""
+        self.stale_run = 0
+        self.overrun_run = 0
+        self._q_prev = None
+
+    def check_feedback(self, q: Sequence[float], all_fresh: bool, missing: str) -> None:
+        """Stale data, jumps and soft limits (``missing`` names the silent joints)."""
+        if not all_fresh:
+            self.stale_run += 1
+            if self.stale_run >= self.cfg.stale_limit:
+                self.trip(
+                    FaultReason.FEEDBACK_LOST,
+                    f"no fresh position from {missing} for {self.stale_run} cycles "
+                    f"(limit {self.cfg.stale_limit})",
+                )
+            return
+        # Jumps are judged against the last fresh sample, allowing for the cycles in between.
+        span = self.max_step * (self.stale_run + 1)
+        self.stale_run = 0
+        prev = self._q_prev
+        for i in range(self.n):
+            v = q[i]
+            if not math.isfinite(v):
+                self.trip(FaultReason.NON_FINITE, f"joint {i + 1} position is {v}")
+                return
+            if prev is not None and abs(v - prev[i]) > span:
+                self.trip(
+                    FaultReason.POSITION_JUMP,
+                    f"joint {i + 1} jumped {math.degrees(v - prev[i]):+.2f} deg in one cycle "
+                    f"(limit {math.degrees(span):.2f} deg)",
+                )
+                return
+            if not self.lo[i] <= v <= self.hi[i]:
+                self.trip(
+                    FaultReason.SOFT_LIMIT,
+                    f"joint {i + 1} at {math.degrees(v):.2f} deg is outside its soft limits "
+                    f"[{math.degrees(self.lo[i]):g}, {math.degrees(self.hi[i]):g}] deg",
+                )
+                return
+        if prev is None:
+            self._q_prev = list(q)
+        else:
+            prev[:] = q
+
+    def check_overrun(self, overrun: bool) -> None:
+        self.overrun_run = self.overrun_run + 1 if overrun else 0
+        limit = self.cfg.overrun_limit
+        if limit and self.overrun_run >= limit:
+            self.trip(FaultReason.OVERRUN, f"{self.overrun_run} overruns in a row (limit {limit})")
+
+    def clamp_into(self, u: Sequence[float], tau: list[float]) -> None:
+        """``tau = clamp(u, ±τ_max)``; a non-finite ``u`` trips a fault and gives zero."""
+        clamped = self.clamped
+        any_clamped = False
+        for i in range(self.n):
+            v = u[i]
+            m = self.tau_max[i]
+            if not math.isfinite(v):
+                self.trip(FaultReason.NON_FINITE, f"controller output u{i + 1} is {v}")
+                for k in range(self.n):
+                    tau[k] = 0.0
+                return
+            if v > m:
+                tau[i] = m
+                clamped[i] = any_clamped = True
+            elif v < -m:
+                tau[i] = -m
+                clamped[i] = any_clamped = True
+            else:
+                tau[i] = v
+                clamped[i] = False
+        if any_clamped:
+            self.clamp_events += 1
+
+    def reaction_into(self, velocity: Sequence[float] | None, tau: list[float]) -> bool:
+        """The latched fault's torque; False once the reaction is over (then disable)."""
+        self._fault_cycles += 1
+        for i in range(self.n):
+            self.clamped[i] = False
+            tau[i] = 0.0
+        cfg = self.cfg
+        if cfg.fault_reaction is FaultReaction.DAMPING and velocity is not None:
+            for i in range(self.n):
+                v = velocity[i]
+                if math.isfinite(v):
+                    lim = cfg.damping_torque_max[i]
+                    t = -cfg.damping[i] * v
+                    tau[i] = lim if t > lim else (-lim if t < -lim else t)
+        return self._fault_cycles * self.period_s < cfg.reaction_time_s

@@ -1,0 +1,75 @@
+"""Shared helpers of the CAN-stack tests: configs, a wire tap, ring-to-array conversion."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.record import RecordLayout, RecordRing
+from hil.runconfig import RunConfig, load_run_config
+from hil.wire import Codec, FrameKind
+
+ROOT = Path(__file__).resolve().parent.parent
+_CHANNELS = iter(range(1_000_000))
+
+
+def demo_config(**overrides: dict[str, Any]) -> RunConfig:
+    """The demo rig on a private virtual channel, lockstep, no telemetry, unless overridden."""
+    cfg = load_run_config(ROOT / "config/demo.toml")
+    base: dict[str, dict[str, Any]] = {
+        # A lost frame costs one rx timeout of wall time in lockstep: keep it short here.
+        "run": {
+            "lockstep": True,
+            "duration_s": 1.0,
+            "status_period_s": 0.05,
+            "lockstep_rx_timeout_s": 0.03,
+        },
+        "bus": {"channel": f"test-{next(_CHANNELS)}-{threading.get_ident()}"},
+        "log": {"enabled": False},
+        "telemetry": {"enabled": False},
+    }
+    for k, v in overrides.items():
+        base.setdefault(k, {}).update(v)
+    return cfg.with_overrides(**base)
+
+
+def rows(ring: RecordRing) -> dict[str, np.ndarray]:
+    """Every row in the ring as arrays keyed by field (scalars 1-D, vectors 2-D)."""
+    layout: RecordLayout = ring.layout
+    data = np.array([list(r) for r in ring.drain()])
+    out: dict[str, np.ndarray] = {}
+    for name, (off, w) in layout.offsets.items():
+        col = data[:, off : off + w] if len(data) else np.zeros((0, w))
+        out[name] = col[:, 0] if w == 1 else col
+    return out
+
+
+class WireTap:
+    """A listener on the bus that decodes every torque frame (what went on the wire)."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.codec = Codec(cfg.protocol)
+        self.bus = can.Bus(interface=cfg.bus.interface, channel=cfg.bus.channel)
+        self.frames: list[can.Message] = []
+        self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
+
+    def torques(self) -> list[tuple[int, int, float]]:
+        """(node, cycle16, torque N m) of every TORQUE frame seen."""
+        out = []
+        for m in self.frames:
+            try:
+                kind, node = self.codec.node_of(m.arbitration_id)
+            except Exception:
+                continue
+            if kind is FrameKind.TORQUE:
+                msg = self.codec.decode(m.arbitration_id, m.data)
+                out.append((node, msg.cycle, self.codec.raw_to_torque(msg.raw)))  # type: ignore[union-attr]
+        return out
+
+    def close(self) -> None:
+        self.notifier.stop()
+        self.bus.shutdown()
