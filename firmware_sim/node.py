@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import can
 
@@ -27,8 +28,6 @@ from hil.wire import (
     FaultCode,
     FrameKind,
     Heartbeat,
-    JointState,
-    TorqueCommand,
 )
 
 from .drive import COMMAND_EVENTS, Drive, Event
@@ -74,12 +73,14 @@ class SimNode:
         nodes = codec.cfg.node_ids
         self.drives = [Drive(n, t, watchdog_s) for n, t in zip(nodes, plant.torque_bounds)]
         self._by_node = {d.node: d for d in self.drives}
+        self._state_ids = [codec.state_id(n) for n in nodes]
         self.counters = NodeCounters()
         self._sim_time = 0.0
         self._last_cycle: int | None = None
         self._wall_last_rx = time.monotonic()
         self._wall_t0 = time.monotonic()
-        self._next_hb = 0.0
+        self._hb_wall = 0.0
+        self._hb_sim = 0.0
         self._hb_counter = 0
         self._step = 2 * math.pi / encoder_counts_per_rev if encoder_counts_per_rev else 0.0
         self._stop = threading.Event()
@@ -173,16 +174,16 @@ class SimNode:
                 counts = self.state_hook(cycle, i, counts)  # type: ignore[arg-type]
                 if counts is None:
                     continue
-            arb, data = codec.encode(JointState(d.node, counts, c16, d.state, d.flags))
-            self._send(arb, data, slot=i)
+            self._send(
+                self._state_ids[i], codec.encode_state_fast(counts, c16, d.state, d.flags), slot=i
+            )
 
     def _on_torque(self, node: int, data: bytes | bytearray) -> None:
-        msg = self.codec.decode(self.codec.torque_id(node), data)
-        assert isinstance(msg, TorqueCommand)
+        raw, cycle16 = self.codec.decode_torque_fast(data)
         if self.mode is TimeMode.REALTIME:
             self._advance_realtime()
         d = self._by_node[node]
-        if d.setpoint(self.codec.raw_to_torque(msg.raw), msg.cycle, self.now()):
+        if d.setpoint(self.codec.raw_to_torque(raw), cycle16, self.now()):
             self._apply_torques()
         else:
             self.counters.rejected_setpoints += 1
@@ -226,35 +227,53 @@ class SimNode:
     def stop(self) -> None:
         self._stop.set()
 
+    def _timers(self, wall: float, received: bool) -> None:
+        """Watchdogs and heartbeats, after each frame or receive timeout."""
+        if received:
+            self._wall_last_rx = wall
+        elif self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s:
+            for d in self.drives:
+                if d.state is DriveState.ENABLED:
+                    self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, self.now())
+        if self.mode is TimeMode.REALTIME:
+            self._check_watchdogs(self.now())
+        if wall >= self._hb_wall or (
+            self.mode is TimeMode.LOCKSTEP and self._sim_time >= self._hb_sim
+        ):
+            self.send_heartbeats()
+            self._hb_wall = wall + self.heartbeat_period_s
+            self._hb_sim = self._sim_time + self.heartbeat_period_s
+
+    def _start_timers(self) -> None:
+        self._hb_wall = time.monotonic() + self.heartbeat_period_s
+        self._hb_sim = self.heartbeat_period_s
+
     def run(self) -> None:
         """Serve the bus until :meth:`stop`; heartbeats keep going while the host is silent."""
         self.boot()
+        self._start_timers()
         poll = min(0.05, self.heartbeat_period_s / 2, self.drives[0].watchdog_s / 4)
-        hb_wall = time.monotonic() + self.heartbeat_period_s
-        hb_sim = self.heartbeat_period_s
         while not self._stop.is_set():
             try:
                 msg = self.bus.recv(timeout=poll)
             except can.CanError:
                 self.counters.bad_frames += 1
                 continue
-            wall = time.monotonic()
             if msg is not None:
-                self._wall_last_rx = wall
                 self.handle(msg)
-            elif (
-                self.mode is TimeMode.LOCKSTEP
-                and wall - self._wall_last_rx > self.silence_timeout_s
-            ):
-                for d in self.drives:
-                    if d.state is DriveState.ENABLED:
-                        self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, self.now())
-            if self.mode is TimeMode.REALTIME:
-                self._check_watchdogs(self.now())
-            if wall >= hb_wall or (self.mode is TimeMode.LOCKSTEP and self._sim_time >= hb_sim):
-                self.send_heartbeats()
-                hb_wall = wall + self.heartbeat_period_s
-                hb_sim = self._sim_time + self.heartbeat_period_s
+            self._timers(time.monotonic(), msg is not None)
+
+    def attach_inline(self) -> None:
+        """Serve frames in the sender's thread (lockstep on ``hil_inproc``): no thread at all."""
+        bus: Any = self.bus
+        self.boot()
+        self._start_timers()
+
+        def on_frame(msg: can.Message) -> None:
+            self.handle(msg)
+            self._timers(time.monotonic(), True)
+
+        bus.handler = on_frame
 
     def start_thread(self) -> threading.Thread:
         t = threading.Thread(target=self.run, name="firmware-sim", daemon=True)

@@ -232,6 +232,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true")
     p.set_defaults(func=cmd_sim)
 
+    from .bench import add_bench_parser
+
+    add_bench_parser(sub)
+
     p = sub.add_parser("reset", help="clear the drives' latched faults")
     p.add_argument("--config", type=Path, required=True)
     p.set_defaults(func=cmd_reset)

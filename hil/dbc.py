@@ -67,14 +67,16 @@ def build_dbc(cfg: WireConfig) -> str:
             if not f.reserved:
                 signals.append(_signal(f, start, cfg, receivers))
             start += f.bits
-        messages.append(Message(
-            frame_id=arb,
-            name=layout.frame_name(node),
-            length=layout.packer.size,
-            signals=signals,
-            comment=layout.doc,
-            senders=[sender],
-        ))
+        messages.append(
+            Message(
+                frame_id=arb,
+                name=layout.frame_name(node),
+                length=layout.packer.size,
+                signals=signals,
+                comment=layout.doc,
+                senders=[sender],
+            )
+        )
     nodes = [Node(HOST, comment="the control host")]
     nodes += [Node(_drive(n), comment=f"drive of joint {i}") for i, n in enumerate(cfg.node_ids)]
     db = Database(messages=messages, nodes=nodes, version="")

@@ -56,6 +56,7 @@ class LoopStats:
     fault: str = ""
     fault_reason: FaultReason = FaultReason.NONE
     fault_cycle: int = -1
+    cpu_s: float = 0.0  # CPU time of the loop thread
     lateness_us: Any = None  # array('d') ring of the last N cycles
     latency_us: Any = None  # SYNC sent -> last torque frame sent
     compute_us: Any = None
@@ -219,6 +220,7 @@ class ControlLoop:
         end_slot = math.inf if duration_s is None else round(duration_s / Ts)
         stats.state = LoopState.DRY_RUN if tm.dry_run else LoopState.RUNNING
         perf = time.perf_counter
+        cpu0 = time.thread_time()
         slot = 0
         t0 = clock.now()
         self.event(
@@ -348,6 +350,7 @@ class ControlLoop:
             stats.cycles += 1
             stats.t = t
             slot += 1
+        stats.cpu_s = time.thread_time() - cpu0
         return stats
 
     def shutdown(self) -> None:

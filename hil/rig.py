@@ -8,6 +8,7 @@ alone, against ``hil sim`` or real drives) and the benchmarks all go through
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import platform
 import signal
@@ -220,16 +221,21 @@ def run(
     report = RunReport(stats=LoopStats(), warnings=warnings)
     t_wall = time.perf_counter()
     try:
-        bus = open_bus(cfg.bus)
+        inline = with_sim and lockstep and cfg.run.inline_sim
+        bus_cfg = dataclasses.replace(cfg.bus, interface="hil_inproc") if inline else cfg.bus
+        bus = open_bus(bus_cfg)
         if with_sim:
             from .plugin import load_simulator
 
-            sim_bus = open_bus(cfg.bus)
+            sim_bus = open_bus(bus_cfg)
             node = load_simulator().make_node(cfg, sim_bus, lockstep=lockstep)
             if sim_hook is not None:
                 sim_hook(node)
-            sim_thread = threading.Thread(target=node.run, name="firmware-sim", daemon=True)
-            sim_thread.start()
+            if inline:
+                node.attach_inline()
+            else:
+                sim_thread = threading.Thread(target=node.run, name="firmware-sim", daemon=True)
+                sim_thread.start()
         io = make_io(cfg, bus)
         io.startup(cfg.run.startup_timeout_s, enable=not cfg.run.dry_run)
         loop = ControlLoop(

@@ -42,6 +42,7 @@ class RunSection:
     period_s: float = 0.0025
     duration_s: float = 0.0  # 0: until stopped
     lockstep: bool = False
+    inline_sim: bool = True  # lockstep in-process: drives served in the loop's thread
     rx_deadline_fraction: float = 0.6
     lockstep_rx_timeout_s: float = 0.25
     startup_timeout_s: float = 2.0

@@ -202,37 +202,101 @@ _CYCLE16 = "low 16 bits of the SYNC cycle this frame answers"
 LAYOUTS: dict[FrameKind, Layout] = {
     layout.kind: layout
     for layout in (
-        Layout(FrameKind.SYNC, "SYNC", Sync, "sync_id", False, True, (
-            Field("cycle", "I", "control cycle counter, wraps at 2^32"),
-        ), "Starts a control cycle; drives sample their encoder and answer with JOINT_STATE."),
-        Layout(FrameKind.STATE, "JOINT_STATE", JointState, "state_base", True, False, (
-            Field("counts", "i", "encoder position; rad = counts * 2 pi / counts_per_rev",
-                  unit="counts"),
-            Field("cycle", "H", _CYCLE16),
-            Field("state", "B", "drive state", choices=DriveState),
-            Field("flags", "B", "drive-specific status bits, not interpreted by the host"),
-        ), "Joint position sampled at SYNC."),
-        Layout(FrameKind.TORQUE, "TORQUE_CMD", TorqueCommand, "torque_base", True, True, (
-            Field("raw", "i", "commanded joint torque", unit="Nm", scale_attr="torque_lsb",
-                  signal="torque"),
-            Field("cycle", "H", _CYCLE16),
-            Field("reserved", "H", "must be 0", reserved=True),
-        ), "Torque set-point for one joint, valid until the drive's watchdog expires."),
-        Layout(FrameKind.HEARTBEAT, "HEARTBEAT", Heartbeat, "heartbeat_base", True, False, (
-            Field("state", "B", "drive state", choices=DriveState),
-            Field("fault", "H", "latched fault, NONE unless FAULT or TIMEOUT", choices=FaultCode),
-            Field("counter", "B", "increments with every heartbeat, wraps at 256"),
-        ), "Periodic liveness report, independent of SYNC."),
-        Layout(FrameKind.EMCY, "EMCY", Emergency, "emcy_base", True, False, (
-            Field("code", "H", "fault that occurred (NONE: fault cleared)", choices=FaultCode),
-            Field("state", "B", "drive state after the fault", choices=DriveState),
-            Field("reserved", "B", "must be 0", reserved=True),
-            Field("data", "i", "fault-specific diagnostic value"),
-        ), "Sent once when a drive enters or leaves a fault."),
-        Layout(FrameKind.COMMAND, "DRIVE_COMMAND", DriveCommand, "command_id", False, True, (
-            Field("command", "B", "requested transition", choices=Command),
-            Field("node", "B", "target node, 0 = all drives", is_node=True),
-        ), "State change request for one or all drives."),
+        Layout(
+            FrameKind.SYNC,
+            "SYNC",
+            Sync,
+            "sync_id",
+            False,
+            True,
+            (Field("cycle", "I", "control cycle counter, wraps at 2^32"),),
+            "Starts a control cycle; drives sample their encoder and answer with JOINT_STATE.",
+        ),
+        Layout(
+            FrameKind.STATE,
+            "JOINT_STATE",
+            JointState,
+            "state_base",
+            True,
+            False,
+            (
+                Field(
+                    "counts",
+                    "i",
+                    "encoder position; rad = counts * 2 pi / counts_per_rev",
+                    unit="counts",
+                ),
+                Field("cycle", "H", _CYCLE16),
+                Field("state", "B", "drive state", choices=DriveState),
+                Field("flags", "B", "drive-specific status bits, not interpreted by the host"),
+            ),
+            "Joint position sampled at SYNC.",
+        ),
+        Layout(
+            FrameKind.TORQUE,
+            "TORQUE_CMD",
+            TorqueCommand,
+            "torque_base",
+            True,
+            True,
+            (
+                Field(
+                    "raw",
+                    "i",
+                    "commanded joint torque",
+                    unit="Nm",
+                    scale_attr="torque_lsb",
+                    signal="torque",
+                ),
+                Field("cycle", "H", _CYCLE16),
+                Field("reserved", "H", "must be 0", reserved=True),
+            ),
+            "Torque set-point for one joint, valid until the drive's watchdog expires.",
+        ),
+        Layout(
+            FrameKind.HEARTBEAT,
+            "HEARTBEAT",
+            Heartbeat,
+            "heartbeat_base",
+            True,
+            False,
+            (
+                Field("state", "B", "drive state", choices=DriveState),
+                Field(
+                    "fault", "H", "latched fault, NONE unless FAULT or TIMEOUT", choices=FaultCode
+                ),
+                Field("counter", "B", "increments with every heartbeat, wraps at 256"),
+            ),
+            "Periodic liveness report, independent of SYNC.",
+        ),
+        Layout(
+            FrameKind.EMCY,
+            "EMCY",
+            Emergency,
+            "emcy_base",
+            True,
+            False,
+            (
+                Field("code", "H", "fault that occurred (NONE: fault cleared)", choices=FaultCode),
+                Field("state", "B", "drive state after the fault", choices=DriveState),
+                Field("reserved", "B", "must be 0", reserved=True),
+                Field("data", "i", "fault-specific diagnostic value"),
+            ),
+            "Sent once when a drive enters or leaves a fault.",
+        ),
+        Layout(
+            FrameKind.COMMAND,
+            "DRIVE_COMMAND",
+            DriveCommand,
+            "command_id",
+            False,
+            True,
+            (
+                Field("command", "B", "requested transition", choices=Command),
+                Field("node", "B", "target node, 0 = all drives", is_node=True),
+            ),
+            "State change request for one or all drives.",
+        ),
     )
 }
 
@@ -264,16 +328,24 @@ class WireConfig:
     def __post_init__(self) -> None:
         for layout in LAYOUTS.values():
             value = getattr(self, layout.id_attr)
-            require(0 <= value <= MAX_STD_ID,
-                    f"{layout.id_attr} must be an 11-bit CAN id (0..0x7FF), got {value:#x}")
+            require(
+                0 <= value <= MAX_STD_ID,
+                f"{layout.id_attr} must be an 11-bit CAN id (0..0x7FF), got {value:#x}",
+            )
         require(len(self.node_ids) > 0, "node_ids must name at least one node")
-        require(all(1 <= n <= MAX_NODE for n in self.node_ids),
-                f"node_ids must be in 1..{MAX_NODE}, got {list(self.node_ids)}")
-        require(len(set(self.node_ids)) == len(self.node_ids),
-                f"node_ids must be unique, got {list(self.node_ids)}")
+        require(
+            all(1 <= n <= MAX_NODE for n in self.node_ids),
+            f"node_ids must be in 1..{MAX_NODE}, got {list(self.node_ids)}",
+        )
+        require(
+            len(set(self.node_ids)) == len(self.node_ids),
+            f"node_ids must be unique, got {list(self.node_ids)}",
+        )
         require(self.counts_per_rev > 0, "counts_per_rev must be positive")
-        require(math.isfinite(self.torque_lsb) and self.torque_lsb > 0,
-                "torque_lsb must be a positive finite number")
+        require(
+            math.isfinite(self.torque_lsb) and self.torque_lsb > 0,
+            "torque_lsb must be a positive finite number",
+        )
         _frame_ids(self)
 
 
@@ -309,6 +381,8 @@ class Codec:
         self._pack_sync = LAYOUTS[FrameKind.SYNC].packer.pack
         self._pack_torque = LAYOUTS[FrameKind.TORQUE].packer.pack
         self._unpack_state = LAYOUTS[FrameKind.STATE].packer.unpack
+        self._pack_state = LAYOUTS[FrameKind.STATE].packer.pack
+        self._unpack_torque = LAYOUTS[FrameKind.TORQUE].packer.unpack
 
     # ids
 
@@ -345,8 +419,10 @@ class Codec:
         for layout in LAYOUTS.values():
             node = arbitration_id - getattr(self.cfg, layout.id_attr)
             if layout.per_node and 1 <= node <= MAX_NODE:
-                return (f"{layout.name} id {arbitration_id:#05x}: node {node} not configured "
-                        f"(node_ids {list(self.cfg.node_ids)})")
+                return (
+                    f"{layout.name} id {arbitration_id:#05x}: node {node} not configured "
+                    f"(node_ids {list(self.cfg.node_ids)})"
+                )
         return f"unknown CAN id {arbitration_id:#05x}"
 
     # scaling
@@ -395,6 +471,23 @@ class Codec:
             if len(data) != 8:
                 raise ProtocolError(f"JOINT_STATE: expected 8 bytes, got {len(data)}") from None
             raise ProtocolError(f"JOINT_STATE: state {data[6]} is not a DriveState") from None
+
+    def encode_state_fast(self, counts: int, cycle: int, state: DriveState, flags: int) -> bytes:
+        """STATE payload (the drive's per-cycle frame); counts must fit int32."""
+        try:
+            return self._pack_state(counts, cycle & 0xFFFF, state, flags)
+        except struct.error:
+            raise ProtocolError(f"JOINT_STATE: counts {counts} do not fit int32") from None
+
+    def decode_torque_fast(self, data: Buffer) -> tuple[int, int]:
+        """``(raw, cycle)`` of a TORQUE payload routed by :meth:`node_of`."""
+        try:
+            raw, cycle, reserved = self._unpack_torque(data)
+        except struct.error:
+            raise ProtocolError(f"TORQUE_CMD: expected 8 bytes, got {len(data)}") from None
+        if reserved:
+            raise ProtocolError(f"TORQUE_CMD: reserved field is {reserved:#x}, must be 0")
+        return raw, cycle
 
     # generic
 
@@ -450,4 +543,3 @@ class Codec:
                 f"{layout.name}: node {v} not configured (node_ids {list(self.cfg.node_ids)})"
             )
         return v
-

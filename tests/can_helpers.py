@@ -21,13 +21,7 @@ def demo_config(**overrides: dict[str, Any]) -> RunConfig:
     """The demo rig on a private virtual channel, lockstep, no telemetry, unless overridden."""
     cfg = load_run_config(ROOT / "config/demo.toml")
     base: dict[str, dict[str, Any]] = {
-        # A lost frame costs one rx timeout of wall time in lockstep: keep it short here.
-        "run": {
-            "lockstep": True,
-            "duration_s": 1.0,
-            "status_period_s": 0.05,
-            "lockstep_rx_timeout_s": 0.03,
-        },
+        "run": {"lockstep": True, "duration_s": 1.0, "status_period_s": 0.05},
         "bus": {"channel": f"test-{next(_CHANNELS)}-{threading.get_ident()}"},
         "log": {"enabled": False},
         "telemetry": {"enabled": False},
@@ -35,6 +29,10 @@ def demo_config(**overrides: dict[str, Any]) -> RunConfig:
     for k, v in overrides.items():
         base.setdefault(k, {}).update(v)
     return cfg.with_overrides(**base)
+
+
+#: For tests that drop frames on purpose: in lockstep a lost frame costs one rx timeout.
+DROPPY = {"lockstep_rx_timeout_s": 0.03}
 
 
 def rows(ring: RecordRing) -> dict[str, np.ndarray]:
@@ -53,7 +51,9 @@ class WireTap:
 
     def __init__(self, cfg: RunConfig) -> None:
         self.codec = Codec(cfg.protocol)
-        self.bus = can.Bus(interface=cfg.bus.interface, channel=cfg.bus.channel)
+        inline = cfg.run.lockstep and cfg.run.inline_sim  # what hil.rig.run then uses
+        iface = "hil_inproc" if inline else cfg.bus.interface
+        self.bus = can.Bus(interface=iface, channel=cfg.bus.channel)
         self.frames: list[can.Message] = []
         self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
 

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from can_helpers import DROPPY, ROOT, WireTap, demo_config, rows
 
 from hil.config import load_experiment
 from hil.controllers import make_controller
@@ -15,8 +16,6 @@ from hil.plugin import load_simulator
 from hil.record import RecordLayout, RecordRing
 from hil.rig import run
 from hil.safety import FaultReason
-
-from can_helpers import ROOT, WireTap, demo_config, rows
 
 
 def run_recorded(cfg, **kw):
@@ -57,6 +56,14 @@ def test_lockstep_reproduces_the_closed_loop_exactly():
     assert np.max(np.abs(rec["u"] - ref.u)) < 1e-9
     assert np.max(np.abs(rec["theta_hat"] - ref.theta_hat)) < 1e-12
     assert np.max(np.abs(rec["phi_c"] - ref.phi_c)) < 1e-12
+
+
+def test_inline_lockstep_equals_threads_on_the_python_can_virtual_bus():
+    """The inline shortcut changes nothing: same frames through python-can's own virtual bus."""
+    _, inline = run_recorded(demo_config(run={"duration_s": 1.0}))
+    _, threaded = run_recorded(demo_config(run={"duration_s": 1.0, "inline_sim": False}))
+    for key in ("q", "u", "tau", "theta_hat", "phi_c", "q_c", "cycle"):
+        assert np.array_equal(inline[key], threaded[key]), key
 
 
 def test_lockstep_with_plant_encoder_quantization_stays_close(capsys):
@@ -104,7 +111,7 @@ def test_the_wire_never_carries_more_than_tau_max():
 
 
 def test_stale_feedback_latches_a_fault_and_zeroes_torque():
-    cfg = demo_config(run={"duration_s": 1.0}, safety={"stale_limit": 3})
+    cfg = demo_config(run={"duration_s": 1.0, **DROPPY}, safety={"stale_limit": 3})
 
     def hook(node):
         node.state_hook = lambda cycle, joint, counts: (
@@ -127,7 +134,7 @@ def test_encoder_jump_latches_a_fault():
         jump = cfg.protocol.counts_per_rev // 8  # 45 degrees in one sample
         node.state_hook = lambda cycle, joint, counts: counts + jump if cycle >= 200 else counts
 
-    rep, rec = run_recorded(cfg, sim_hook=hook)
+    rep, _rec = run_recorded(cfg, sim_hook=hook)
     assert rep.stats.fault_reason is FaultReason.POSITION_JUMP
     assert rep.stats.fault_cycle == 200
 
@@ -177,7 +184,7 @@ def test_non_finite_controller_output_trips_and_sends_zero(in_place, reason):
 
 
 def test_fault_stays_latched_until_an_explicit_reset():
-    cfg = demo_config(run={"duration_s": 2.0, "exit_on_fault": False})
+    cfg = demo_config(run={"duration_s": 2.0, "exit_on_fault": False, **DROPPY})
     box = {}
 
     def hook(node):

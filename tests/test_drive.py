@@ -7,6 +7,7 @@ import time
 
 import can
 import pytest
+from can_helpers import demo_config
 
 from firmware_sim.drive import TRANSITIONS, Drive, Event
 from firmware_sim.node import SimNode, TimeMode
@@ -23,8 +24,6 @@ from hil.wire import (
     TorqueCommand,
     WireConfig,
 )
-
-from can_helpers import demo_config
 
 ALLOWED = {
     (DriveState.BOOT, Event.BOOTED),

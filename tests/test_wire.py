@@ -37,8 +37,14 @@ from hil.wire import (
 DBC_PATH = Path(__file__).resolve().parent.parent / "config" / "hil_protocol.dbc"
 DEFAULT = WireConfig()
 OTHER = WireConfig(
-    sync_id=0x010, emcy_base=0x100, state_base=0x280, torque_base=0x300,
-    heartbeat_base=0x600, command_id=0x001, counts_per_rev=4096, torque_lsb=1e-3,
+    sync_id=0x010,
+    emcy_base=0x100,
+    state_base=0x280,
+    torque_base=0x300,
+    heartbeat_base=0x600,
+    command_id=0x001,
+    counts_per_rev=4096,
+    torque_lsb=1e-3,
     node_ids=(3, 7, 127),
 )
 CONFIGS = [pytest.param(DEFAULT, id="default"), pytest.param(OTHER, id="other")]
@@ -56,12 +62,13 @@ def messages(cfg: WireConfig) -> st.SearchStrategy[Message]:
         st.builds(Sync, cycle=U32),
         st.builds(JointState, node=nodes, counts=I32, cycle=U16, state=STATES, flags=U8),
         st.builds(TorqueCommand, node=nodes, raw=I32, cycle=U16),
-        st.builds(Heartbeat, node=nodes, state=STATES, fault=st.sampled_from(FaultCode),
-                  counter=U8),
-        st.builds(Emergency, node=nodes, code=st.sampled_from(FaultCode), state=STATES,
-                  data=I32),
-        st.builds(DriveCommand, command=st.sampled_from(Command),
-                  node=st.sampled_from((0, *cfg.node_ids))),
+        st.builds(
+            Heartbeat, node=nodes, state=STATES, fault=st.sampled_from(FaultCode), counter=U8
+        ),
+        st.builds(Emergency, node=nodes, code=st.sampled_from(FaultCode), state=STATES, data=I32),
+        st.builds(
+            DriveCommand, command=st.sampled_from(Command), node=st.sampled_from((0, *cfg.node_ids))
+        ),
     )
 
 
@@ -70,16 +77,28 @@ def messages(cfg: WireConfig) -> st.SearchStrategy[Message]:
 GOLDEN = [
     (Sync(cycle=0x01020304), 0x080, "04 03 02 01"),
     (Sync(cycle=0xFFFFFFFF), 0x080, "ff ff ff ff"),
-    (JointState(node=2, counts=-2, cycle=0x1234, state=DriveState.ENABLED, flags=0x80),
-     0x182, "fe ff ff ff 34 12 02 80"),
-    (JointState(node=1, counts=0x00100000, cycle=0, state=DriveState.BOOT, flags=0),
-     0x181, "00 00 10 00 00 00 00 00"),
+    (
+        JointState(node=2, counts=-2, cycle=0x1234, state=DriveState.ENABLED, flags=0x80),
+        0x182,
+        "fe ff ff ff 34 12 02 80",
+    ),
+    (
+        JointState(node=1, counts=0x00100000, cycle=0, state=DriveState.BOOT, flags=0),
+        0x181,
+        "00 00 10 00 00 00 00 00",
+    ),
     (TorqueCommand(node=1, raw=15000, cycle=7), 0x201, "98 3a 00 00 07 00 00 00"),
     (TorqueCommand(node=2, raw=-15000, cycle=0xFFFF), 0x202, "68 c5 ff ff ff ff 00 00"),
-    (Heartbeat(node=1, state=DriveState.FAULT, fault=FaultCode.WATCHDOG_TIMEOUT, counter=0xAB),
-     0x701, "03 30 81 ab"),
-    (Emergency(node=2, code=FaultCode.OVERCURRENT, state=DriveState.FAULT, data=1000),
-     0x082, "10 23 03 00 e8 03 00 00"),
+    (
+        Heartbeat(node=1, state=DriveState.FAULT, fault=FaultCode.WATCHDOG_TIMEOUT, counter=0xAB),
+        0x701,
+        "03 30 81 ab",
+    ),
+    (
+        Emergency(node=2, code=FaultCode.OVERCURRENT, state=DriveState.FAULT, data=1000),
+        0x082,
+        "10 23 03 00 e8 03 00 00",
+    ),
     (DriveCommand(command=Command.RESET, node=0), 0x000, "03 00"),
     (DriveCommand(command=Command.ENABLE, node=2), 0x000, "01 02"),
 ]
@@ -147,8 +166,11 @@ def test_round_trip(cfg: WireConfig, data: st.DataObject) -> None:
 
 
 @FAST
-@given(node=st.sampled_from(DEFAULT.node_ids), torque=st.floats(-1e4, 1e4),
-       cycle=st.integers(-(1 << 40), 1 << 40))
+@given(
+    node=st.sampled_from(DEFAULT.node_ids),
+    torque=st.floats(-1e4, 1e4),
+    cycle=st.integers(-(1 << 40), 1 << 40),
+)
 def test_fast_torque_matches_generic(node: int, torque: float, cycle: int) -> None:
     payload = CODEC.encode_torque(node, torque, cycle)
     msg = CODEC.decode(CODEC.torque_id(node), payload)
@@ -198,9 +220,17 @@ def test_decode_fuzz_only_protocol_errors(arb: int, payload: bytes) -> None:
 # --------------------------------------------------------------------------- bad frames
 
 
-@pytest.mark.parametrize(("arb", "size"), [
-    (0x080, 4), (0x181, 8), (0x201, 8), (0x701, 4), (0x081, 8), (0x000, 2),
-])
+@pytest.mark.parametrize(
+    ("arb", "size"),
+    [
+        (0x080, 4),
+        (0x181, 8),
+        (0x201, 8),
+        (0x701, 4),
+        (0x081, 8),
+        (0x000, 2),
+    ],
+)
 def test_wrong_length(arb: int, size: int) -> None:
     for n in (0, size - 1, size + 1):
         with pytest.raises(ProtocolError, match=f"expected {size} bytes, got {n}"):
@@ -209,30 +239,36 @@ def test_wrong_length(arb: int, size: int) -> None:
         CODEC.decode_state_fast(bytes(7))
 
 
-@pytest.mark.parametrize(("arb", "reason"), [
-    (0x123, "unknown CAN id 0x123"),
-    (0x7FF, "unknown CAN id 0x7ff"),
-    (0x185, "JOINT_STATE id 0x185: node 5 not configured"),
-    (0x203, "TORQUE_CMD id 0x203: node 3 not configured"),
-    (0x083, "EMCY id 0x083: node 3 not configured"),
-])
+@pytest.mark.parametrize(
+    ("arb", "reason"),
+    [
+        (0x123, "unknown CAN id 0x123"),
+        (0x7FF, "unknown CAN id 0x7ff"),
+        (0x185, "JOINT_STATE id 0x185: node 5 not configured"),
+        (0x203, "TORQUE_CMD id 0x203: node 3 not configured"),
+        (0x083, "EMCY id 0x083: node 3 not configured"),
+    ],
+)
 def test_unknown_or_unconfigured_id(arb: int, reason: str) -> None:
     with pytest.raises(ProtocolError, match=reason):
         CODEC.decode(arb, bytes(8))
 
 
-@pytest.mark.parametrize(("arb", "hexdata", "reason"), [
-    (0x181, "00 00 00 00 00 00 05 00", "state 5 is not a DriveState"),
-    (0x701, "02 34 12 00", "fault 4660 is not a FaultCode"),
-    (0x081, "10 23 09 00 00 00 00 00", "state 9 is not a DriveState"),
-    (0x081, "01 00 03 00 00 00 00 00", "code 1 is not a FaultCode"),
-    (0x000, "00 00", "command 0 is not a Command"),
-    (0x000, "04 01", "command 4 is not a Command"),
-    (0x201, "00 00 00 00 00 00 01 00", "reserved field is 0x1, must be 0"),
-    (0x201, "00 00 00 00 00 00 00 80", "reserved field is 0x8000, must be 0"),
-    (0x082, "00 00 01 ff 00 00 00 00", "reserved field is 0xff, must be 0"),
-    (0x000, "01 03", "node 3 not configured"),
-])
+@pytest.mark.parametrize(
+    ("arb", "hexdata", "reason"),
+    [
+        (0x181, "00 00 00 00 00 00 05 00", "state 5 is not a DriveState"),
+        (0x701, "02 34 12 00", "fault 4660 is not a FaultCode"),
+        (0x081, "10 23 09 00 00 00 00 00", "state 9 is not a DriveState"),
+        (0x081, "01 00 03 00 00 00 00 00", "code 1 is not a FaultCode"),
+        (0x000, "00 00", "command 0 is not a Command"),
+        (0x000, "04 01", "command 4 is not a Command"),
+        (0x201, "00 00 00 00 00 00 01 00", "reserved field is 0x1, must be 0"),
+        (0x201, "00 00 00 00 00 00 00 80", "reserved field is 0x8000, must be 0"),
+        (0x082, "00 00 01 ff 00 00 00 00", "reserved field is 0xff, must be 0"),
+        (0x000, "01 03", "node 3 not configured"),
+    ],
+)
 def test_bad_payload(arb: int, hexdata: str, reason: str) -> None:
     with pytest.raises(ProtocolError, match=reason):
         CODEC.decode(arb, bytes.fromhex(hexdata))
@@ -243,17 +279,20 @@ def test_fast_state_bad_enum() -> None:
         CODEC.decode_state_fast(bytes.fromhex("00 00 00 00 00 00 05 00"))
 
 
-@pytest.mark.parametrize(("msg", "reason"), [
-    (Sync(cycle=1 << 32), "cycle=4294967296 is not an integer in 0..4294967295"),
-    (Sync(cycle=-1), "cycle=-1"),
-    (TorqueCommand(node=1, raw=1 << 31, cycle=0), "raw=2147483648"),
-    (TorqueCommand(node=1, raw=0, cycle=0x10000), "cycle=65536"),
-    (TorqueCommand(node=3, raw=0, cycle=0), "node 3 not configured"),
-    (JointState(node=1, counts=0, cycle=0, state=7, flags=0), "state 7 is not a DriveState"),  # type: ignore[arg-type]
-    (JointState(node=1, counts=1.0, cycle=0, state=DriveState.BOOT, flags=0), "counts=1.0"),  # type: ignore[arg-type]
-    (DriveCommand(command=Command.ENABLE, node=9), "node 9 not configured"),
-    (Heartbeat(node=1, state=DriveState.BOOT, fault=5, counter=0), "fault 5 is not"),  # type: ignore[arg-type]
-])
+@pytest.mark.parametrize(
+    ("msg", "reason"),
+    [
+        (Sync(cycle=1 << 32), "cycle=4294967296 is not an integer in 0..4294967295"),
+        (Sync(cycle=-1), "cycle=-1"),
+        (TorqueCommand(node=1, raw=1 << 31, cycle=0), "raw=2147483648"),
+        (TorqueCommand(node=1, raw=0, cycle=0x10000), "cycle=65536"),
+        (TorqueCommand(node=3, raw=0, cycle=0), "node 3 not configured"),
+        (JointState(node=1, counts=0, cycle=0, state=7, flags=0), "state 7 is not a DriveState"),  # type: ignore[arg-type]
+        (JointState(node=1, counts=1.0, cycle=0, state=DriveState.BOOT, flags=0), "counts=1.0"),  # type: ignore[arg-type]
+        (DriveCommand(command=Command.ENABLE, node=9), "node 9 not configured"),
+        (Heartbeat(node=1, state=DriveState.BOOT, fault=5, counter=0), "fault 5 is not"),  # type: ignore[arg-type]
+    ],
+)
 def test_encode_rejects_invalid_messages(msg: Message, reason: str) -> None:
     with pytest.raises(ProtocolError, match=reason):
         CODEC.encode(msg)
@@ -269,22 +308,25 @@ def test_encode_rejects_non_messages_and_unconfigured_fast_node() -> None:
 # --------------------------------------------------------------------------- config
 
 
-@pytest.mark.parametrize(("kwargs", "reason"), [
-    ({"torque_base": 0x180}, "JOINT_STATE_1 and TORQUE_CMD_1 both use CAN id 0x181"),
-    ({"heartbeat_base": 0x181}, "JOINT_STATE_2 and HEARTBEAT_1 both use CAN id 0x182"),
-    ({"sync_id": 0x081}, "SYNC and EMCY_1 both use CAN id 0x081"),
-    ({"command_id": 0x202}, "TORQUE_CMD_2 and DRIVE_COMMAND both use CAN id 0x202"),
-    ({"sync_id": 0x800}, "sync_id must be an 11-bit CAN id"),
-    ({"emcy_base": -1}, "emcy_base must be an 11-bit CAN id"),
-    ({"heartbeat_base": 0x7F0, "node_ids": (1, 16)}, "HEARTBEAT_16 would use CAN id 0x800"),
-    ({"node_ids": ()}, "at least one node"),
-    ({"node_ids": (0, 1)}, "node_ids must be in 1..127"),
-    ({"node_ids": (128,)}, "node_ids must be in 1..127"),
-    ({"node_ids": (2, 2)}, "node_ids must be unique"),
-    ({"counts_per_rev": 0}, "counts_per_rev must be positive"),
-    ({"torque_lsb": 0.0}, "torque_lsb must be a positive finite"),
-    ({"torque_lsb": math.inf}, "torque_lsb must be a positive finite"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "reason"),
+    [
+        ({"torque_base": 0x180}, "JOINT_STATE_1 and TORQUE_CMD_1 both use CAN id 0x181"),
+        ({"heartbeat_base": 0x181}, "JOINT_STATE_2 and HEARTBEAT_1 both use CAN id 0x182"),
+        ({"sync_id": 0x081}, "SYNC and EMCY_1 both use CAN id 0x081"),
+        ({"command_id": 0x202}, "TORQUE_CMD_2 and DRIVE_COMMAND both use CAN id 0x202"),
+        ({"sync_id": 0x800}, "sync_id must be an 11-bit CAN id"),
+        ({"emcy_base": -1}, "emcy_base must be an 11-bit CAN id"),
+        ({"heartbeat_base": 0x7F0, "node_ids": (1, 16)}, "HEARTBEAT_16 would use CAN id 0x800"),
+        ({"node_ids": ()}, "at least one node"),
+        ({"node_ids": (0, 1)}, "node_ids must be in 1..127"),
+        ({"node_ids": (128,)}, "node_ids must be in 1..127"),
+        ({"node_ids": (2, 2)}, "node_ids must be unique"),
+        ({"counts_per_rev": 0}, "counts_per_rev must be positive"),
+        ({"torque_lsb": 0.0}, "torque_lsb must be a positive finite"),
+        ({"torque_lsb": math.inf}, "torque_lsb must be a positive finite"),
+    ],
+)
 def test_config_validation(kwargs: dict[str, object], reason: str) -> None:
     with pytest.raises(ConfigError, match=reason):
         WireConfig(**kwargs)  # type: ignore[arg-type]
@@ -293,8 +335,9 @@ def test_config_validation(kwargs: dict[str, object], reason: str) -> None:
 def test_config_edges_and_toml_loading() -> None:
     WireConfig(sync_id=0x080, emcy_base=0x080)  # SYNC and EMCY + node >= 1 never collide
     WireConfig(node_ids=(127,), heartbeat_base=0x700)  # HEARTBEAT_127 = 0x77F
-    cfg = load_section(WireConfig, {"node_ids": [3, 4], "torque_lsb": 0.001}, "rig.toml",
-                       "protocol")
+    cfg = load_section(
+        WireConfig, {"node_ids": [3, 4], "torque_lsb": 0.001}, "rig.toml", "protocol"
+    )
     assert cfg == WireConfig(node_ids=(3, 4), torque_lsb=0.001)
     with pytest.raises(ConfigError, match=r"rig\.toml: protocol: .*both use CAN id 0x181"):
         load_section(WireConfig, {"torque_base": 0x180}, "rig.toml", "protocol")
@@ -305,8 +348,12 @@ def test_config_edges_and_toml_loading() -> None:
 # --------------------------------------------------------------------------- DBC
 
 DBC_NAMES = {
-    Sync: "SYNC", JointState: "JOINT_STATE", TorqueCommand: "TORQUE_CMD",
-    Heartbeat: "HEARTBEAT", Emergency: "EMCY", DriveCommand: "DRIVE_COMMAND",
+    Sync: "SYNC",
+    JointState: "JOINT_STATE",
+    TorqueCommand: "TORQUE_CMD",
+    Heartbeat: "HEARTBEAT",
+    Emergency: "EMCY",
+    DriveCommand: "DRIVE_COMMAND",
 }
 DATABASES: dict[str, Any] = {  # cantools' stubs type them as a CAN/diagnostics union
     "default": cantools.database.load_file(DBC_PATH, strict=True),
@@ -338,8 +385,16 @@ def test_write_dbc(tmp_path: Path) -> None:
 def test_dbc_contents() -> None:
     db = DATABASES["default"]
     assert {m.name for m in db.messages} == {
-        "SYNC", "JOINT_STATE_1", "JOINT_STATE_2", "TORQUE_CMD_1", "TORQUE_CMD_2",
-        "HEARTBEAT_1", "HEARTBEAT_2", "EMCY_1", "EMCY_2", "DRIVE_COMMAND",
+        "SYNC",
+        "JOINT_STATE_1",
+        "JOINT_STATE_2",
+        "TORQUE_CMD_1",
+        "TORQUE_CMD_2",
+        "HEARTBEAT_1",
+        "HEARTBEAT_2",
+        "EMCY_1",
+        "EMCY_2",
+        "DRIVE_COMMAND",
     }
     torque = db.get_message_by_name("TORQUE_CMD_1").get_signal_by_name("torque")
     assert (torque.scale, torque.unit, torque.is_signed) == (1e-4, "Nm", True)
@@ -350,8 +405,12 @@ def test_dbc_contents() -> None:
 
 
 def test_cantools_dump_cli() -> None:
-    done = subprocess.run([sys.executable, "-m", "cantools", "dump", str(DBC_PATH)],
-                          capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-m", "cantools", "dump", str(DBC_PATH)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 0, done.stderr
     assert "TORQUE_CMD_1" in done.stdout
 
