@@ -169,11 +169,12 @@ class SimNode:
         for i, d in enumerate(self.drives):
             d.on_sync(c16)
             pos = round(q[i] / step) * step if step else q[i]
-            counts: int | None = codec.rad_to_counts(pos)
+            counts = codec.rad_to_counts(pos)
             if self.state_hook is not None:
-                counts = self.state_hook(cycle, i, counts)  # type: ignore[arg-type]
-                if counts is None:
+                altered = self.state_hook(cycle, i, counts)
+                if altered is None:
                     continue
+                counts = altered
             self._send(
                 self._state_ids[i], codec.encode_state_fast(counts, c16, d.state, d.flags), slot=i
             )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -48,9 +49,8 @@ def bench_realtime(
             setattr(loop.stats, name, array("d", bytes(8 * history)))
         captured["loop"] = loop
 
-    report = run(
-        cfg, with_sim=True, quiet=True, record=record, on_loop=grow, out=open("/dev/null", "w")
-    )
+    with open(os.devnull, "w") as quiet:
+        report = run(cfg, with_sim=True, quiet=True, record=record, on_loop=grow, out=quiet)
     s = report.stats
     n = s.cycles
     lat = percentiles(s.latency_us, n)
@@ -76,7 +76,8 @@ def bench_lockstep(cfg: RunConfig, duration_s: float = 10.0) -> float:
         telemetry={"enabled": False},
     )
     t0 = time.perf_counter()
-    run(cfg, with_sim=True, quiet=True, record=False, out=open("/dev/null", "w"))  # noqa: SIM115
+    with open(os.devnull, "w") as quiet:
+        run(cfg, with_sim=True, quiet=True, record=False, out=quiet)
     return duration_s / (time.perf_counter() - t0)
 
 

@@ -233,8 +233,7 @@ class ControlLoop:
         have_q = False
         while not self._stop.is_set() and slot < end_slot:
             target = t0 + slot * Ts
-            if not tm.lockstep:
-                clock.sleep_until(target)
+            clock.sleep_until(target)  # a ManualClock (lockstep) just jumps there
             now = clock.now()
             late = now - target
             missed_now = 0

@@ -65,10 +65,10 @@ class Controller(ABC):
         return None
 
     def is_finite(self) -> bool:
-        return all(
-            math.isfinite(v)
-            for vec in (self.u, self.q_c, self.phi_c, self.theta_hat, self.vartheta)
-            for v in vec
+        # One sum per vector: NaN and ±inf propagate (inf - inf is NaN), and finite values
+        # large enough to overflow the sum are a fault worth tripping on anyway.
+        return math.isfinite(
+            sum(self.u) + sum(self.q_c) + sum(self.phi_c) + sum(self.theta_hat) + sum(self.vartheta)
         )
 
     def state(self) -> dict[str, list[float]]:
