@@ -42,6 +42,10 @@ TRANSITIONS: dict[tuple[DriveState, Event], DriveState] = {
 COMMAND_EVENTS = {Command.ENABLE: Event.ENABLE, Command.DISABLE: Event.DISABLE,
                   Command.RESET: Event.RESET}  # fmt: skip
 
+#: After ENABLE the first set-point may take this long (the host is still starting its loop);
+#: torque is zero until then, so the grace costs nothing in safety.
+ENABLE_GRACE_S = 0.25
+
 FLAG_TORQUE_LIMITED = 0x01  # the last set-point was beyond the actuator bound T_i
 FLAG_REJECTED = 0x02  # a torque frame was refused since the last SYNC
 
@@ -57,7 +61,7 @@ class Drive:
         self.fault = FaultCode.NONE
         self.torque = 0.0
         self.flags = 0
-        self.last_setpoint_t = 0.0
+        self._deadline = 0.0
         self.sync_cycle = -1  # low 16 bits of the latest SYNC
         self._accepted_cycle = -1
         self.accepted = 0
@@ -73,7 +77,7 @@ class Drive:
         if nxt is not DriveState.ENABLED:
             self.torque = 0.0
         if nxt is DriveState.ENABLED and changed:
-            self.last_setpoint_t = now  # the watchdog starts at enable
+            self._deadline = now + max(self.watchdog_s, ENABLE_GRACE_S)
         if event in (Event.WATCHDOG, Event.FAULT):
             self.fault = FaultCode.WATCHDOG_TIMEOUT if event is Event.WATCHDOG else code
         elif event is Event.RESET:
@@ -101,9 +105,9 @@ class Drive:
         self.flags = (
             (self.flags | FLAG_TORQUE_LIMITED) if limited else (self.flags & ~FLAG_TORQUE_LIMITED)
         )
-        self.last_setpoint_t = now
+        self._deadline = now + self.watchdog_s
         self.accepted += 1
         return True
 
     def watchdog_expired(self, now: float) -> bool:
-        return self.state is DriveState.ENABLED and now - self.last_setpoint_t > self.watchdog_s
+        return self.state is DriveState.ENABLED and now > self._deadline

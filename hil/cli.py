@@ -233,8 +233,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sim)
 
     from .bench import add_bench_parser
+    from .telemetry.replay import add_monitor_parser, add_replay_parser
 
     add_bench_parser(sub)
+    add_replay_parser(sub)
+    add_monitor_parser(sub)
 
     p = sub.add_parser("reset", help="clear the drives' latched faults")
     p.add_argument("--config", type=Path, required=True)

@@ -381,6 +381,11 @@ def load_controller(path: Path) -> ControllerGains:
     table = data.get("controller")
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: missing table [controller]")
+    return load_controller_table(table, path)
+
+
+def load_controller_table(table: Mapping[str, Any], path: Path | str) -> ControllerGains:
+    """A ``[controller]`` table (from a file, or from a log's recorded config)."""
     kind = table.get("kind")
     if not isinstance(kind, str) or kind not in _GAINS_BY_KIND:
         raise ConfigError(

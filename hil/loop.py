@@ -260,7 +260,9 @@ class ControlLoop:
             t_rx = perf()
             if not all_fresh:
                 stats.stale_cycles += 1
-            safety.check_feedback(io.q, all_fresh, io.missing_joints() if not all_fresh else "")
+            safety.check_feedback(
+                io.q, all_fresh, io.missing_joints() if not all_fresh else "", slot
+            )
             if all_fresh:
                 if have_q:
                     for i in range(n):

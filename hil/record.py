@@ -89,8 +89,9 @@ class RecordRing:
         if name is None:
             self.shm = shared_memory.SharedMemory(create=True, size=size)
         else:
+            # Attached from a spawned child, which shares the owner's resource tracker: the
+            # owner's unlink is the one that counts, so nothing to untrack here.
             self.shm = shared_memory.SharedMemory(name=name)
-            _untrack(self.shm)
         buf = self.shm.buf
         assert buf is not None
         self._hdr: memoryview = buf[: 8 * _HEADER].cast("q")
@@ -157,13 +158,3 @@ class RecordRing:
         self.shm.close()
         if self._owner:
             self.shm.unlink()
-
-
-def _untrack(shm: shared_memory.SharedMemory) -> None:
-    """An attaching process must not unlink the owner's segment at exit (bpo-39959)."""
-    try:
-        from multiprocessing import resource_tracker
-
-        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
-    except Exception:  # pragma: no cover - tracker internals differ across versions
-        pass

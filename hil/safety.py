@@ -89,6 +89,7 @@ class Safety:
         self.overrun_run = 0
         self.clamped = [False] * self.n
         self._q_prev: list[float] | None = None
+        self._slot_prev = 0
         self._fault_cycles = 0
 
     @property
@@ -111,8 +112,12 @@ class Safety:
         self.overrun_run = 0
         self._q_prev = None
 
-    def check_feedback(self, q: Sequence[float], all_fresh: bool, missing: str) -> None:
-        """Stale data, jumps and soft limits (``missing`` names the silent joints)."""
+    def check_feedback(self, q: Sequence[float], all_fresh: bool, missing: str, slot: int) -> None:
+        """Stale data, jumps and soft limits (``missing`` names the silent joints).
+
+        ``slot`` is the cycle's time slot: a jump is judged against the time since the last
+        fresh sample, skipped slots included, not against one period.
+        """
         if not all_fresh:
             self.stale_run += 1
             if self.stale_run >= self.cfg.stale_limit:
@@ -122,8 +127,7 @@ class Safety:
                     f"(limit {self.cfg.stale_limit})",
                 )
             return
-        # Jumps are judged against the last fresh sample, allowing for the cycles in between.
-        span = self.max_step * (self.stale_run + 1)
+        span = self.max_step * (slot - self._slot_prev)
         self.stale_run = 0
         prev = self._q_prev
         for i in range(self.n):
@@ -149,6 +153,7 @@ class Safety:
             self._q_prev = list(q)
         else:
             prev[:] = q
+        self._slot_prev = slot
 
     def check_overrun(self, overrun: bool) -> None:
         self.overrun_run = self.overrun_run + 1 if overrun else 0

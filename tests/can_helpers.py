@@ -55,10 +55,15 @@ class WireTap:
         iface = "hil_inproc" if inline else cfg.bus.interface
         self.bus = can.Bus(interface=iface, channel=cfg.bus.channel)
         self.frames: list[can.Message] = []
-        self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
+
+    def drain(self) -> None:
+        """Take every frame the bus queued for us (call after the run)."""
+        while (m := self.bus.recv(timeout=0.2)) is not None:
+            self.frames.append(m)
 
     def torques(self) -> list[tuple[int, int, float]]:
         """(node, cycle16, torque N m) of every TORQUE frame seen."""
+        self.drain()
         out = []
         for m in self.frames:
             try:
@@ -71,5 +76,5 @@ class WireTap:
         return out
 
     def close(self) -> None:
-        self.notifier.stop()
+        self.drain()
         self.bus.shutdown()

@@ -44,12 +44,14 @@ def test_demo_lockstep_records_a_log(tmp_path):
 
 def test_demo_real_time_runs_and_reports(tmp_path):
     """Timing is not judged here (shared 2-core machine): on a starved machine the designed
-    outcome is a latched feedback-loss fault and exit code 4, never a crash."""
+    outcome is a latched timing fault (feedback loss, or the drive's own watchdog) and exit
+    code 4, never a crash."""
     r = hil("demo", "--duration", "1.5", "--no-log", "--no-telemetry", timeout=60)
     assert "Traceback" not in r.stderr
     assert "cycles" in r.stdout and "missed deadlines" in r.stdout
     if r.returncode != 0:
-        assert r.returncode == 4 and "FEEDBACK_LOST" in r.stdout, r.stdout + r.stderr
+        assert r.returncode == 4, r.stdout + r.stderr
+        assert "FEEDBACK_LOST" in r.stdout or "DRIVE_TIMEOUT" in r.stdout, r.stdout
 
 
 @pytest.mark.parametrize(

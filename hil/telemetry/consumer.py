@@ -1,0 +1,414 @@
+"""The telemetry process: drains the record ring into an MCAP file and onto Zenoh.
+
+It runs in a process of its own (spawned by :class:`~hil.telemetry.process.TelemetryProcess`)
+because JSON encoding, compression and Zenoh are CPU work that, in the loop's process,
+would hold the GIL against the loop. It polls the ring every few milliseconds and sleeps
+in between; it never waits on the loop and the loop never waits on it.
+
+It ends, after draining the ring and finalizing the file, when the loop says so (a
+``None`` on the event queue), on SIGTERM, or when the loop's process is gone (SIGKILL:
+its parent pid changes). SIGINT is ignored: Ctrl-C is the loop's to handle.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import IO, Any
+
+from .. import __version__
+from ..errors import LogError
+from ..record import RecordLayout, RecordRing
+from .config import LogConfig, TelemetryConfig
+from .messages import (
+    EVENTS,
+    FAULT_LEVELS,
+    LIVE_KEYS,
+    ROW_TOPICS,
+    TOPICS,
+    RowEncoder,
+    dumps,
+    schema,
+)
+from .zenoh_io import open_session
+
+POLL_S = 0.005
+TIMING_WINDOW = 1000  # cycles the status percentiles are taken over
+MAX_FAULTS = 100  # the status keeps the latest ones
+TOML = "application/toml"
+
+
+def _git_revision() -> str | None:
+    """``git describe`` of a source checkout of this package; None when installed from a wheel."""
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None
+    try:
+        r = subprocess.run(
+            ["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=12"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if r.returncode != 0:
+        return None
+    return r.stdout.strip() or None
+
+
+def run_metadata(
+    run_meta: Mapping[str, Any], tel_cfg: TelemetryConfig, layout: RecordLayout
+) -> dict[str, str]:
+    """The ``run`` metadata record: what `hil replay` needs for a Trajectory, and provenance."""
+    start_ns = int(run_meta["start_time_ns"])
+    period = float(run_meta["period_s"])
+    meta = {
+        "controller": str(run_meta["controller"]),
+        "rate_hz": f"{1.0 / period:g}",
+        "period_s": repr(period),
+        "torque_bounds": json.dumps([float(v) for v in run_meta["torque_bounds"]]),
+        "n": str(layout.n),
+        "p": str(layout.p),
+        "version": __version__,
+        "host": socket.gethostname(),
+        "start_time": datetime.fromtimestamp(start_ns / 1e9, tz=timezone.utc).isoformat(),
+        "start_time_ns": str(start_ns),
+        "rig": tel_cfg.rig,
+        "node": tel_cfg.node,
+    }
+    revision = run_meta.get("git_revision") or _git_revision()
+    if revision:
+        meta["git_revision"] = str(revision)
+    return meta
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    s = sorted(values)
+    last = len(s) - 1
+    return {"p50": s[round(0.5 * last)], "p99": s[round(0.99 * last)], "max": s[-1]}
+
+
+class Consumer:
+    """Turns rows and events into MCAP messages and Zenoh samples; usable in-process (bench)."""
+
+    def __init__(
+        self,
+        layout: RecordLayout,
+        log_cfg: LogConfig,
+        tel_cfg: TelemetryConfig,
+        run_meta: Mapping[str, Any],
+        attachments: Mapping[str, bytes],
+        path: str | None,
+    ) -> None:
+        self.layout = layout
+        self.log_cfg = log_cfg
+        self.tel_cfg = tel_cfg
+        self.run_meta = run_meta
+        self.attachments = attachments
+        self.path = path
+        self.encoder = RowEncoder(layout)
+        self.start_ns = int(run_meta["start_time_ns"])
+        self.rows = 0
+        self.messages = dict.fromkeys(TOPICS, 0)
+        self.published = 0
+        self.warnings: list[str] = []
+        self._file: IO[bytes] | None = None
+        self._writer: Any = None
+        self._channels: dict[str, int] = {}
+        self._dirty = False
+        self._last_flush = time.monotonic()
+        self._session: Any = None
+        self._pubs: dict[str, Any] = {}
+        self._keep: list[Any] = []  # token and queryable: undeclared when dropped
+        # Status for the queryable, read from a Zenoh thread.
+        self._lock = threading.Lock()
+        self._lateness: deque[float] = deque(maxlen=TIMING_WINDOW)
+        self._compute: deque[float] = deque(maxlen=TIMING_WINDOW)
+        self._faults: deque[dict[str, Any]] = deque(maxlen=MAX_FAULTS)
+        self._missed = 0
+        self._stale = 0
+        self._dropped = 0
+        self._state: str | None = None
+        self._events = 0
+
+    # ------------------------------------------------------------------ set-up
+    def open(self) -> list[str]:
+        """Open the log (LogError on failure) and Zenoh (a warning on failure); return warnings."""
+        if self.path is not None:
+            self._open_log(self.path)
+        if self.tel_cfg.enabled:
+            try:
+                self._open_zenoh()
+            except LogError as exc:
+                self.warnings.append(f"{exc}; running without Zenoh, still recording")
+        return list(self.warnings)
+
+    def _open_log(self, path: str) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        cfg = self.log_cfg
+        try:
+            self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
+            writer = Writer(
+                self._file,
+                chunk_size=cfg.chunk_size,
+                compression=CompressionType[cfg.compression.upper()],
+            )
+            writer.start(profile="", library=f"hil-spsdc {__version__}")
+            for topic in TOPICS:
+                name, data = schema(topic)
+                sid = writer.register_schema(name=name, encoding="jsonschema", data=data)
+                self._channels[topic] = writer.register_channel(
+                    topic=topic, message_encoding="json", schema_id=sid
+                )
+            writer.add_metadata("run", run_metadata(self.run_meta, self.tel_cfg, self.layout))
+            writer.add_metadata("config", {"resolved": json.dumps(self.run_meta["config"])})
+            for name, data in self.attachments.items():
+                writer.add_attachment(self.start_ns, self.start_ns, name, TOML, data)
+            self._writer = writer
+            self._dirty = True
+            self.flush()
+        except OSError as exc:
+            raise LogError(f"{path}: cannot write the log: {exc.strerror or exc}") from None
+
+    def _open_zenoh(self) -> None:
+        import zenoh
+
+        cfg = self.tel_cfg
+        session = open_session(cfg)
+        base = f"hil/{cfg.rig}"
+        for topic, key in LIVE_KEYS.items():
+            self._pubs[topic] = session.declare_publisher(
+                f"{base}/{key}",
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.DATA,
+            )
+        status_key = f"{base}/status"
+
+        def answer(query: Any) -> None:
+            query.reply(status_key, dumps(self.status()), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+        self._keep.append(session.declare_queryable(status_key, answer))
+        self._keep.append(session.liveliness().declare_token(f"{base}/alive/{cfg.node}"))
+        self._session = session
+
+    # ------------------------------------------------------------------ work
+    def handle_row(self, row: Any, dropped: int) -> None:
+        values: list[float] = row.tolist()
+        msgs = self.encoder.messages(values, dropped)
+        timing = msgs[3]
+        cycle = timing["cycle"]
+        log_time = self.start_ns + round(timing["t"] * 1e9)
+        payloads = [dumps(m) for m in msgs]
+        if self._writer is not None:
+            for topic, data in zip(ROW_TOPICS, payloads):
+                self._record(topic, log_time, data, cycle)
+        if self._pubs and self.rows % self.tel_cfg.decimation == 0:
+            for topic, data in zip(ROW_TOPICS, payloads):
+                self._pubs[topic].put(data)
+            self.published += len(payloads)
+        self.rows += 1
+        with self._lock:
+            self._lateness.append(timing["lateness_us"])
+            self._compute.append(timing["compute_us"])
+            self._missed += timing["missed"]
+            self._stale += timing["stale"]
+            self._dropped = dropped
+            self._state = timing["state"]
+
+    def handle_event(self, t: float, level: str, code: str, text: str) -> None:
+        msg = {"t": t, "level": level, "code": code, "text": text}
+        data = dumps(msg)
+        self._events += 1
+        if self._writer is not None:
+            self._record(EVENTS, self.start_ns + round(t * 1e9), data, self._events)
+        if self._pubs:
+            self._pubs[EVENTS].put(data)
+            self.published += 1
+        if level in FAULT_LEVELS:
+            with self._lock:
+                self._faults.append(msg)
+
+    def _record(self, topic: str, log_time: int, data: bytes, sequence: int) -> None:
+        try:
+            self._writer.add_message(
+                self._channels[topic], log_time, data, log_time, sequence & 0xFFFFFFFF
+            )
+        except OSError as exc:
+            self._log_failed(exc)
+            return
+        self.messages[topic] += 1
+        self._dirty = True
+
+    def _log_failed(self, exc: OSError) -> None:
+        """A full or vanished disk ends the recording, not the telemetry."""
+        self.warnings.append(
+            f"{self.path}: writing the log failed ({exc.strerror or exc}); recording stopped"
+        )
+        self._writer = None
+
+    def status(self) -> dict[str, Any]:
+        """What ``hil/<rig>/status`` answers."""
+        with self._lock:
+            lateness, compute = list(self._lateness), list(self._compute)
+            out: dict[str, Any] = {
+                "rig": self.tel_cfg.rig,
+                "node": self.tel_cfg.node,
+                "controller": str(self.run_meta["controller"]),
+                "torque_bounds": [float(v) for v in self.run_meta["torque_bounds"]],
+                "state": self._state,
+                "faults": list(self._faults),
+                "counters": {
+                    "cycles": self.rows,
+                    "missed": self._missed,
+                    "stale": self._stale,
+                    "dropped_records": self._dropped,
+                    "events": self._events,
+                },
+                "log_path": self.path,
+            }
+        out["timing"] = {
+            "window": len(lateness),
+            "lateness_us": _percentiles(lateness),
+            "compute_us": _percentiles(compute),
+        }
+        return out
+
+    def maybe_flush(self) -> None:
+        if time.monotonic() - self._last_flush >= self.log_cfg.flush_period_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the open chunk and fsync: a crash loses at most one flush period."""
+        self._last_flush = time.monotonic()
+        if self._writer is None or self._file is None or not self._dirty:
+            return
+        try:
+            self._writer.flush()
+            os.fsync(self._file.fileno())
+        except OSError as exc:
+            self._log_failed(exc)
+        self._dirty = False
+
+    def close(self) -> dict[str, Any]:
+        """Finalize the file (summary, indexes, footer) and leave Zenoh; return the stats."""
+        complete = False
+        if self._writer is not None and self._file is not None:
+            try:
+                self._writer.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+                complete = True
+            except OSError as exc:
+                self._log_failed(exc)
+        if self._file is not None:
+            try:
+                self._file.close()
+            except OSError as exc:
+                self._log_failed(exc)
+        self._keep.clear()
+        self._pubs.clear()
+        if self._session is not None:
+            self._session.close()
+        return {
+            "path": self.path,
+            "rows": self.rows,
+            "messages": dict(self.messages),
+            "published": self.published,
+            "warnings": list(self.warnings),
+            "complete": complete,
+        }
+
+
+# ---------------------------------------------------------------------- the child process
+
+
+def main(
+    layout: RecordLayout,
+    log_cfg: LogConfig,
+    tel_cfg: TelemetryConfig,
+    run_meta: dict[str, Any],
+    attachments: dict[str, bytes],
+    path: str | None,
+    ring_name: str,
+    capacity: int,
+    parent_pid: int,
+    events: Any,
+    conn: Any,
+) -> None:
+    """Entry point of the spawned process; reports ``ready``/``error``, then ``stats``."""
+    terminated = threading.Event()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, lambda *_: terminated.set())
+    ring = RecordRing(layout, capacity, name=ring_name)
+    consumer = Consumer(layout, log_cfg, tel_cfg, run_meta, attachments, path)
+    try:
+        warnings = consumer.open()
+    except LogError as exc:
+        consumer.close()
+        ring.close()
+        _send(conn, ("error", str(exc)))
+        conn.close()
+        return
+    _send(conn, ("ready", warnings))
+    try:
+        _poll(ring, consumer, events, parent_pid, terminated)
+    finally:
+        stats = consumer.close()
+        ring.close()
+        _send(conn, ("stats", stats))
+        conn.close()
+
+
+def _poll(
+    ring: RecordRing,
+    consumer: Consumer,
+    events: Any,
+    parent_pid: int,
+    terminated: threading.Event,
+) -> None:
+    while True:
+        for row in ring.drain():
+            consumer.handle_row(row, ring.dropped)
+        told = _take_events(events, consumer)
+        if told or terminated.is_set() or os.getppid() != parent_pid:
+            # The producer is closed or gone: what is in the ring now is all there will be.
+            for row in ring.drain():
+                consumer.handle_row(row, ring.dropped)
+            return
+        consumer.maybe_flush()
+        time.sleep(POLL_S)
+
+
+def _take_events(events: Any, consumer: Consumer) -> bool:
+    """Record queued events; True once the loop's end-of-run ``None`` arrives."""
+    while True:
+        try:
+            item = events.get_nowait()
+        except queue.Empty:
+            return False
+        except (EOFError, OSError):  # the loop's process is gone
+            return True
+        if item is None:
+            return True
+        consumer.handle_event(*item)
+
+
+def _send(conn: Any, msg: tuple[str, Any]) -> None:
+    with contextlib.suppress(OSError):  # the loop is gone; the file is finalized all the same
+        conn.send(msg)

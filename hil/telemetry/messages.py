@@ -1,0 +1,158 @@
+"""The topics a run is recorded and published on, and how one record row becomes messages.
+
+Topic names, field names and units are a contract with Foxglove layouts, `hil replay`
+and `hil monitor`: the MCAP file and Zenoh carry the same JSON payloads.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+from ..record import SCALAR_FIELDS, LoopState, RecordLayout
+
+JOINT_STATE, CONTROL, ESTIMATOR, TIMING, EVENTS = (
+    "/joint_state", "/control", "/estimator", "/timing", "/events",
+)  # fmt: skip
+ROW_TOPICS = (JOINT_STATE, CONTROL, ESTIMATOR, TIMING)
+TOPICS = (*ROW_TOPICS, EVENTS)
+# Zenoh key suffix under ``hil/<rig>/`` of each topic.
+LIVE_KEYS = {
+    JOINT_STATE: "state",
+    CONTROL: "control",
+    ESTIMATOR: "estimator",
+    TIMING: "timing",
+    EVENTS: "events",
+}
+FAULT_LEVELS = frozenset({"error", "fault"})
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+_STR = {"type": "string"}
+_NUMS = {"type": "array", "items": _NUM}
+# Field names and JSON types of each topic, in message order.
+FIELDS: dict[str, dict[str, dict[str, Any]]] = {
+    JOINT_STATE: {"t": _NUM, "cycle": _INT, "q": _NUMS, "q_d": _NUMS, "q_err": _NUMS},
+    CONTROL: {
+        "t": _NUM,
+        "cycle": _INT,
+        "u": _NUMS,
+        "tau": _NUMS,
+        "clamped": {"type": "array", "items": {"type": "boolean"}},
+        "margin": _NUMS,
+    },
+    ESTIMATOR: {
+        "t": _NUM,
+        "cycle": _INT,
+        "theta_hat": _NUMS,
+        "phi_c": _NUMS,
+        "q_c": _NUMS,
+        "vartheta": _NUMS,
+    },
+    TIMING: {
+        "t": _NUM,
+        "cycle": _INT,
+        "lateness_us": _NUM,
+        "compute_us": _NUM,
+        "rx_wait_us": _NUM,
+        "missed": _INT,
+        "dropped_records": _INT,
+        "stale": _INT,
+        "state": _STR,
+    },
+    EVENTS: {"t": _NUM, "level": _STR, "code": _STR, "text": _STR},
+}
+_SCHEMA_NAMES = {
+    JOINT_STATE: "hil.JointState",
+    CONTROL: "hil.Control",
+    ESTIMATOR: "hil.Estimator",
+    TIMING: "hil.Timing",
+    EVENTS: "hil.Event",
+}
+_UNITS = "angles in rad, torques in N m, times in s (fields ending _us: microseconds)"
+
+
+def schema(topic: str) -> tuple[str, bytes]:
+    """Name and JSON Schema text of ``topic`` (encoding ``jsonschema``, for Foxglove)."""
+    props = FIELDS[topic]
+    doc = {
+        "title": _SCHEMA_NAMES[topic],
+        "description": _UNITS,
+        "type": "object",
+        "properties": props,
+        "required": list(props),
+    }
+    return _SCHEMA_NAMES[topic], json.dumps(doc).encode()
+
+
+def dumps(msg: dict[str, Any]) -> bytes:
+    """Compact strict JSON; a NaN or inf (a diverged controller) is written as null."""
+    try:
+        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(_finite(msg), separators=(",", ":")).encode()
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, list):
+        return [_finite(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    return v
+
+
+def state_name(value: float) -> str:
+    try:
+        return LoopState(int(value)).name
+    except ValueError:
+        return f"UNKNOWN({value:g})"
+
+
+class RowEncoder:
+    """Splits one record row into the four per-cycle messages (dicts, in ``ROW_TOPICS`` order)."""
+
+    def __init__(self, layout: RecordLayout) -> None:
+        offsets = layout.offsets
+        self.scalar = {k: off for k, (off, _) in offsets.items() if k in SCALAR_FIELDS}
+        self.vector = {
+            k: slice(off, off + w) for k, (off, w) in offsets.items() if k not in SCALAR_FIELDS
+        }
+
+    def messages(self, v: list[float], dropped: int) -> list[dict[str, Any]]:
+        s, a = self.scalar, self.vector
+        t = v[s["t"]]
+        cycle = int(v[s["cycle"]])
+        q, q_d = v[a["q"]], v[a["q_d"]]
+        return [
+            {"t": t, "cycle": cycle, "q": q, "q_d": q_d, "q_err": [x - y for x, y in zip(q, q_d)]},
+            {
+                "t": t,
+                "cycle": cycle,
+                "u": v[a["u"]],
+                "tau": v[a["tau"]],
+                "clamped": [c != 0.0 for c in v[a["clamped"]]],
+                "margin": v[a["margin"]],
+            },
+            {
+                "t": t,
+                "cycle": cycle,
+                "theta_hat": v[a["theta_hat"]],
+                "phi_c": v[a["phi_c"]],
+                "q_c": v[a["q_c"]],
+                "vartheta": v[a["vartheta"]],
+            },
+            {
+                "t": t,
+                "cycle": cycle,
+                "lateness_us": v[s["lateness_us"]],
+                "compute_us": v[s["compute_us"]],
+                "rx_wait_us": v[s["rx_wait_us"]],
+                "missed": int(v[s["missed"]]),
+                "dropped_records": dropped,
+                "stale": int(v[s["stale"]]),
+                "state": state_name(v[s["state"]]),
+            },
+        ]

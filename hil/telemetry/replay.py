@@ -1,0 +1,266 @@
+"""`hil replay`: a recorded run summarized, plotted, exported, re-published or re-run.
+
+Also registers `hil monitor` (see :mod:`hil.telemetry.monitor`), so the main CLI only
+calls :func:`add_replay_parser` and :func:`add_monitor_parser`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..config import (
+    RobotConfig,
+    check_dimensions,
+    load_controller_table,
+    load_section,
+)
+from ..errors import ConfigError, LogError
+from ..trajectory import format_table, summarize
+from .config import TelemetryConfig
+from .mcap_io import LogData, read_log, recover, to_trajectory
+from .messages import CONTROL, FIELDS, JOINT_STATE, TOPICS, dumps
+
+DEFAULT_ENDPOINT = TelemetryConfig().listen[0]
+
+
+def summary(log: LogData, settle_band_deg: float = 1.0) -> str:
+    """The `hil paper` table for the logged run."""
+    traj = to_trajectory(log)
+    return format_table({traj.controller: summarize(traj, settle_band_deg)})
+
+
+def plot(log: LogData, png: Path) -> None:
+    from ..plots import plot_paper
+
+    traj = to_trajectory(log)
+    plot_paper({traj.controller: traj}, png)
+
+
+def write_csv(log: LogData, out_dir: Path) -> list[Path]:
+    """One ``<topic>.csv`` per topic; a list field ``q`` becomes columns ``q_0, q_1, ...``."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LogError(f"{out_dir}: cannot create the CSV folder: {exc.strerror or exc}") from None
+    written = []
+    for topic in TOPICS:
+        msgs = log.messages(topic)
+        header = _columns(msgs[0]) if msgs else list(FIELDS[topic])
+        path = out_dir / f"{topic.strip('/')}.csv"
+        try:
+            with path.open("w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow(header)
+                w.writerows(_cells(m) for m in msgs)
+        except OSError as exc:
+            raise LogError(f"{path}: cannot write: {exc.strerror or exc}") from None
+        written.append(path)
+    return written
+
+
+def _columns(msg: dict[str, Any]) -> list[str]:
+    cols: list[str] = []
+    for key, v in msg.items():
+        cols += [f"{key}_{i}" for i in range(len(v))] if isinstance(v, list) else [key]
+    return cols
+
+
+def _cells(msg: dict[str, Any]) -> list[Any]:
+    cells: list[Any] = []
+    for v in msg.values():
+        for x in v if isinstance(v, list) else (v,):
+            cells.append(int(x) if isinstance(x, bool) else x)
+    return cells
+
+
+def publish(
+    log: LogData,
+    tel_cfg: TelemetryConfig,
+    rate: float = 1.0,
+    start: float | None = None,
+    end: float | None = None,
+    rig: str | None = None,
+    wait_s: float = 1.0,
+) -> int:
+    """Re-publish the log on ``hil/<rig>/replay/<topic>`` at its own pace times ``rate``.
+
+    ``start``/``end`` select by message time ``t`` (s from the run's start); ``rig``
+    defaults to the log's. Waits up to ``wait_s`` for a subscriber so the start is not
+    lost. Returns the number of messages published.
+    """
+    import zenoh
+
+    from .zenoh_io import open_session
+
+    if not rate > 0:
+        raise ConfigError(f"--rate must be positive, got {rate:g}")
+    lo = -math.inf if start is None else start
+    hi = math.inf if end is None else end
+    msgs = sorted(
+        ((m["t"], topic, m) for topic in TOPICS for m in log.messages(topic) if lo <= m["t"] <= hi),
+        key=lambda item: item[0],
+    )
+    base = f"hil/{rig or log.run.get('rig', tel_cfg.rig)}/replay"
+    session = open_session(tel_cfg)
+    try:
+        pubs = {
+            topic: session.declare_publisher(
+                f"{base}/{topic.strip('/')}", encoding=zenoh.Encoding.APPLICATION_JSON
+            )
+            for topic in TOPICS
+        }
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and not any(p.matching_status for p in pubs.values()):
+            time.sleep(0.02)
+        wall0 = time.perf_counter()
+        t0 = msgs[0][0] if msgs else 0.0
+        for t, topic, m in msgs:
+            delay = wall0 + (t - t0) / rate - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            pubs[topic].put(dumps(m))
+    finally:
+        session.close()
+    return len(msgs)
+
+
+@dataclass(frozen=True)
+class RerunResult:
+    max_abs_du: float  # largest |u - logged u| over the compared cycles, N m
+    cycles: int  # compared: the contiguous cycles from the first (a dropped row ends it)
+    logged: int
+
+
+def rerun(log: LogData) -> RerunResult:
+    """Feed each logged ``q`` through a fresh controller built from the logged config.
+
+    A deterministic loop reproduces ``u`` exactly, so anything but 0 means the loop
+    did something the controller alone does not explain.
+    """
+    from ..controllers import make_controller
+    from ..model import make_model
+
+    cfg = log.config
+    source = str(log.path)
+    try:
+        robot = load_section(RobotConfig, cfg["robot"], source, "robot")
+        gains = load_controller_table(cfg["controller"], source)
+        q_d = [float(v) for v in cfg["q_d"]]
+        period = float(cfg["period_s"])
+    except KeyError as exc:
+        raise LogError(f"{source}: the config metadata lacks {exc}") from None
+    check_dimensions(robot, gains, source)
+    controller = make_controller(make_model(robot), gains, period, q_d)
+    logged_u = {m["cycle"]: m["u"] for m in log.messages(CONTROL)}
+    states = [m for m in log.messages(JOINT_STATE) if m["cycle"] in logged_u]
+    worst = 0.0
+    compared = 0
+    for k, m in enumerate(states):
+        if m["cycle"] != states[0]["cycle"] + k:
+            break
+        if m["q_d"] != controller.q_d:
+            controller.set_target(m["q_d"])
+        u = controller.step(m["q"])
+        worst = max([worst, *(_diff(a, b) for a, b in zip(u, logged_u[m["cycle"]]))])
+        compared += 1
+    return RerunResult(worst, compared, len(states))
+
+
+def _diff(a: float, b: float | None) -> float:
+    """|a - b|, with a logged null (NaN) matching only a NaN, and any other NaN as inf."""
+    if b is None:
+        return 0.0 if math.isnan(a) else math.inf
+    d = abs(a - b)
+    return math.inf if math.isnan(d) else d
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    if not args.publish and (args.rate != 1.0 or args.start is not None or args.end is not None):
+        raise ConfigError("--rate, --start and --end apply to --publish only")
+    path: Path = args.file
+    if args.recover:
+        dst = path.with_name(f"{path.stem}.recovered.mcap")
+        count = recover(path, dst)
+        print(f"recovered {count} messages into {dst}")
+        path = dst
+    log = read_log(path)
+    if not log.complete:
+        print(
+            f"note: {path} has no footer (recorder killed?); read up to its last complete "
+            "chunk (--recover writes a complete copy)",
+            file=sys.stderr,
+        )
+    print(summary(log))
+    if args.plot is not None:
+        plot(log, args.plot)
+        print(f"wrote {args.plot}")
+    if args.csv is not None:
+        files = write_csv(log, args.csv)
+        print(f"wrote {len(files)} CSV files to {args.csv}")
+    if args.rerun:
+        r = rerun(log)
+        print(
+            f"rerun: {r.cycles} of {r.logged} cycles through {log.run['controller']}, "
+            f"max |u - logged u| = {r.max_abs_du:.3g} N m"
+        )
+    if args.publish:
+        tel = TelemetryConfig(
+            listen=tuple(args.listen or (() if args.connect else (DEFAULT_ENDPOINT,))),
+            connect=tuple(args.connect or ()),
+        )
+        count = publish(log, tel, args.rate, args.start, args.end, args.rig)
+        print(f"published {count} messages")
+    return 0
+
+
+def add_replay_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser("replay", help="summarize, plot, export or re-publish a run's log")
+    p.add_argument("file", type=Path, help="MCAP log written by the loop")
+    p.add_argument("--plot", type=Path, metavar="PNG", help="plot the run (paper layout)")
+    p.add_argument("--csv", type=Path, metavar="DIR", help="write one CSV per topic")
+    p.add_argument("--rerun", action="store_true", help="re-run the controller on the logged q")
+    p.add_argument(
+        "--recover", action="store_true", help="first rewrite a truncated log as FILE.recovered"
+    )
+    p.add_argument("--publish", action="store_true", help="re-publish on hil/<rig>/replay/...")
+    p.add_argument("--rate", type=float, default=1.0, help="replay speed factor (default 1)")
+    p.add_argument("--start", type=float, default=None, metavar="S", help="from t = S s")
+    p.add_argument("--end", type=float, default=None, metavar="S", help="up to t = S s")
+    p.add_argument("--rig", default=None, help="rig name in the keys (default: the log's)")
+    p.add_argument(
+        "--listen", action="append", metavar="ENDPOINT", help=f"default {DEFAULT_ENDPOINT}"
+    )
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="e.g. a router")
+    p.set_defaults(func=cmd_replay)
+
+
+def add_monitor_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser("monitor", help="watch a running loop's telemetry")
+    p.add_argument("--rig", default=TelemetryConfig().rig, help="rig name (default %(default)s)")
+    p.add_argument(
+        "--connect",
+        default=DEFAULT_ENDPOINT,
+        metavar="ENDPOINT",
+        help="the loop's endpoint (default %(default)s)",
+    )
+    p.add_argument("--once", action="store_true", help="print one snapshot and exit")
+    p.add_argument(
+        "--timeout", type=float, default=5.0, metavar="S", help="give up after S s of silence"
+    )
+    p.set_defaults(func=cmd_monitor)
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    from .monitor import run_monitor
+
+    return run_monitor(args.rig, args.connect, once=args.once, timeout=args.timeout)
