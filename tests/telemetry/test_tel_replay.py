@@ -1,0 +1,248 @@
+"""`hil replay` on a log recorded from a real controller run, and reading damaged logs."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from tel_helpers import LAYOUT, RIG, endpoint, feed, free_port, row, run_meta
+
+from hil.config import load_controller, load_robot
+from hil.controllers import make_controller
+from hil.errors import ConfigError, LogError
+from hil.model import make_model
+from hil.record import LoopState
+from hil.telemetry.config import LogConfig, TelemetryConfig
+from hil.telemetry.mcap_io import read_log, recover, to_trajectory
+from hil.telemetry.process import TelemetryProcess
+from hil.telemetry.replay import (
+    add_monitor_parser,
+    add_replay_parser,
+    plot,
+    publish,
+    rerun,
+    summary,
+    write_csv,
+)
+from hil.telemetry.zenoh_io import open_session
+
+CYCLES = 800
+PERIOD = 0.0025
+
+
+@pytest.fixture(scope="module")
+def recorded(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A log of SP-SDc-ga driven by a made-up q sequence, as the loop would write it."""
+    robot_file = root / "config/robot_arm2dof.toml"
+    gains_file = root / "config/spsdc_ga.toml"
+    robot, gains = load_robot(robot_file), load_controller(gains_file)
+    q_d = [math.radians(45.0), math.radians(-30.0)]
+    ctrl = make_controller(make_model(robot), gains, PERIOD, q_d)
+    bounds = robot.torque_bounds
+    rows = []
+    for k in range(CYCLES):
+        decay = 0.4 * math.exp(-k / 250)
+        q = [q_d[0] + decay * math.cos(k / 40), q_d[1] + decay * math.sin(k / 60)]
+        u = list(ctrl.step(q))
+        tau = [max(-b, min(b, v)) for v, b in zip(u, bounds)]
+        rows.append(
+            row(
+                {
+                    "t": k * PERIOD,
+                    "cycle": k,
+                    "q": q,
+                    "q_d": ctrl.q_d,
+                    "u": u,
+                    "tau": tau,
+                    "clamped": [float(abs(v) > b) for v, b in zip(u, bounds)],
+                    "margin": [b - abs(v) for v, b in zip(u, bounds)],
+                    "theta_hat": ctrl.theta_hat,
+                    "phi_c": ctrl.phi_c,
+                    "q_c": ctrl.q_c,
+                    "vartheta": ctrl.vartheta,
+                    "state": float(LoopState.RUNNING),
+                }
+            )
+        )
+    config = {
+        "robot": dataclasses.asdict(robot),
+        "controller": dataclasses.asdict(gains),
+        "q_d": q_d,
+        "period_s": PERIOD,
+    }
+    path = tmp_path_factory.mktemp("replay") / "run.mcap"
+    tp = TelemetryProcess(
+        LAYOUT,
+        LogConfig(path=str(path)),
+        TelemetryConfig(enabled=False, rig=RIG),
+        run_meta(config=config, torque_bounds=list(bounds)),
+        {f.name: f.read_bytes() for f in (robot_file, gains_file)},
+    )
+    tp.start()
+    feed(tp.ring, rows)
+    tp.event(1.0, "info", "MARK", "half way")
+    assert tp.stop()["complete"]
+    return path
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hil")
+    sub = ap.add_subparsers(dest="command", required=True)
+    add_replay_parser(sub)
+    add_monitor_parser(sub)
+    return ap
+
+
+def test_trajectory_and_summary(recorded: Path) -> None:
+    log = read_log(recorded)
+    traj = to_trajectory(log)
+    assert traj.controller == "spsdc-ga" and traj.period_s == PERIOD
+    assert traj.q.shape == (CYCLES, 2) and traj.theta_hat.shape == (CYCLES, 2)
+    assert traj.torque_bounds == (150.0, 15.0)
+    table = summary(log)
+    assert table.splitlines()[0].startswith("controller") and "spsdc-ga" in table
+
+
+def test_rerun_reproduces_u_exactly(recorded: Path) -> None:
+    r = rerun(read_log(recorded))
+    assert r.cycles == r.logged == CYCLES
+    assert r.max_abs_du == 0.0
+
+
+def test_cli_plot_csv_rerun(
+    recorded: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    png, out = tmp_path / "run.png", tmp_path / "csv"
+    args = _parser().parse_args(
+        ["replay", str(recorded), "--plot", str(png), "--csv", str(out), "--rerun"]
+    )
+    assert args.func(args) == 0
+    text = capsys.readouterr().out
+    assert "spsdc-ga" in text and "max |u - logged u| = 0 N m" in text
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with (out / "joint_state.csv").open() as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["t", "cycle", "q_0", "q_1", "q_d_0", "q_d_1", "q_err_0", "q_err_1"]
+    assert len(rows) == CYCLES + 1 and rows[1][1] == "0"
+    with (out / "control.csv").open() as fh:
+        head, first = next(csv.reader(fh)), next(csv.reader(fh))
+    assert "clamped_1" in head and first[head.index("clamped_1")] in ("0", "1")
+    events = (out / "events.csv").read_text().splitlines()
+    assert events[0] == "t,level,code,text" and events[1] == "1.0,info,MARK,half way"
+    assert {p.name for p in out.iterdir()} == {
+        "joint_state.csv",
+        "control.csv",
+        "estimator.csv",
+        "timing.csv",
+        "events.csv",
+    }
+
+
+def test_csv_folder_unwritable_is_a_log_error(recorded: Path, tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(LogError, match="cannot create the CSV folder"):
+        write_csv(read_log(recorded), blocker / "csv")
+
+
+def test_plot_unwritable_is_a_log_error(recorded: Path, tmp_path: Path) -> None:
+    with pytest.raises(LogError):
+        plot(read_log(recorded), tmp_path / "missing" / "run.png")
+
+
+def test_publish_options_need_publish(recorded: Path) -> None:
+    args = _parser().parse_args(["replay", str(recorded), "--rate", "2"])
+    with pytest.raises(ConfigError, match="--publish"):
+        args.func(args)
+
+
+@pytest.mark.zenoh
+def test_publish_window_on_replay_keys(recorded: Path) -> None:
+    port = free_port()
+    listener = TelemetryConfig(rig=RIG, listen=(endpoint(port),))
+    got: list[tuple[str, dict[str, Any]]] = []
+    lock = threading.Lock()
+
+    def on_sample(s: Any) -> None:
+        with lock:
+            got.append((str(s.key_expr), json.loads(s.payload.to_bytes())))
+
+    session = open_session(listener)
+    try:
+        with session.declare_subscriber(f"hil/{RIG}/replay/**", on_sample):
+            replayer = TelemetryConfig(listen=(), connect=(endpoint(port),))
+            count = publish(read_log(recorded), replayer, rate=20.0, start=0.5, end=1.0)
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                with lock:
+                    if len(got) >= count:
+                        break
+                time.sleep(0.05)
+    finally:
+        session.close()
+    assert count == 4 * 201 + 1  # cycles 200..400 on each per-cycle topic, plus the event
+    assert 0 < len(got) <= count
+    assert {k for k, _ in got} <= {
+        f"hil/{RIG}/replay/{t}" for t in ("joint_state", "control", "estimator", "timing", "events")
+    }
+    assert all(0.5 <= m["t"] <= 1.0 for _, m in got)
+
+
+def test_truncated_log_reads_up_to_the_tear_and_recovers(recorded: Path, tmp_path: Path) -> None:
+    data = recorded.read_bytes()
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[: len(data) * 2 // 3])
+    log = read_log(torn)
+    assert not log.complete and log.metadata and log.attachments
+    n = len(log.messages("/joint_state"))
+    assert 0 < n < CYCLES
+    fixed = tmp_path / "fixed.mcap"
+    recover(torn, fixed)
+    again = read_log(fixed)
+    assert again.complete and again.topics == log.topics
+    r = rerun(again)
+    assert r.max_abs_du == 0.0 and r.cycles >= n - 1
+
+
+def test_cli_recover_writes_a_sibling(
+    recorded: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(recorded.read_bytes()[:-100])
+    args = _parser().parse_args(["replay", str(torn), "--recover"])
+    assert args.func(args) == 0
+    assert "recovered" in capsys.readouterr().out
+    assert read_log(tmp_path / "torn.recovered.mcap").complete
+
+
+@pytest.mark.parametrize("content", [None, b"", b"not an mcap file at all", b"\x89MCAP0\r\n"])
+def test_bad_files_are_one_line_log_errors(tmp_path: Path, content: bytes | None) -> None:
+    path = tmp_path / "x.mcap"
+    if content is not None:
+        path.write_bytes(content)
+    with pytest.raises(LogError) as exc:
+        read_log(path)
+    assert "\n" not in str(exc.value) and str(path) in str(exc.value)
+    with pytest.raises(LogError):
+        recover(path, tmp_path / "y.mcap")
+    assert not (tmp_path / "y.mcap").exists()
+
+
+def test_foreign_mcap_without_run_metadata(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "foreign.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        w.finish()
+    with pytest.raises(LogError, match="no 'run' metadata"):
+        to_trajectory(read_log(path))
