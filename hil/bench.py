@@ -1,21 +1,29 @@
 """``hil bench``: timing figures of the whole stack on this machine (printed, never asserted).
 
-Real-time: the demo rig (loop + simulated drives + plant, virtual bus) at a
-given rate, measuring each cycle's start against its absolute deadline
-(jitter), SYNC-to-last-torque-frame latency, missed deadlines and the loop
-thread's CPU share. Lockstep: the paper's experiment through the same stack
-as fast as it goes (real-time factor).
+In one run: a bare timing loop (the machine's floor: the same sleep-then-spin on
+absolute deadlines, doing nothing), the full stack (loop + simulated drives +
+plant on the virtual bus, telemetry and recording off, then on), ``cyclictest``
+when it is installed, and the lockstep real-time factor of the paper's
+experiment. Jitter is each cycle's start against its absolute deadline.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
+import re
+import shutil
+import subprocess
+import threading
 import time
+from array import array
 from pathlib import Path
 from typing import Any
 
+from .clock import MonotonicClock
+from .realtime import GcPause, RealtimeConfig, apply_process, apply_thread, rt_on
 from .rig import run
 from .runconfig import RunConfig, load_run_config
 
@@ -29,6 +37,73 @@ def percentiles(values: Any, n: int) -> dict[str, float]:
     return {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": float(data[-1])}
 
 
+def bare_loop(rate_hz: float, duration_s: float, rt: RealtimeConfig, spin_s: float) -> dict:
+    """The floor: a thread that only wakes on absolute deadlines, with the loop's options."""
+    period = 1.0 / rate_hz
+    n = round(duration_s * rate_hz)
+    lateness = array("d", bytes(8 * n))
+    warnings: list[str] = []
+
+    def body() -> None:
+        warnings.extend(apply_thread(rt.priority, rt.cpu, "bare loop"))
+        clock = MonotonicClock(spin_s)
+        t0 = clock.now()
+        slot = 0
+        for k in range(n):
+            target = t0 + slot * period
+            clock.sleep_until(target)
+            late = clock.now() - target
+            lateness[k] = late * 1e6
+            slot += 1 + int(late // period)  # same skip rule as the control loop
+
+    th = threading.Thread(target=body, name="bare-loop")
+    with GcPause(rt.gc_freeze):
+        th.start()
+        th.join()
+    missed = sum(1 for v in lateness if v >= period * 1e6)
+    return {"jitter_us": percentiles(lateness, n), "missed": missed, "warnings": warnings}
+
+
+def cyclictest(rate_hz: float, duration_s: float, rt: RealtimeConfig) -> dict | None:
+    """``cyclictest`` from rt-tests, if installed: the kernel's own floor, in µs."""
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        return None
+    interval = round(1e6 / rate_hz)
+    loops = round(duration_s * rate_hz)
+    cmd = [exe, "-q", f"-i{interval}", f"-l{loops}", "-h400"]
+    if rt.mlockall:
+        cmd.append("-m")
+    if rt.priority:
+        cmd.append(f"-p{rt.priority}")
+    if rt.cpu is not None:
+        cmd.append(f"-a{rt.cpu}")
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 30).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    # With -h: "# Histogram" lines "latency count", then "# Max Latencies: 00042".
+    counts: list[tuple[int, int]] = []
+    for line in out.splitlines():
+        m = re.match(r"^(\d+)\s+(\d+)", line)
+        if m:
+            counts.append((int(m.group(1)), int(m.group(2))))
+    mx = re.search(r"# Max Latencies:\s+(\d+)", out)
+    if not counts or mx is None:
+        return None
+    total = sum(c for _, c in counts)
+
+    def q(p: float) -> float:
+        acc = 0
+        for lat, c in counts:
+            acc += c
+            if acc >= p * total:
+                return float(lat)
+        return float(counts[-1][0])
+
+    return {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": float(mx.group(1))}
+
+
 def bench_realtime(
     cfg: RunConfig, rate_hz: float, duration_s: float, record: bool
 ) -> dict[str, Any]:
@@ -37,17 +112,14 @@ def bench_realtime(
         run={"period_s": period, "duration_s": duration_s, "lockstep": False},
         log={"enabled": record},
         telemetry={"enabled": record},
+        bus={"channel": f"hil-bench-{time.monotonic_ns()}"},
     )
     history = round(duration_s * rate_hz) + 16
-    captured: dict[str, Any] = {}
 
     def grow(loop: Any) -> None:
-        from array import array
-
         loop.history = history
         for name in ("lateness_us", "latency_us", "compute_us"):
             setattr(loop.stats, name, array("d", bytes(8 * history)))
-        captured["loop"] = loop
 
     with open(os.devnull, "w") as quiet:
         report = run(cfg, with_sim=True, quiet=True, record=record, on_loop=grow, out=quiet)
@@ -55,15 +127,13 @@ def bench_realtime(
     n = s.cycles
     lat = percentiles(s.latency_us, n)
     return {
-        "rate_hz": rate_hz,
-        "duration_s": duration_s,
         "cycles": n,
         "jitter_us": percentiles(s.lateness_us, n),
         "missed": s.missed,
         "stale": s.stale_cycles,
         "latency_us": {"p50": lat["p50"], "p99": lat["p99"]},
         "compute_us": percentiles(s.compute_us, n),
-        "cpu_share": s.cpu_s / max(duration_s, 1e-9),
+        "cpu_share": s.cpu_s / max(n * period, 1e-9),
         "dropped_records": int(report.telemetry.get("dropped", 0)) if record else 0,
         "fault": s.fault,
     }
@@ -74,6 +144,7 @@ def bench_lockstep(cfg: RunConfig, duration_s: float = 10.0) -> float:
         run={"lockstep": True, "duration_s": duration_s},
         log={"enabled": False},
         telemetry={"enabled": False},
+        bus={"channel": f"hil-bench-lockstep-{time.monotonic_ns()}"},
     )
     t0 = time.perf_counter()
     with open(os.devnull, "w") as quiet:
@@ -81,31 +152,79 @@ def bench_lockstep(cfg: RunConfig, duration_s: float = 10.0) -> float:
     return duration_s / (time.perf_counter() - t0)
 
 
+def _ratio(a: float, b: float) -> float | None:
+    return a / b if b > 0 else None
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     cfg = load_run_config(args.config)
-    cfg = cfg.with_overrides(bus={"channel": f"hil-bench-{time.monotonic_ns()}"})
-    result = bench_realtime(cfg, args.rate, args.duration, record=args.record)
-    result["lockstep_rtf"] = bench_lockstep(cfg)
+    if args.rt:
+        cfg = dataclasses.replace(cfg, realtime=rt_on(cfg.realtime))
+    rt = cfg.realtime
+    warnings = apply_process(rt)
+    bare = bare_loop(args.rate, args.duration, rt, cfg.run.spin_s)
+    warnings += bare.pop("warnings")
+    modes = (
+        {"off": False, "on": True} if args.record == "both" else {args.record: args.record == "on"}
+    )
+    stacks = {
+        name: bench_realtime(cfg, args.rate, args.duration, rec) for name, rec in modes.items()
+    }
+    main = stacks.get("on") or stacks["off"]
+    result: dict[str, Any] = {
+        "rate_hz": args.rate,
+        "duration_s": args.duration,
+        **{k: main[k] for k in ("jitter_us", "missed", "latency_us", "cpu_share")},
+        "lockstep_rtf": bench_lockstep(cfg),
+        "bare_jitter_us": bare["jitter_us"],
+        "bare_missed": bare["missed"],
+        "recording": "on" if "on" in stacks else "off",
+        "stacks": stacks,
+        "rt": args.rt,
+        "warnings": warnings,
+    }
+    ct = cyclictest(args.rate, min(args.duration, 30.0), rt) if not args.no_cyclictest else None
+    if ct is not None:
+        result["cyclictest_us"] = ct
     if args.json:
         print(json.dumps(result))
         return 0
-    j, lt = result["jitter_us"], result["latency_us"]
     print(
-        f"real time on the virtual bus with the plant, {args.rate:g} Hz for {args.duration:g} s"
-        f" (telemetry and recording {'on' if args.record else 'off'}):"
+        f"{args.rate:g} Hz for {args.duration:g} s on {os.cpu_count()} CPUs"
+        f"{' with --rt' if args.rt else ''}; jitter = cycle start minus its deadline, in us"
     )
+    for w in warnings:
+        print(f"  warning: {w}")
+    head = f"  {'':34} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'missed':>7}  p99/bare"
+    print(head)
+    bp99 = bare["jitter_us"]["p99"]
+
+    def row(label: str, j: dict[str, float], missed: Any) -> None:
+        r = _ratio(j["p99"], bp99)
+        print(
+            f"  {label:34} {j['p50']:8.1f} {j['p99']:8.1f} {j['p999']:8.1f} {j['max']:8.1f} "
+            f"{missed!s:>7}  {'' if r is None else f'{r:6.2f}x'}"
+        )
+
+    if ct is not None:
+        row("cyclictest (kernel floor)", ct, "-")
+    row("bare timing loop (floor)", bare["jitter_us"], bare["missed"])
+    for name, st in stacks.items():
+        row(f"full stack, telemetry+log {name}", st["jitter_us"], st["missed"])
+    for name, st in stacks.items():
+        lt = st["latency_us"]
+        print(
+            f"  telemetry+log {name}: SYNC-to-torque p50 {lt['p50']:.1f} p99 {lt['p99']:.1f} us;"
+            f" loop CPU {100 * st['cpu_share']:.1f} % of a core; stale {st['stale']}; "
+            f"dropped records {st['dropped_records']}"
+            + (f"; FAULT {st['fault']}" if st["fault"] else "")
+        )
+    if "off" in stacks and "on" in stacks:
+        r = _ratio(stacks["on"]["jitter_us"]["p99"], stacks["off"]["jitter_us"]["p99"])
+        if r is not None:
+            print(f"  p99 jitter with telemetry+log on / off: {r:.2f}x")
     print(
-        f"  period jitter   p50 {j['p50']:8.1f}  p99 {j['p99']:8.1f}  p99.9 {j['p999']:8.1f}  "
-        f"max {j['max']:8.1f} us"
-    )
-    print(
-        f"  missed deadlines {result['missed']} of {result['cycles']} cycles; "
-        f"stale {result['stale']}"
-    )
-    print(f"  SYNC-to-torque  p50 {lt['p50']:8.1f}  p99 {lt['p99']:8.1f} us")
-    print(f"  loop CPU share  {100 * result['cpu_share']:.1f} % of one core")
-    print(
-        f"lockstep: {result['lockstep_rtf']:.1f}x real time (paper's experiment, whole CAN stack)"
+        f"  lockstep: {result['lockstep_rtf']:.1f}x real time (paper's experiment, whole CAN stack)"
     )
     return 0
 
@@ -116,5 +235,12 @@ def add_bench_parser(sub: Any) -> None:
     p.add_argument("--rate", type=float, default=400.0)
     p.add_argument("--duration", type=float, default=10.0)
     p.add_argument("--json", action="store_true")
-    p.add_argument("--record", action="store_true", help="telemetry and MCAP recording on")
+    p.add_argument(
+        "--record",
+        choices=("off", "on", "both"),
+        default="both",
+        help="telemetry and MCAP recording (default: both, one after the other)",
+    )
+    p.add_argument("--rt", action="store_true", help="real-time options on (see [realtime])")
+    p.add_argument("--no-cyclictest", action="store_true")
     p.set_defaults(func=cmd_bench)

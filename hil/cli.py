@@ -99,6 +99,10 @@ def _run_config(args: argparse.Namespace, default: Path | None = None) -> RunCon
     telemetry: dict[str, object] = {}
     if getattr(args, "no_telemetry", False):
         telemetry["enabled"] = False
+    if getattr(args, "rt", False):
+        from .realtime import rt_on
+
+        cfg = dataclasses.replace(cfg, realtime=rt_on(cfg.realtime))
     if getattr(args, "controller", None) is not None:
         from .config import load_controller
 
@@ -194,6 +198,11 @@ def _add_run_options(p: argparse.ArgumentParser, config_required: bool) -> None:
     p.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
     p.add_argument("--no-telemetry", action="store_true", help="do not publish on Zenoh")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument(
+        "--rt",
+        action="store_true",
+        help="real-time options: SCHED_FIFO, CPU pinning, mlockall, no GC (warns if refused)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -32,6 +32,7 @@ from .drives.default import HilProtocolIO
 from .errors import ConfigError, FaultError
 from .loop import ControlLoop, LoopStats, LoopTiming
 from .model import make_model
+from .realtime import GcPause, apply_process, apply_thread
 from .record import LoopState
 from .runconfig import RunConfig
 from .safety import Safety
@@ -160,6 +161,11 @@ def _signals_stop(stop: Callable[[], None]) -> Iterator[None]:
             signal.signal(s, h)
 
 
+def _sim_body(node: Any, cfg: RunConfig, warnings: list[str]) -> None:
+    warnings += apply_thread(cfg.realtime.sim_priority, cfg.realtime.sim_cpu, "drive node thread")
+    node.run()
+
+
 def preflight(cfg: RunConfig) -> list[str]:
     """Refuse what must not start; return warnings for what may (e.g. ε > ε_M)."""
     report = check(cfg.robot, cfg.gains)
@@ -179,7 +185,7 @@ def run(
 ) -> RunReport:
     """Start everything, run the loop in its own thread, shut down cleanly whatever happens."""
     out = out or sys.stdout
-    warnings = preflight(cfg)
+    warnings = preflight(cfg) + apply_process(cfg.realtime)
     lockstep = cfg.run.lockstep
     model = make_model(cfg.robot)
     controller = make_controller(model, cfg.gains, cfg.run.period_s, cfg.q_d)
@@ -234,7 +240,9 @@ def run(
             if inline:
                 node.attach_inline()
             else:
-                sim_thread = threading.Thread(target=node.run, name="firmware-sim", daemon=True)
+                sim_thread = threading.Thread(
+                    target=_sim_body, args=(node, cfg, warnings), name="firmware-sim", daemon=True
+                )
                 sim_thread.start()
         io = make_io(cfg, bus)
         io.startup(cfg.run.startup_timeout_s, enable=not cfg.run.dry_run)
@@ -253,15 +261,19 @@ def run(
         printer = StatusPrinter(loop, out, cfg.run.status_period_s, quiet)
         result: dict[str, BaseException] = {}
 
+        rt = cfg.realtime
+
         def body() -> None:
             assert loop is not None
             try:
+                for w in apply_thread(rt.priority, rt.cpu, "loop thread"):
+                    loop.event(0.0, "warning", "realtime", w)
                 loop.run(cfg.run.duration_s or None)
             except BaseException as exc:  # surfaced to the main thread below
                 result["error"] = exc
 
         worker = threading.Thread(target=body, name="control-loop")
-        with _signals_stop(loop.stop):
+        with _signals_stop(loop.stop), GcPause(rt.gc_freeze):
             worker.start()
             while worker.is_alive():
                 worker.join(cfg.run.status_period_s)

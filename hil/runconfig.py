@@ -28,6 +28,7 @@ from .config import (
     require,
 )
 from .errors import ConfigError
+from .realtime import RealtimeConfig
 from .safety import SafetyConfig
 from .telemetry.config import LogConfig, TelemetryConfig
 from .wire import WireConfig
@@ -92,6 +93,7 @@ class RunConfig:
     sim: SimConfig
     telemetry: TelemetryConfig
     log: LogConfig
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     files: tuple[Path, ...] = field(default=())
 
     @property
@@ -120,6 +122,7 @@ class RunConfig:
                 "sim",
                 "telemetry",
                 "log",
+                "realtime",
             )
         } | {
             "q_d": list(self.q_d),
@@ -149,6 +152,7 @@ _SECTIONS: dict[str, type] = {
     "sim": SimConfig,
     "telemetry": TelemetryConfig,
     "log": LogConfig,
+    "realtime": RealtimeConfig,
 }
 
 
