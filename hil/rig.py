@@ -29,7 +29,7 @@ from .clock import Clock, ManualClock, MonotonicClock
 from .controllers import make_controller
 from .drives.base import JointIO
 from .drives.default import HilProtocolIO
-from .errors import ConfigError, FaultError
+from .errors import ConfigError, FaultError, StartupError
 from .loop import ControlLoop, LoopStats, LoopTiming
 from .model import make_model
 from .realtime import GcPause, apply_process, apply_thread
@@ -43,6 +43,10 @@ from .wire import Codec
 def make_io(cfg: RunConfig, bus: Any) -> JointIO:
     if cfg.run.profile == "hil":
         return HilProtocolIO(bus, Codec(cfg.protocol))
+    if cfg.run.profile == "cia402":
+        from .drives.cia402 import make_cia402_io
+
+        return make_cia402_io(cfg, bus)
     raise ConfigError(f"{cfg.path}: drive profile {cfg.run.profile!r} is not available")
 
 
@@ -161,6 +165,17 @@ def _signals_stop(stop: Callable[[], None]) -> Iterator[None]:
             signal.signal(s, h)
 
 
+def check_start_position(cfg: RunConfig, q: list[float]) -> None:
+    """Enabling is refused unless every joint is inside its soft limits."""
+    for i, (v, (lo, hi)) in enumerate(zip(q, cfg.safety.soft_limits_deg)):
+        deg = math.degrees(v)
+        if not lo <= deg <= hi:
+            raise StartupError(
+                f"joint {i + 1} is at {deg:.2f} deg, outside its soft limits [{lo:g}, {hi:g}] deg:"
+                " move it inside by hand (drives stay disabled) or widen safety.soft_limits_deg"
+            )
+
+
 def _sim_body(node: Any, cfg: RunConfig, warnings: list[str]) -> None:
     warnings += apply_thread(cfg.realtime.sim_priority, cfg.realtime.sim_cpu, "drive node thread")
     node.run()
@@ -245,7 +260,10 @@ def run(
                 )
                 sim_thread.start()
         io = make_io(cfg, bus)
-        io.startup(cfg.run.startup_timeout_s, enable=not cfg.run.dry_run)
+        io.startup(cfg.run.startup_timeout_s, enable=False)
+        check_start_position(cfg, io.q)
+        if not cfg.run.dry_run:
+            io.enable(cfg.run.startup_timeout_s)
         loop = ControlLoop(
             controller,
             io,

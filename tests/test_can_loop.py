@@ -227,3 +227,32 @@ def test_experiment_configs_agree_with_the_demo():
     assert cfg.robot == exp.robot
     assert cfg.q_d == pytest.approx(exp.q_d)
     assert cfg.run.period_s == exp.period_s
+
+
+def test_enable_is_refused_outside_the_soft_limits():
+    from hil.errors import StartupError
+
+    cfg = demo_config(sim={"q0_deg": (-175.0, 0.0)})
+    tap = WireTap(cfg)
+    try:
+        with pytest.raises(StartupError, match=r"joint 1 is at -175.00 deg, outside"):
+            run(cfg, with_sim=True, quiet=True, record=False)
+    finally:
+        tap.close()
+    assert tap.torques() == []
+    assert not any(m.arbitration_id == 0x000 and m.data[0] == 1 for m in tap.frames)  # no ENABLE
+
+
+def test_dry_run_sends_no_torque_and_never_enables():
+    cfg = demo_config(run={"duration_s": 0.5, "dry_run": True})
+    tap = WireTap(cfg)
+    try:
+        rep, rec = run_recorded(cfg)
+    finally:
+        tap.close()
+    assert rep.stats.cycles == 200
+    assert tap.torques() == []
+    assert not any(m.arbitration_id == 0x000 and m.data[0] == 1 for m in tap.frames)
+    assert np.all(rec["tau"] == 0.0)
+    assert np.abs(rec["u"]).max() > 1.0  # u is computed and logged all the same
+    assert np.all(rec["state"] == 4)  # LoopState.DRY_RUN
