@@ -16,6 +16,8 @@ from .plant import Arm2DofPlant, Plant
 if TYPE_CHECKING:
     from hil.runconfig import RunConfig
 
+    from .cia402_node import Cia402SimNode
+
 
 class _Plugin:
     def make_plant(self, robot: RobotConfig) -> Plant:
@@ -23,11 +25,17 @@ class _Plugin:
             raise ValueError(f"no simulated plant for robot model {robot.model!r}")
         return Arm2DofPlant(robot.plant, robot.torque_bounds)
 
-    def make_node(self, cfg: RunConfig, bus: can.BusABC, lockstep: bool | None = None) -> SimNode:
+    def make_node(
+        self, cfg: RunConfig, bus: can.BusABC, lockstep: bool | None = None
+    ) -> SimNode | Cia402SimNode:
         plant = self.make_plant(cfg.robot)
         plant.reset([math.radians(v) for v in cfg.sim.q0_deg])
         if lockstep is None:
             lockstep = cfg.sim.time_mode == "lockstep"
+        if cfg.run.profile == "cia402":
+            from .cia402_node import make_cia402_node
+
+            return make_cia402_node(cfg, bus, plant, lockstep)
         return SimNode(
             bus,
             Codec(cfg.protocol),

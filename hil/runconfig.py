@@ -27,6 +27,7 @@ from .config import (
     read_toml,
     require,
 )
+from .drives.cia402_config import Cia402Config
 from .errors import ConfigError
 from .realtime import RealtimeConfig
 from .safety import SafetyConfig
@@ -94,6 +95,7 @@ class RunConfig:
     telemetry: TelemetryConfig
     log: LogConfig
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    cia402: Cia402Config = field(default_factory=Cia402Config)
     files: tuple[Path, ...] = field(default=())
 
     @property
@@ -123,6 +125,7 @@ class RunConfig:
                 "telemetry",
                 "log",
                 "realtime",
+                "cia402",
             )
         } | {
             "q_d": list(self.q_d),
@@ -153,6 +156,7 @@ _SECTIONS: dict[str, type] = {
     "telemetry": TelemetryConfig,
     "log": LogConfig,
     "realtime": RealtimeConfig,
+    "cia402": Cia402Config,
 }
 
 

@@ -1,0 +1,810 @@
+"""CANopen CiA 402 drives in cyclic synchronous torque mode (CST, mode 10) as a drive profile.
+
+Two paths, by design:
+
+* Start-up, enable, disable and reset are SDO and NMT through the ``canopen``
+  library: one :class:`canopen.RemoteNode` per joint with the EDS's object
+  dictionary, on a :class:`canopen.Network` attached to the loop's python-can
+  bus. A :class:`can.Notifier` feeds that network only while such an exchange
+  runs (:meth:`Cia402IO._session`), because canopen's SDO client waits for a
+  reader thread.
+* The cycle does not touch canopen: the loop's own thread sends SYNC (0x080,
+  no counter byte) and RPDO1 (target torque 0x6071 int16 per mille of rated
+  torque + controlword 0x6040) from preallocated frames, and decodes TPDO1
+  (position actual value 0x6064 int32 + statusword 0x6041), EMCY and heartbeat
+  from the raw frames it receives itself. canopen's PDO callbacks would run in
+  the notifier's thread and decode through its variable objects: measured
+  5.2 us per TPDO (notify + two ``.raw``) against 0.4 us for this profile's
+  whole dispatch of one, so they are not used for the hot path.
+
+A TPDO carries no cycle number: a position answers the SYNC it follows. Frames
+still queued when the next cycle begins are drained first and counted stale.
+The host is the heartbeat consumer (canopen has none): a drive whose heartbeat
+is older than ``heartbeat_timeout_s`` is a DRIVE_TIMEOUT fault; a drive that
+leaves NMT OPERATIONAL or Operation Enabled, reports FAULT in its statusword
+or sends an EMCY is a DRIVE_FAULT with its error code.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import struct
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import can
+import canopen
+from canopen.emcy import EmcyError
+from canopen.nmt import NMT_STATES
+
+from ..errors import ConfigError, StartupError
+from ..wire import DriveState
+from .base import DriveFault, JointIO
+from .cia402_config import Cia402Config
+
+if TYPE_CHECKING:
+    from ..runconfig import RunConfig
+
+# canopen logs an SDO timeout's abort as an error; with no logging configured Python would
+# print it next to our one-line StartupError. Configured logging still gets it.
+logging.getLogger("canopen").addHandler(logging.NullHandler())
+
+# ---------------------------------------------------------------------------- CiA 301 / 402
+
+SYNC_ID = 0x080
+TPDO1_BASE = 0x180
+RPDO1_BASE = 0x200
+EMCY_BASE = 0x080
+SDO_TX_BASE = 0x580  # drive -> host
+SDO_RX_BASE = 0x600  # host -> drive
+HEARTBEAT_BASE = 0x700
+PDO_NOT_VALID = 1 << 31
+
+NMT_START = 0x01
+NMT_PRE_OPERATIONAL = 0x80
+NMT_BOOTUP = 0
+NMT_OPERATIONAL = 5
+NMT_PREOP_STATE = 127
+
+OD_DEVICE_TYPE = 0x1000
+OD_CYCLE_PERIOD = 0x1006
+OD_HEARTBEAT_TIME = 0x1017
+OD_ABORT_CONNECTION = 0x6007
+OD_ERROR_CODE = 0x603F
+OD_CONTROLWORD = 0x6040
+OD_STATUSWORD = 0x6041
+OD_QUICK_STOP_OPTION = 0x605A
+OD_MODE = 0x6060
+OD_MODE_DISPLAY = 0x6061
+OD_POSITION = 0x6064
+OD_TARGET_TORQUE = 0x6071
+OD_MAX_TORQUE = 0x6072
+OD_RATED_TORQUE = 0x6076
+OD_TORQUE_ACTUAL = 0x6077
+OD_SUPPORTED_MODES = 0x6502
+REQUIRED_OBJECTS = (
+    OD_CONTROLWORD,
+    OD_STATUSWORD,
+    OD_MODE,
+    OD_POSITION,
+    OD_TARGET_TORQUE,
+    OD_MAX_TORQUE,
+    OD_RATED_TORQUE,
+    0x1400,
+    0x1600,
+    0x1800,
+    0x1A00,
+)
+
+MODE_CST = 10  # cyclic synchronous torque
+SUPPORTS_CST = 1 << 9  # 0x6502 bit 9
+DEVICE_PROFILE_402 = 402
+
+CW_DISABLE_VOLTAGE = 0x0000
+CW_QUICK_STOP = 0x0002
+CW_SHUTDOWN = 0x0006
+CW_SWITCH_ON = 0x0007  # also "disable operation" from Operation Enabled
+CW_ENABLE_OPERATION = 0x000F
+CW_FAULT_RESET = 0x0080  # a rising edge of bit 7
+
+EMCY_NO_ERROR = 0x0000
+EMCY_COMM_TIMEOUT = 0x8130  # life guard / heartbeat / communication timeout
+EMCY_INTERNAL = 0x6100
+
+SW_REMOTE = 0x0200
+SW_FOLLOWS_COMMAND = 0x1000  # bit 12 in the cyclic synchronous modes
+SW_INTERNAL_LIMIT = 0x0800
+
+
+class Cia402State(enum.Enum):
+    """The CiA 402 power state machine's states: (statusword mask, value, canonical word)."""
+
+    NOT_READY_TO_SWITCH_ON = (0x4F, 0x00, 0x0000)
+    SWITCH_ON_DISABLED = (0x4F, 0x40, 0x0040)
+    READY_TO_SWITCH_ON = (0x6F, 0x21, 0x0031)
+    SWITCHED_ON = (0x6F, 0x23, 0x0033)
+    OPERATION_ENABLED = (0x6F, 0x27, 0x0037)
+    QUICK_STOP_ACTIVE = (0x6F, 0x07, 0x0017)
+    FAULT_REACTION_ACTIVE = (0x4F, 0x0F, 0x001F)
+    FAULT = (0x4F, 0x08, 0x0008)
+
+    @property
+    def statusword(self) -> int:
+        """The state's bits 0-6 as a drive reports them (voltage enabled where it applies)."""
+        return self.value[2]
+
+
+_FAULTY = (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE)
+
+
+def decode_statusword(sw: int) -> Cia402State | None:
+    """The state a statusword reports, or None if its bits match none (not a 402 drive)."""
+    for st in Cia402State:
+        mask, value, _ = st.value
+        if sw & mask == value:
+            return st
+    return None
+
+
+#: The generic vocabulary the loop and the CLI use.
+GENERIC_STATE = {
+    Cia402State.NOT_READY_TO_SWITCH_ON: DriveState.BOOT,
+    Cia402State.SWITCH_ON_DISABLED: DriveState.DISABLED,
+    Cia402State.READY_TO_SWITCH_ON: DriveState.DISABLED,
+    Cia402State.SWITCHED_ON: DriveState.DISABLED,
+    Cia402State.OPERATION_ENABLED: DriveState.ENABLED,
+    Cia402State.QUICK_STOP_ACTIVE: DriveState.DISABLED,
+    Cia402State.FAULT_REACTION_ACTIVE: DriveState.FAULT,
+    Cia402State.FAULT: DriveState.FAULT,
+}
+
+#: Towards Operation Enabled: the controlword that leaves each state (None: wait).
+_ENABLE_STEP = {
+    Cia402State.NOT_READY_TO_SWITCH_ON: None,
+    Cia402State.SWITCH_ON_DISABLED: CW_SHUTDOWN,
+    Cia402State.READY_TO_SWITCH_ON: CW_SWITCH_ON,
+    Cia402State.SWITCHED_ON: CW_ENABLE_OPERATION,
+    Cia402State.QUICK_STOP_ACTIVE: CW_DISABLE_VOLTAGE,
+}
+
+
+def emcy_text(code: int) -> str:
+    desc = EmcyError(code, 0, b"", 0.0).get_desc()
+    return f"{code:#06x} ({desc})" if desc else f"{code:#06x}"
+
+
+# ---------------------------------------------------------------------------- the profile
+
+_TPDO, _EMCY, _HEARTBEAT, _SDO, _HOST = range(5)
+_SDO_ERRORS: tuple[type[BaseException], ...] = (
+    canopen.SdoCommunicationError,
+    canopen.SdoAbortedError,
+    can.CanError,
+    OSError,
+)
+
+
+class Cia402IO(JointIO):
+    """Joint ``i`` is the CiA 402 drive ``cfg.node_ids[i]``; see the module docstring."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        cfg: Cia402Config,
+        eds: Path,
+        tau_max: Sequence[float],
+        period_s: float,
+    ) -> None:
+        super().__init__(bus, len(cfg.node_ids))
+        if len(tau_max) != self.n:
+            raise ConfigError(f"cia402: {self.n} drives but {len(tau_max)} tau_max entries")
+        if not eds.is_file():
+            raise ConfigError(f"{eds}: EDS file not found (cia402.eds)")
+        self.cfg = cfg
+        self.nodes = list(cfg.node_ids)
+        self.tau_max = [float(t) for t in tau_max]
+        self.period_s = period_s
+        self.network = canopen.Network()
+        self.network.bus = bus
+        self.remote: list[canopen.RemoteNode] = []
+        for nid in self.nodes:
+            try:
+                od = canopen.import_od(str(eds), nid)
+            except Exception as exc:  # configparser and value errors of a broken file
+                raise ConfigError(f"{eds}: cannot load the EDS: {exc}") from None
+            missing = [f"{i:#06x}" for i in REQUIRED_OBJECTS if i not in od]
+            if missing:
+                raise ConfigError(f"{eds}: the EDS lacks {', '.join(missing)} (needed for CST)")
+            node = canopen.RemoteNode(nid, od)
+            node.sdo.RESPONSE_TIMEOUT = cfg.sdo_timeout_s
+            self.network.add_node(node)
+            self.remote.append(node)
+        self._route: dict[int, tuple[int, int]] = {SYNC_ID: (_HOST, -1), 0: (_HOST, -1)}
+        for j, nid in enumerate(self.nodes):
+            self._route[TPDO1_BASE + nid] = (_TPDO, j)
+            self._route[EMCY_BASE + nid] = (_EMCY, j)
+            self._route[HEARTBEAT_BASE + nid] = (_HEARTBEAT, j)
+            self._route[SDO_TX_BASE + nid] = (_SDO, j)
+            self._route[RPDO1_BASE + nid] = (_HOST, j)
+            self._route[SDO_RX_BASE + nid] = (_HOST, j)
+        n = self.n
+        self._rad_per_count = 2.0 * math.pi / cfg.counts_per_rev
+        self._lsb = [math.inf] * n  # N m per 0x6071 unit, from 0x6076 at start-up (inf: 0)
+        self._max_raw = [0] * n  # 0x6072, per mille of rated torque, <= tau_max
+        self._cw = [CW_DISABLE_VOLTAGE] * n  # the controlword every RPDO carries
+        self._sw = [-1] * n
+        self.state402: list[Cia402State | None] = [None] * n
+        self.nmt_state = [-1] * n
+        self._hb_last = [0.0] * n
+        self._hb_lost = [False] * n
+        self._hb_checked = 0.0
+        self._emcy_code = [0] * n
+        self._expect_enabled = False
+        self._running = False  # start-up done: faults now count
+        self._in_cycle = False
+        self._n_fresh = 0
+        self._notifier: can.Notifier | None = None
+        self._sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
+        self._rpdo = [
+            can.Message(arbitration_id=RPDO1_BASE + nid, is_extended_id=False, data=bytearray(4))
+            for nid in self.nodes
+        ]
+        self._pack_rpdo = struct.Struct("<hH").pack_into
+        self._unpack_tpdo = struct.Struct("<iH").unpack_from
+        self.counters.extra.update(duplicate_tpdo=0, emcy=0, heartbeats=0)
+
+    def _who(self, j: int) -> str:
+        return f"joint {j + 1} (node {self.nodes[j]})"
+
+    # ---------------------------------------------------------------- receive
+    def _dispatch(self, msg: can.Message) -> None:
+        self.counters.rx_frames += 1
+        if msg.is_error_frame:
+            self.error_frame(msg)
+            return
+        route = self._route.get(msg.arbitration_id)
+        if route is None or msg.is_extended_id or msg.is_remote_frame:
+            self.counters.foreign_frames += 1
+            return
+        kind, j = route
+        data = msg.data
+        if kind == _TPDO:
+            if len(data) != 6:
+                self.counters.bad_frames += 1
+                self.event("warning", "bad_frame", f"TPDO1 of {self._who(j)}: {len(data)} bytes")
+                return
+            counts, sw = self._unpack_tpdo(data)
+            if sw != self._sw[j]:
+                self._on_statusword(j, sw)
+            if not self._in_cycle:
+                self.counters.stale_frames += 1
+                return
+            if self.fresh[j]:
+                self.counters.extra["duplicate_tpdo"] += 1
+                return
+            self.fresh[j] = True
+            self._n_fresh += 1
+            self.q[j] = counts * self._rad_per_count
+        elif kind == _HEARTBEAT:
+            self._on_heartbeat(j, data)
+        elif kind == _EMCY:
+            self._on_emcy(j, data)
+        elif kind == _SDO:
+            if self._notifier is None:  # nobody asked: another master's SDO client?
+                self.counters.foreign_frames += 1
+        else:
+            self.counters.foreign_frames += 1
+            self.event(
+                "warning",
+                "foreign_master",
+                f"frame {msg.arbitration_id:#05x} that only a host sends: "
+                "is another master on the bus?",
+            )
+
+    def _note_statusword(self, j: int, sw: int) -> Cia402State | None:
+        self._sw[j] = sw
+        st = decode_statusword(sw)
+        self.state402[j] = st
+        self.drive_state[j] = DriveState.FAULT if st is None else GENERIC_STATE[st]
+        self.heard[j] = True
+        return st
+
+    def _on_statusword(self, j: int, sw: int) -> None:
+        st = self._note_statusword(j, sw)
+        if not self._running:
+            return
+        if st is None or st in _FAULTY:
+            code = self._emcy_code[j]
+            name = st.name if st is not None else "no CiA 402 state"
+            self._fail(
+                j,
+                code,
+                f"drive of {self._who(j)} is in {name} (statusword {sw:#06x}), "
+                f"error code {emcy_text(code)}",
+            )
+        elif self._expect_enabled and st is not Cia402State.OPERATION_ENABLED:
+            self._fail(
+                j,
+                0,
+                f"drive of {self._who(j)} left OPERATION_ENABLED: now {st.name} "
+                f"(statusword {sw:#06x})",
+            )
+
+    def _on_heartbeat(self, j: int, data: bytearray) -> None:
+        if len(data) != 1:
+            self.counters.bad_frames += 1
+            return
+        self.counters.extra["heartbeats"] += 1
+        self._hb_last[j] = time.monotonic()
+        self.heard[j] = True
+        state = data[0] & 0x7F
+        prev = self.nmt_state[j]
+        self.nmt_state[j] = state
+        if self._running and state != NMT_OPERATIONAL and state != prev:
+            what = (
+                "rebooted (boot-up message)"
+                if state == NMT_BOOTUP
+                else f"left NMT OPERATIONAL (now {NMT_STATES.get(state, state)})"
+            )
+            self._fail(j, 0, f"drive of {self._who(j)} {what}")
+
+    def _on_emcy(self, j: int, data: bytearray) -> None:
+        if len(data) < 2:
+            self.counters.bad_frames += 1
+            return
+        self.counters.extra["emcy"] += 1
+        code = data[0] | data[1] << 8
+        reg = data[2] if len(data) > 2 else 0
+        if code == EMCY_NO_ERROR:
+            self.event("info", "drive_fault_cleared", f"{self._who(j)}: EMCY error reset")
+            return
+        self._emcy_code[j] = code
+        st = self.state402[j]
+        text = f"drive of {self._who(j)} EMCY {emcy_text(code)}, error register {reg:#04x}" + (
+            f", state {st.name}" if st is not None else ""
+        )
+        self.event("error", "drive_emcy", text)
+        self._fail(j, code, text)
+
+    def _fail(self, j: int, code: int, text: str, state: DriveState = DriveState.FAULT) -> None:
+        """Latch the first drive fault (an EMCY's code may complete a statusword's fault)."""
+        f = self.drive_fault
+        if f is None or (f.joint == j and f.code == 0 and code and state is f.state):
+            self.drive_fault = DriveFault(j, self.nodes[j], state, code, text)
+        if f is not None:
+            return
+        self._expect_enabled = False
+        if self.cfg.quick_stop_on_fault and self._running:
+            others = [k for k in range(self.n) if k != j and self._cw[k] == CW_ENABLE_OPERATION]
+            if others:
+                self.quick_stop(others)
+                self.event(
+                    "warning",
+                    "quick_stop",
+                    f"quick stop sent to {', '.join(self._who(k) for k in others)}",
+                )
+
+    def receive(self, timeout_s: float) -> bool:
+        if self._notifier is not None:  # a session's reader thread dispatches for us
+            time.sleep(min(timeout_s, 0.001))
+            return False
+        msg = self.bus.recv(timeout=timeout_s)
+        if msg is None:
+            return False
+        self._dispatch(msg)
+        return True
+
+    # ---------------------------------------------------------------- cycle
+    def begin_cycle(self, cycle: int) -> None:
+        self._in_cycle = False
+        recv = self.bus.recv
+        msg = recv(0.0)
+        while msg is not None:  # what is still queued answers an older SYNC
+            self._dispatch(msg)
+            msg = recv(0.0)
+        fresh = self.fresh
+        for i in range(self.n):
+            fresh[i] = False
+        self._n_fresh = 0
+        if self._running:
+            now = time.monotonic()
+            limit = self.cfg.heartbeat_timeout_s
+            # Judge heartbeats only while we have been looking: after a stall of our own
+            # (scheduler, GC) the drives get one cycle for what they sent meanwhile.
+            if now - self._hb_checked < 0.5 * limit:
+                for j in range(self.n):
+                    if now - self._hb_last[j] > limit and not self._hb_lost[j]:
+                        self._heartbeat_lost(j, now - self._hb_last[j])
+            self._hb_checked = now
+        self._in_cycle = True
+        self.send(self._sync)
+
+    def _heartbeat_lost(self, j: int, age: float) -> None:
+        self._hb_lost[j] = True
+        text = (
+            f"no heartbeat from the drive of {self._who(j)} for {age:.2f} s "
+            f"(consumer timeout {self.cfg.heartbeat_timeout_s:g} s)"
+        )
+        self.event("error", "heartbeat_lost", text)
+        self._fail(j, EMCY_COMM_TIMEOUT, text, DriveState.TIMEOUT)
+
+    def collect(self, cycle: int, timeout_s: float) -> bool:
+        end = time.perf_counter() + timeout_s
+        recv = self.bus.recv
+        while self._n_fresh < self.n:
+            remaining = end - time.perf_counter()
+            if remaining <= 0:
+                return False
+            msg = recv(timeout=remaining)
+            if msg is not None:
+                self._dispatch(msg)
+        return True
+
+    def send_torques(self, tau: Sequence[float], cycle: int) -> None:
+        pack, cw, lsb, mx = self._pack_rpdo, self._cw, self._lsb, self._max_raw
+        for j in range(self.n):
+            x = tau[j] / lsb[j]
+            m = mx[j]
+            if not -m <= x <= m:  # also NaN: the safety layer never sends one, but 0 if so
+                x = m if x > 0 else (-m if x < 0 else 0)
+            msg = self._rpdo[j]
+            pack(msg.data, 0, round(x), cw[j])
+            self.send(msg)
+
+    def torque_lsb(self) -> list[float]:
+        """N m per unit of 0x6071 for each joint (rated torque / 1000), known after start-up."""
+        return list(self._lsb)
+
+    def quick_stop(self, joints: Sequence[int] | None = None) -> None:
+        """Controlword Quick Stop (torque zero on the drive's own ramp), sent at once by RPDO."""
+        for j in range(self.n) if joints is None else joints:
+            self._cw[j] = CW_QUICK_STOP
+            msg = self._rpdo[j]
+            self._pack_rpdo(msg.data, 0, 0, CW_QUICK_STOP)
+            self.send(msg)
+
+    # ---------------------------------------------------------------- SDO sessions
+    @contextmanager
+    def _session(self) -> Iterator[None]:
+        """canopen's SDO client needs a reader thread: run one for the duration."""
+        if self._notifier is not None:
+            yield
+            return
+
+        def listener(msg: can.Message) -> None:
+            try:
+                self._dispatch(msg)
+            except Exception as exc:  # never kill the reader thread
+                self.event("warning", "dispatch_error", f"{type(exc).__name__}: {exc}")
+
+        notifier = can.Notifier(self.bus, [*self.network.listeners, listener], timeout=0.005)
+        self._notifier = notifier
+        self.network.notifier = notifier
+        try:
+            yield
+        finally:
+            notifier.stop(timeout=1.0)
+            self.network.notifier = None
+            self._notifier = None
+
+    def _sdo(self, j: int, what: str, fn: Callable[[], Any]) -> Any:
+        try:
+            return fn()
+        except canopen.SdoCommunicationError as exc:
+            raise StartupError(
+                f"drive of {self._who(j)} is not answering: no SDO answer within "
+                f"{self.cfg.sdo_timeout_s:g} s {what} ({exc}); NMT state "
+                f"{self._nmt_text(j)}: is it powered, on this bus, with this node id?"
+            ) from None
+        except canopen.SdoAbortedError as exc:
+            raise StartupError(f"drive of {self._who(j)} refused {what}: {exc}") from None
+        except (can.CanError, OSError) as exc:
+            raise StartupError(f"CAN error {what} on {self._who(j)}: {exc}") from None
+
+    def _read(self, j: int, index: int, sub: int | None = None) -> int:
+        node = self.remote[j]
+        var = node.sdo[index] if sub is None else node.sdo[index][sub]
+        where = f"{index:#06x}" + ("" if sub is None else f":{sub:02x}")
+        return int(self._sdo(j, f"reading {where} ({var.od.name})", lambda: var.raw))
+
+    def _write(self, j: int, index: int, value: int, sub: int | None = None) -> None:
+        node = self.remote[j]
+        var = node.sdo[index] if sub is None else node.sdo[index][sub]
+        where = f"{index:#06x}" + ("" if sub is None else f":{sub:02x}")
+
+        def do() -> None:
+            var.raw = value
+
+        self._sdo(j, f"writing {value} to {where} ({var.od.name})", do)
+
+    def _nmt_text(self, j: int) -> str:
+        s = self.nmt_state[j]
+        return "unknown (no heartbeat)" if s < 0 else str(NMT_STATES.get(s, s))
+
+    def _read_state(self, j: int) -> tuple[int, Cia402State | None]:
+        sw = self._read(j, OD_STATUSWORD)
+        return sw, self._note_statusword(j, sw)
+
+    def _error_code(self, j: int) -> int:
+        if OD_ERROR_CODE in self.remote[j].object_dictionary:
+            try:
+                return self._read(j, OD_ERROR_CODE)
+            except StartupError:
+                pass
+        return self._emcy_code[j]
+
+    def _wait_state(
+        self, j: int, ok: Callable[[Cia402State | None], bool], timeout_s: float
+    ) -> tuple[int, Cia402State | None]:
+        end = time.monotonic() + timeout_s
+        while True:
+            sw, st = self._read_state(j)
+            if ok(st) or time.monotonic() > end:
+                return sw, st
+            time.sleep(0.001)
+
+    # ---------------------------------------------------------------- start-up
+    def startup(self, timeout_s: float, enable: bool) -> None:
+        self._running = False
+        with self._session():
+            self._wait_alive(timeout_s)
+            for j in range(self.n):
+                self._configure(j)
+            for j in range(self.n):
+                self.remote[j].nmt.send_command(NMT_START)
+            if not self.wait_until(
+                lambda: all(s == NMT_OPERATIONAL for s in self.nmt_state), timeout_s
+            ):
+                bad = [
+                    f"{self._who(j)}: {self._nmt_text(j)}"
+                    for j in range(self.n)
+                    if self.nmt_state[j] != NMT_OPERATIONAL
+                ]
+                raise StartupError(
+                    f"drives did not report NMT OPERATIONAL within {timeout_s:g} s: "
+                    + "; ".join(bad)
+                )
+            for j in range(self.n):
+                self.q[j] = self._read(j, OD_POSITION) * self._rad_per_count
+            if self.drive_fault is not None:
+                raise StartupError(f"drive fault during start-up: {self.drive_fault.text}")
+            if enable:
+                self.enable(timeout_s)
+        now = time.monotonic()
+        self._hb_last = [now] * self.n
+        self._running = True
+
+    def _wait_alive(self, timeout_s: float) -> None:
+        wait = min(timeout_s, max(self.cfg.heartbeat_timeout_s, 0.05))
+        self.wait_until(lambda: all(self.heard), wait)
+        for j in range(self.n):
+            if self.heard[j]:
+                continue
+            try:
+                self.remote[j].sdo[OD_DEVICE_TYPE].raw  # noqa: B018 - a probe
+            except _SDO_ERRORS as exc:
+                raise StartupError(
+                    f"drive of {self._who(j)} is not answering: no heartbeat within {wait:g} s "
+                    f"and no SDO answer within {self.cfg.sdo_timeout_s:g} s ({exc}); is it "
+                    f"powered, on this bus, with node id {self.nodes[j]} and the bus's bitrate?"
+                ) from None
+
+    def _configure(self, j: int) -> None:
+        """Pre-operational, refuse a drive that is not ready, then set it up for CST by SDO."""
+        node = self.remote[j]
+        od = node.object_dictionary
+        who = self._who(j)
+        node.nmt.send_command(NMT_PRE_OPERATIONAL)
+        sw, st = self._wait_state(
+            j, lambda s: s is not Cia402State.NOT_READY_TO_SWITCH_ON, self.cfg.state_timeout_s
+        )
+        if st is None or st in _FAULTY:
+            name = st.name if st is not None else "no CiA 402 state"
+            raise StartupError(
+                f"drive of {who} is in {name} at start-up (statusword {sw:#06x}, error code "
+                f"{emcy_text(self._error_code(j))}): remove the cause, then clear it with "
+                "'hil reset'"
+            )
+        if st in (Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE):
+            raise StartupError(
+                f"drive of {who} is already {st.name} at start-up (statusword {sw:#06x}): "
+                "is another master driving it? Disable it (or power-cycle) first"
+            )
+        if st is Cia402State.NOT_READY_TO_SWITCH_ON:
+            raise StartupError(
+                f"drive of {who} stays NOT_READY_TO_SWITCH_ON (statusword {sw:#06x})"
+            )
+        dev = self._read(j, OD_DEVICE_TYPE)
+        if dev & 0xFFFF != DEVICE_PROFILE_402:
+            raise StartupError(
+                f"node {self.nodes[j]} is not a CiA 402 drive (device type {dev:#010x})"
+            )
+        if OD_SUPPORTED_MODES in od and not self._read(j, OD_SUPPORTED_MODES) & SUPPORTS_CST:
+            raise StartupError(
+                f"drive of {who} does not support cyclic synchronous torque (0x6502)"
+            )
+        rated_mnm = self._read(j, OD_RATED_TORQUE)
+        if rated_mnm <= 0:
+            raise StartupError(f"drive of {who} reports rated torque 0x6076 = 0: not commissioned?")
+        rated = rated_mnm / 1000.0
+        if self.cfg.rated_torque_nm:
+            exp = self.cfg.rated_torque_nm[j]
+            if abs(rated - exp) > self.cfg.rated_torque_tolerance * exp:
+                raise StartupError(
+                    f"drive of {who} reports rated torque 0x6076 = {rated:g} N m, the config "
+                    f"expects {exp:g} N m: wrong drive on this node id, or changed motor data?"
+                )
+        lsb = rated / 1000.0
+        max_raw = math.floor(self.tau_max[j] / lsb + 1e-9)
+        if not 1 <= max_raw <= 0x7FFF:
+            raise StartupError(
+                f"tau_max {self.tau_max[j]:g} N m of {who} is {max_raw} per mille of its rated "
+                f"torque {rated:g} N m: outside what 0x6071/0x6072 can carry (1..32767)"
+            )
+        self._write(j, OD_MAX_TORQUE, max_raw)  # the drive limits too
+        self._write(j, OD_TARGET_TORQUE, 0)
+        self._write(j, OD_MODE, MODE_CST)
+        if OD_MODE_DISPLAY in od:
+            end = time.monotonic() + self.cfg.state_timeout_s
+            while (mode := self._read(j, OD_MODE_DISPLAY)) != MODE_CST:
+                if time.monotonic() > end:
+                    raise StartupError(
+                        f"drive of {who} did not switch to cyclic synchronous torque: "
+                        f"0x6061 = {mode}"
+                    )
+                time.sleep(0.001)
+        for index, value in (
+            (OD_ABORT_CONNECTION, self.cfg.abort_connection_option),
+            (OD_QUICK_STOP_OPTION, self.cfg.quick_stop_option),
+            (OD_CYCLE_PERIOD, round(self.period_s * 1e6)),
+            (OD_HEARTBEAT_TIME, self.cfg.heartbeat_period_ms),
+        ):
+            if index in od:
+                self._write(j, index, value)
+        self._sdo(j, "mapping the PDOs", lambda: self._map_pdos(j))
+        self._lsb[j] = lsb
+        self._max_raw[j] = max_raw
+
+    def _map_pdos(self, j: int) -> None:
+        """TPDO1 = position + statusword, RPDO1 = target torque + controlword, both on SYNC."""
+        node = self.remote[j]
+        nid = self.nodes[j]
+        t = node.tpdo[1]
+        t.clear()
+        t.add_variable(OD_POSITION)
+        t.add_variable(OD_STATUSWORD)
+        t.cob_id, t.trans_type, t.enabled = TPDO1_BASE + nid, 1, True
+        t.save()
+        r = node.rpdo[1]
+        r.clear()
+        r.add_variable(OD_TARGET_TORQUE)
+        r.add_variable(OD_CONTROLWORD)
+        r.cob_id, r.trans_type, r.enabled = RPDO1_BASE + nid, 1, True
+        if 5 in r.com_record:  # deadline monitoring: the drive's communication timeout
+            r.event_timer = self.cfg.drive_timeout_ms
+        r.save()
+        for maps in (node.tpdo.map, node.rpdo.map):
+            for k, m in (maps or {}).items():
+                if k == 1:
+                    continue
+                cob = m.com_record[1].raw
+                if not cob & PDO_NOT_VALID:
+                    m.com_record[1].raw = cob | PDO_NOT_VALID
+
+    # ---------------------------------------------------------------- state changes
+    def enable(self, timeout_s: float) -> None:
+        self._expect_enabled = False
+        with self._session():
+            for j in range(self.n):
+                self._enable_one(j, timeout_s)
+        for j in range(self.n):
+            self._cw[j] = CW_ENABLE_OPERATION
+        self._expect_enabled = True
+
+    def _enable_one(self, j: int, timeout_s: float) -> None:
+        end = time.monotonic() + timeout_s
+        written: Cia402State | None = None
+        while True:
+            sw, st = self._read_state(j)
+            if st is Cia402State.OPERATION_ENABLED:
+                return
+            if st is None or st in _FAULTY:
+                name = st.name if st is not None else "no CiA 402 state"
+                raise StartupError(
+                    f"drive of {self._who(j)} cannot be enabled: it is in {name} "
+                    f"(statusword {sw:#06x}, error code {emcy_text(self._error_code(j))}); "
+                    "'hil reset' clears a fault"
+                )
+            if time.monotonic() > end:
+                raise StartupError(
+                    f"drive of {self._who(j)} did not reach OPERATION_ENABLED within "
+                    f"{timeout_s:g} s: still {st.name} (statusword {sw:#06x})"
+                )
+            cw = _ENABLE_STEP.get(st)
+            if cw is not None and st is not written:
+                self._write(j, OD_CONTROLWORD, cw)
+                written = st
+            else:
+                time.sleep(0.001)
+
+    def disable(self, timeout_s: float) -> None:
+        """Disable voltage (torque off, Switch On Disabled) by RPDO at once; with a timeout
+        also by SDO, confirmed from the statusword."""
+        self._expect_enabled = False
+        try:
+            for j in range(self.n):
+                self._cw[j] = CW_DISABLE_VOLTAGE
+                msg = self._rpdo[j]
+                self._pack_rpdo(msg.data, 0, 0, CW_DISABLE_VOLTAGE)
+                self.send(msg)
+            if timeout_s <= 0:
+                return
+            with self._session():
+                for j in range(self.n):
+                    _, st = self._read_state(j)
+                    if st is Cia402State.OPERATION_ENABLED:
+                        self._write(j, OD_CONTROLWORD, CW_DISABLE_VOLTAGE)
+                        self._wait_state(
+                            j, lambda s: s is not Cia402State.OPERATION_ENABLED, timeout_s
+                        )
+        except Exception as exc:  # best effort on a dead bus: the drives' timeouts take over
+            self.event("warning", "disable_failed", f"disabling the drives: {exc}")
+
+    def reset(self, timeout_s: float) -> None:
+        self._expect_enabled = False
+        with self._session():
+            for j in range(self.n):
+                sw, st = self._read_state(j)
+                if st is None or st in _FAULTY:
+                    self._write(j, OD_CONTROLWORD, CW_DISABLE_VOLTAGE)
+                    self._write(j, OD_CONTROLWORD, CW_FAULT_RESET)  # the rising edge of bit 7
+                    sw, st = self._wait_state(j, lambda s: s not in _FAULTY, timeout_s)
+                    if st is None or st in _FAULTY:
+                        raise StartupError(
+                            f"drive of {self._who(j)} is still in FAULT after a fault reset "
+                            f"(statusword {sw:#06x}, error code "
+                            f"{emcy_text(self._error_code(j))}): the cause persists"
+                        )
+                    self._write(j, OD_CONTROLWORD, CW_DISABLE_VOLTAGE)
+                elif st is Cia402State.QUICK_STOP_ACTIVE:
+                    self._write(j, OD_CONTROLWORD, CW_DISABLE_VOLTAGE)
+                if self._running and self.nmt_state[j] != NMT_OPERATIONAL:
+                    self._configure(j)  # it rebooted or was stopped: set it up again
+                    self.remote[j].nmt.send_command(NMT_START)
+                self._read_state(j)
+            if self._running and not self.wait_until(
+                lambda: all(s == NMT_OPERATIONAL for s in self.nmt_state), timeout_s
+            ):
+                raise StartupError(
+                    "drives did not report NMT OPERATIONAL after the reset: "
+                    + ", ".join(f"{self._who(j)}: {self._nmt_text(j)}" for j in range(self.n))
+                )
+        for j in range(self.n):
+            self._cw[j] = CW_DISABLE_VOLTAGE
+            self._emcy_code[j] = 0
+            self._hb_lost[j] = False
+            self._hb_last[j] = time.monotonic()
+        self.clear_fault()
+
+    def close(self) -> None:
+        if self._notifier is not None:
+            self._notifier.stop(timeout=1.0)
+            self._notifier = None
+        super().close()
+
+
+def make_cia402_io(cfg: RunConfig, bus: can.BusABC) -> Cia402IO:
+    """The profile for ``[run] profile = "cia402"``: one drive per joint, EDS by the config."""
+    c = cfg.cia402
+    n = cfg.robot.n
+    if len(c.node_ids) != n:
+        raise ConfigError(
+            f"{cfg.path}: cia402.node_ids must name one drive per joint ({n}), "
+            f"got {list(c.node_ids)}"
+        )
+    return Cia402IO(bus, c, c.eds_path(cfg.path.parent), cfg.safety.tau_max, cfg.run.period_s)
