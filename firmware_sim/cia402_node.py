@@ -32,7 +32,6 @@ from __future__ import annotations
 import enum
 import math
 import struct
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -75,6 +74,7 @@ from hil.drives.cia402 import (
 )
 from hil.drives.cia402_config import Cia402Config
 
+from .bus_node import BusNode
 from .node import NodeCounters, TimeMode
 from .plant import Plant
 
@@ -227,7 +227,7 @@ class SimDrive:
         self.tpdo_msg = can.Message(is_extended_id=False)
 
 
-class Cia402SimNode:
+class Cia402SimNode(BusNode):
     """Serves ``drives[i]`` (joint ``i``, CiA 402 node ``cfg.node_ids[i]``) over ``plant``."""
 
     def __init__(
@@ -245,6 +245,7 @@ class Cia402SimNode:
         encoder_counts_per_rev: int = 0,
         actuate_at_next_sync: bool = False,
     ) -> None:
+        super().__init__()
         self.bus = bus
         self.cfg = cfg
         self.plant = plant
@@ -260,7 +261,6 @@ class Cia402SimNode:
         self._cycle = -1
         self._wall_t0 = time.monotonic()
         self._wall_last_rx = self._wall_t0
-        self._stop = threading.Event()
         self._heartbeats: dict[int, _Heartbeat] = {}
         self._tau = [0.0] * plant.n
         self.network = _SimNetwork(self)
@@ -711,10 +711,7 @@ class Cia402SimNode:
         self.counters.foreign_frames += 1  # other drives' frames, or ids nobody serves
 
     # ---------------------------------------------------------------- main loop
-    def stop(self) -> None:
-        self._stop.set()
-
-    def _timers(self, wall: float, received: bool) -> None:
+    def timers(self, wall: float, received: bool) -> None:
         lockstep = self.mode is TimeMode.LOCKSTEP
         if received:
             self._wall_last_rx = wall
@@ -735,35 +732,8 @@ class Cia402SimNode:
                 hb.next_wall = wall + hb.period_s
                 hb.next_sim = sim + hb.period_s
 
-    def run(self) -> None:
-        """Serve the bus until :meth:`stop`; heartbeats keep going while the host is silent."""
-        self.boot()
-        while not self._stop.is_set():
-            poll = min(0.05, min(d.watchdog_s for d in self.drives) / 4)
-            try:
-                msg = self.bus.recv(timeout=poll)
-            except can.CanError:
-                self.counters.bad_frames += 1
-                continue
-            if msg is not None:
-                self.handle(msg)
-            self._timers(time.monotonic(), msg is not None)
-
-    def attach_inline(self) -> None:
-        """Serve frames in the sender's thread (lockstep on ``hil_inproc``): no thread at all."""
-        bus: Any = self.bus
-        self.boot()
-
-        def on_frame(msg: can.Message) -> None:
-            self.handle(msg)
-            self._timers(time.monotonic(), True)
-
-        bus.handler = on_frame
-
-    def start_thread(self) -> threading.Thread:
-        t = threading.Thread(target=self.run, name="firmware-sim-cia402", daemon=True)
-        t.start()
-        return t
+    def poll_s(self) -> float:
+        return min(0.05, min(d.watchdog_s for d in self.drives) / 4)
 
     def positions(self) -> Sequence[float]:
         return self.plant.q

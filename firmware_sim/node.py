@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import enum
 import math
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import can
 
@@ -30,6 +28,7 @@ from hil.wire import (
     Heartbeat,
 )
 
+from .bus_node import BusNode
 from .drive import COMMAND_EVENTS, Drive, Event
 from .plant import Plant
 
@@ -48,7 +47,7 @@ class NodeCounters:
     send_errors: int = 0
 
 
-class SimNode:
+class SimNode(BusNode):
     """Serves ``drives[i]`` (joint ``i``) over ``plant``; :meth:`run` in a thread or process."""
 
     def __init__(
@@ -63,6 +62,7 @@ class SimNode:
         silence_timeout_s: float = 1.0,
         encoder_counts_per_rev: int = 0,
     ) -> None:
+        super().__init__()
         self.bus = bus
         self.codec = codec
         self.plant = plant
@@ -83,7 +83,6 @@ class SimNode:
         self._hb_sim = 0.0
         self._hb_counter = 0
         self._step = 2 * math.pi / encoder_counts_per_rev if encoder_counts_per_rev else 0.0
-        self._stop = threading.Event()
         self._tx = [can.Message(arbitration_id=0, is_extended_id=False, dlc=8) for _ in nodes]
         #: Fault injection: ``(cycle, joint, counts) -> counts`` to alter, or None to drop.
         self.state_hook: Callable[[int, int, int], int | None] | None = None
@@ -130,6 +129,8 @@ class SimNode:
         for d in self.drives:
             d.handle(Event.BOOTED, now)
         self.send_heartbeats()
+        self._hb_wall = time.monotonic() + self.heartbeat_period_s
+        self._hb_sim = self._sim_time + self.heartbeat_period_s
 
     def _apply_torques(self) -> None:
         self.plant.apply([d.torque for d in self.drives])
@@ -224,12 +225,7 @@ class SimNode:
         except ProtocolError:
             self.counters.bad_frames += 1
 
-    # ---------------------------------------------------------------- main loop
-    def stop(self) -> None:
-        self._stop.set()
-
-    def _timers(self, wall: float, received: bool) -> None:
-        """Watchdogs and heartbeats, after each frame or receive timeout."""
+    def timers(self, wall: float, received: bool) -> None:
         if received:
             self._wall_last_rx = wall
         elif self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s:
@@ -245,41 +241,8 @@ class SimNode:
             self._hb_wall = wall + self.heartbeat_period_s
             self._hb_sim = self._sim_time + self.heartbeat_period_s
 
-    def _start_timers(self) -> None:
-        self._hb_wall = time.monotonic() + self.heartbeat_period_s
-        self._hb_sim = self.heartbeat_period_s
-
-    def run(self) -> None:
-        """Serve the bus until :meth:`stop`; heartbeats keep going while the host is silent."""
-        self.boot()
-        self._start_timers()
-        poll = min(0.05, self.heartbeat_period_s / 2, self.drives[0].watchdog_s / 4)
-        while not self._stop.is_set():
-            try:
-                msg = self.bus.recv(timeout=poll)
-            except can.CanError:
-                self.counters.bad_frames += 1
-                continue
-            if msg is not None:
-                self.handle(msg)
-            self._timers(time.monotonic(), msg is not None)
-
-    def attach_inline(self) -> None:
-        """Serve frames in the sender's thread (lockstep on ``hil_inproc``): no thread at all."""
-        bus: Any = self.bus
-        self.boot()
-        self._start_timers()
-
-        def on_frame(msg: can.Message) -> None:
-            self.handle(msg)
-            self._timers(time.monotonic(), True)
-
-        bus.handler = on_frame
-
-    def start_thread(self) -> threading.Thread:
-        t = threading.Thread(target=self.run, name="firmware-sim", daemon=True)
-        t.start()
-        return t
+    def poll_s(self) -> float:
+        return min(0.05, self.heartbeat_period_s / 2, self.drives[0].watchdog_s / 4)
 
     def positions(self) -> Sequence[float]:
         return self.plant.q

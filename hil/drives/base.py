@@ -56,6 +56,7 @@ class JointIO(ABC):
         self.drive_fault: DriveFault | None = None
         self.bus_off = False
         self._send_fail_run = 0
+        self._n_fresh = 0  # joints with a position answering the current cycle
 
     # ---------------------------------------------------------------- shared helpers
     def event(self, level: str, code: str, text: str) -> None:
@@ -132,9 +133,22 @@ class JointIO(ABC):
     def begin_cycle(self, cycle: int) -> None:
         """Send SYNC ``cycle`` and mark every position stale."""
 
-    @abstractmethod
     def collect(self, cycle: int, timeout_s: float) -> bool:
         """Receive until every joint has a position answering ``cycle``; False at the deadline."""
+        end = time.perf_counter() + timeout_s
+        recv = self.bus.recv
+        while self._n_fresh < self.n:
+            remaining = end - time.perf_counter()
+            if remaining <= 0:
+                return False
+            msg = recv(timeout=remaining)
+            if msg is not None:
+                self._dispatch(msg)
+        return True
+
+    @abstractmethod
+    def _dispatch(self, msg: can.Message) -> None:
+        """Decode one received frame into the shared bookkeeping (counts fresh positions)."""
 
     @abstractmethod
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:

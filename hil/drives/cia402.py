@@ -433,18 +433,6 @@ class Cia402IO(JointIO):
         self.event("error", "heartbeat_lost", text)
         self._fail(j, EMCY_COMM_TIMEOUT, text, DriveState.TIMEOUT)
 
-    def collect(self, cycle: int, timeout_s: float) -> bool:
-        end = time.perf_counter() + timeout_s
-        recv = self.bus.recv
-        while self._n_fresh < self.n:
-            remaining = end - time.perf_counter()
-            if remaining <= 0:
-                return False
-            msg = recv(timeout=remaining)
-            if msg is not None:
-                self._dispatch(msg)
-        return True
-
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:
         pack, cw, lsb, mx = self._pack_rpdo, self._cw, self._lsb, self._max_raw
         for j in range(self.n):

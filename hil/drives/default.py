@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 
 import can
@@ -110,18 +109,6 @@ class HilProtocolIO(JointIO):
         self._cycle16 = cycle & 0xFFFF
         self._sync.data = bytearray(self.codec.encode_sync(cycle))
         self.send(self._sync)
-
-    def collect(self, cycle: int, timeout_s: float) -> bool:
-        end = time.perf_counter() + timeout_s
-        recv = self.bus.recv
-        while self._n_fresh < self.n:
-            remaining = end - time.perf_counter()
-            if remaining <= 0:
-                return False
-            msg = recv(timeout=remaining)
-            if msg is not None:
-                self._dispatch(msg)
-        return True
 
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:
         enc = self.codec.encode_torque

@@ -1,0 +1,75 @@
+"""What every simulated drive node does with its bus, whatever protocol it speaks.
+
+A node either serves the bus from its own thread (:meth:`BusNode.run`: real time,
+or lockstep across threads or processes) or is attached inline to a
+``hil_inproc`` bus (:meth:`BusNode.attach_inline`: lockstep in one thread). Both
+call the protocol's :meth:`handle` for each frame and :meth:`timers` after it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from abc import ABC, abstractmethod
+from typing import Any
+
+import can
+
+
+class BusNode(ABC):
+    bus: can.BusABC
+
+    def __init__(self) -> None:
+        self._stop = threading.Event()
+        self.bad_rx = 0  # receive errors reported by the bus itself
+
+    @abstractmethod
+    def boot(self) -> None:
+        """Power-up: states, first heartbeats."""
+
+    @abstractmethod
+    def handle(self, msg: can.Message) -> None:
+        """One received frame."""
+
+    @abstractmethod
+    def timers(self, wall: float, received: bool) -> None:
+        """Watchdogs and heartbeats, after each frame (``received``) or receive timeout."""
+
+    @abstractmethod
+    def poll_s(self) -> float:
+        """How long :meth:`run` may block on the bus between timer checks."""
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> None:
+        """Serve the bus until :meth:`stop`; heartbeats keep going while the host is silent."""
+        self.boot()
+        poll = self.poll_s()
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(timeout=poll)
+            except can.CanError:
+                self.bad_rx += 1
+                continue
+            if msg is not None:
+                self.handle(msg)
+            self.timers(time.monotonic(), msg is not None)
+
+    def attach_inline(self) -> None:
+        """Serve frames in the sender's thread (lockstep on ``hil_inproc``): no thread at all."""
+        bus: Any = self.bus
+        self.boot()
+
+        def on_frame(msg: can.Message) -> None:
+            self.handle(msg)
+            self.timers(time.monotonic(), True)
+
+        bus.handler = on_frame
+
+    def start_thread(self) -> threading.Thread:
+        t = threading.Thread(
+            target=self.run, name=f"firmware-sim-{type(self).__name__}", daemon=True
+        )
+        t.start()
+        return t
