@@ -37,7 +37,7 @@ _CAN_EFF_FLAG = 0x80000000
 _CAN_FRAME = struct.Struct("=IB3x8s")
 
 # Generous: the VM stage runs under software emulation on a loaded machine.
-TIMEOUT = float(os.environ.get("VCAN_TEST_TIMEOUT", "60"))
+TIMEOUT = float(os.environ.get("VCAN_TEST_TIMEOUT", "120"))
 
 
 def vcan_unavailable_reason(channel: str = VCAN_CHANNEL) -> str | None:
@@ -71,7 +71,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     reason = vcan_unavailable_reason()
     skip = None
     if reason is not None:
-        skip = pytest.mark.skip(reason=f"vcan0 not available ({reason}): run tests/vcan/run_in_vm.sh")
+        why = f"vcan0 not available ({reason}): run tests/vcan/run_in_vm.sh"
+        skip = pytest.mark.skip(reason=why)
     for item in ours:
         item.add_marker(pytest.mark.vcan)
         if skip is not None:
@@ -165,7 +166,8 @@ class Candump:
         while time.monotonic() < deadline:
             if self._proc is not None and self._proc.poll() is not None:
                 err = self.path.with_suffix(".stderr").read_text(errors="replace").strip()
-                raise RuntimeError(f"candump exited early with status {self._proc.returncode}: {err}")
+                status = self._proc.returncode
+                raise RuntimeError(f"candump exited early with status {status}: {err}")
             sent.add(self._send_sync().hex().upper())
             time.sleep(0.05)
             text = self.path.read_text()
@@ -179,8 +181,9 @@ class Candump:
         stdbuf = shutil.which("stdbuf")
         if stdbuf:  # candump's stdout is a file: make it line-buffered
             cmd = [stdbuf, "-oL", *cmd]
-        self._file = open(self.path, "wb")
-        self._err = open(self.path.with_suffix(".stderr"), "wb")
+        # Closed by stop().
+        self._file = open(self.path, "wb")  # noqa: SIM115
+        self._err = open(self.path.with_suffix(".stderr"), "wb")  # noqa: SIM115
         self._proc = subprocess.Popen(cmd, stdout=self._file, stderr=self._err)
         try:
             self._wait_logged("start")

@@ -109,7 +109,9 @@ EOF
 
 setup_host_vcan0() {
     if ! ip link show vcan0 >/dev/null 2>&1; then
-        command -v modprobe >/dev/null 2>&1 && "${SUDO[@]}" modprobe vcan >/dev/null 2>&1 || true
+        if command -v modprobe >/dev/null 2>&1; then
+            "${SUDO[@]}" modprobe vcan >/dev/null 2>&1 || true
+        fi
         "${SUDO[@]}" ip link add dev vcan0 type vcan >/dev/null 2>&1 || return 1
     fi
     "${SUDO[@]}" ip link set up vcan0 >/dev/null 2>&1 || return 1
@@ -145,7 +147,7 @@ command -v virtme-run >/dev/null 2>&1 || die "virtme-run (part of virtme-ng) not
 if [[ -n ${VCAN_KERNEL:-} ]]; then
     KERNEL=$VCAN_KERNEL
 else
-    KERNEL=$(ls -1 /boot/vmlinuz-* 2>/dev/null | sort -V | tail -n 1 || true)
+    KERNEL=$(printf '%s\n' /boot/vmlinuz-* | grep -v '\*$' | sort -V | tail -n 1 || true)
 fi
 [[ -n $KERNEL && -r $KERNEL ]] || die "no readable kernel image in /boot (linux-image-amd64 installed?)"
 KVER=${KERNEL##*/vmlinuz-}
@@ -153,11 +155,25 @@ KVER=${KERNEL##*/vmlinuz-}
 log "installs took ${INSTALL_SECONDS} s"
 
 # Host folders the guest may write to: the repo's logs/ and a per-run folder
-# (pytest basetemp, TMPDIR, exit status, boot marker).
+# (exit status, boot marker; its tmp/ gets a guest tmpfs for TMPDIR and
+# pytest's basetemp, because files on the 9p share break tempfile.TemporaryFile,
+# which pytest's output capture uses).
 mkdir -p "$REPO_ROOT/logs"
 RUN_DIR=$(mktemp -d "${TMPDIR:-/tmp}/vcan-stage.XXXXXX")
-cleanup() { rm -rf "$RUN_DIR"; }
+VNG_PID=
+# shellcheck disable=SC2317  # called by the EXIT trap
+cleanup() {
+    if [[ -n $VNG_PID ]] && kill -0 "$VNG_PID" 2>/dev/null; then
+        log "stopping the VM"
+        kill -TERM "$VNG_PID" 2>/dev/null || true  # timeout passes it to vng and qemu
+        wait "$VNG_PID" 2>/dev/null || true
+    fi
+    if [[ -n ${CAT_PID:-} ]]; then wait "$CAT_PID" 2>/dev/null || true; fi
+    rm -rf "$RUN_DIR"
+}
 trap cleanup EXIT
+trap 'exit 130' INT
+trap 'exit 143' TERM
 mkdir -p "$RUN_DIR/tmp"
 RWDIRS=("$REPO_ROOT/logs" "$RUN_DIR")
 for d in ${VCAN_EXTRA_RWDIRS:-}; do mkdir -p "$d"; RWDIRS+=("$d"); done
@@ -169,10 +185,17 @@ for d in ${VCAN_EXTRA_RWDIRS:-}; do mkdir -p "$d"; RWDIRS+=("$d"); done
     printf 'RUN_DIR=%q\nREPO_ROOT=%q\nPY=%q\n' "$RUN_DIR" "$REPO_ROOT" "$PY"
     printf 'PYTEST_ARGS=('; printf ' %q' "${PYTEST_ARGS[@]}"; printf ' )\n'
     cat <<'EOF'
-date +%s.%N > "$RUN_DIR/booted"
+touch "$RUN_DIR/booted"
 export PATH="/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin:$PATH"
-export TMPDIR="$RUN_DIR/tmp" PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 VCAN_STAGE_IN_VM=1
-echo "[vcan-guest] kernel $(uname -r), $(nproc) vCPU(s)"
+TMP="$RUN_DIR/tmp"
+if ! mount -t tmpfs -o mode=1777 vcan-stage-tmp "$TMP"; then
+    TMP=/dev/shm/vcan-stage-tmp; mkdir -p "$TMP"
+fi
+# The guest's / (and so ~root) is read-only: send caches to the tmpfs too.
+mkdir -p "$TMP/cache" "$TMP/mpl"
+export TMPDIR="$TMP" XDG_CACHE_HOME="$TMP/cache" MPLCONFIGDIR="$TMP/mpl"
+export PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 VCAN_STAGE_IN_VM=1
+echo "[vcan-guest] kernel $(uname -r), $(nproc) vCPU(s), up $(cut -d' ' -f1 /proc/uptime) s"
 if ! ip link show vcan0 >/dev/null 2>&1; then
     modprobe vcan 2>/dev/null || true
     if ! ip link add dev vcan0 type vcan; then
@@ -185,26 +208,36 @@ if ! ip link set up vcan0; then
     echo 3 > "$RUN_DIR/status"; exit 3
 fi
 cd "$REPO_ROOT" || { echo 3 > "$RUN_DIR/status"; exit 3; }
-"$PY" -m pytest -p no:cacheprovider --basetemp="$RUN_DIR/pytest" "${PYTEST_ARGS[@]}"
+t0=$(cut -d' ' -f1 /proc/uptime)
+"$PY" -m pytest -p no:cacheprovider --basetemp="$TMP/pytest" "${PYTEST_ARGS[@]}"
 rc=$?
+t1=$(cut -d' ' -f1 /proc/uptime)
+echo "[vcan-guest] pytest (python start to exit) took $(awk -v a="$t0" -v b="$t1" 'BEGIN { printf "%.1f", b - a }') s"
 echo "$rc" > "$RUN_DIR/status"
 exit "$rc"
 EOF
 } > "$RUN_DIR/guest.sh"
 
-VNG_ARGS=(-r "$KERNEL" --user root --disable-kvm --memory "$VM_MEMORY" --cpus "$VM_CPUS" --cwd "$REPO_ROOT")
+# --force-9p: Debian 12 has no Rust virtiofsd; vng would try qemu's old C one
+# (it answers --version as root), wait ~3 s for it to fail, then use 9p anyway.
+VNG_ARGS=(-r "$KERNEL" --user root --disable-kvm --force-9p --memory "$VM_MEMORY" --cpus "$VM_CPUS" --cwd "$REPO_ROOT")
 for d in "${RWDIRS[@]}"; do VNG_ARGS+=(--rwdir "$d"); done
 VNG_ARGS+=(--exec "bash $RUN_DIR/guest.sh")
 log "booting $KERNEL (no KVM, $VM_CPUS vCPU, $VM_MEMORY; boot timeout ${BOOT_TIMEOUT}s, stage timeout ${STAGE_TIMEOUT}s)"
 log "vng ${VNG_ARGS[*]}"
 
 BOOT_START=$(now)
-# vng gets no stdin (CI has none); its console output goes to ours.
-timeout --kill-after=30 "$STAGE_TIMEOUT" "$VNG" "${VNG_ARGS[@]}" </dev/null &
+# vng gets no stdin (CI has none). Its output goes through a FIFO: qemu
+# reopens /proc/self/fd/1 and 2, which truncates (and then overwrites) a
+# regular file that stdout/stderr were redirected to.
+mkfifo "$RUN_DIR/console"
+cat "$RUN_DIR/console" &
+CAT_PID=$!
+timeout --kill-after=30 "$STAGE_TIMEOUT" "$VNG" "${VNG_ARGS[@]}" </dev/null >"$RUN_DIR/console" 2>&1 &
 VNG_PID=$!
 booted=0
 while kill -0 "$VNG_PID" 2>/dev/null; do
-    if [[ -s $RUN_DIR/booted ]]; then booted=1; break; fi
+    if [[ -e $RUN_DIR/booted ]]; then booted=1; break; fi
     if awk -v a="$BOOT_START" -v b="$(now)" -v t="$BOOT_TIMEOUT" 'BEGIN { exit !(b - a > t) }'; then
         kill -TERM "$VNG_PID" 2>/dev/null || true
         wait "$VNG_PID" 2>/dev/null || true
@@ -212,13 +245,14 @@ while kill -0 "$VNG_PID" 2>/dev/null; do
     fi
     sleep 0.2
 done
-[[ $booted == 0 && -s $RUN_DIR/booted ]] && booted=1
-if [[ $booted == 1 ]]; then
-    log "VM booted in $(elapsed "$BOOT_START" "$(cat "$RUN_DIR/booted")") s"
-fi
+[[ $booted == 0 && -e $RUN_DIR/booted ]] && booted=1
+# Measured on the host clock (the guest's clock comes from the emulated RTC).
+[[ $booted == 1 ]] && log "VM booted in $(elapsed "$BOOT_START" "$(now)") s (until the guest ran its first command)"
 set +e
 wait "$VNG_PID"
 vng_rc=$?
+VNG_PID=
+wait "$CAT_PID"
 set -e
 
 if [[ $booted == 0 ]]; then

@@ -11,13 +11,14 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
 
 pytestmark = pytest.mark.vcan
 
-TIMEOUT = float(os.environ.get("VCAN_TEST_TIMEOUT", "60"))
+TIMEOUT = float(os.environ.get("VCAN_TEST_TIMEOUT", "120"))
 SYNC_ID = 0x1FFFFFFF  # the candump fixture's sync frames
 
 # 100 frames: standard and extended ids, every length from 0 to 8 bytes.
@@ -51,6 +52,8 @@ import json, sys
 import can
 frames, channel = json.loads(sys.argv[1]), sys.argv[2]
 with can.Bus(interface="socketcan", channel=channel) as bus:
+    print("READY", flush=True)
+    assert sys.stdin.readline().strip() == "GO"
     for f in frames:
         bus.send(can.Message(arbitration_id=f["id"], is_extended_id=f["ext"],
                              data=bytes.fromhex(f["data"])), timeout=5.0)
@@ -63,30 +66,38 @@ def _as_tuples(frames):
 
 
 def test_two_processes_exchange_frames(vcan_channel, candump):
+    # Both processes start at once (importing python-can takes seconds in the
+    # emulated VM); the sender sends only once the receiver's bus is open.
     receiver = subprocess.Popen(
         [sys.executable, "-c", RECEIVER, str(len(FRAMES)), str(TIMEOUT), vcan_channel],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+    sender = subprocess.Popen(
+        [sys.executable, "-c", SENDER, json.dumps(FRAMES), vcan_channel],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    # Watchdog: a hung child must not hang the stage.
+    watchdog = threading.Timer(3 * TIMEOUT, lambda: (receiver.kill(), sender.kill()))
+    watchdog.start()
     try:
-        ready = receiver.stdout.readline()  # blocks until the bus is open
-        assert ready.strip() == "READY", f"receiver did not start: {ready!r} {receiver.stderr.read()}"
-
-        sender = subprocess.run(
-            [sys.executable, "-c", SENDER, json.dumps(FRAMES), vcan_channel],
-            capture_output=True,
-            text=True,
-            timeout=TIMEOUT,
-        )
-        assert sender.returncode == 0, sender.stderr
-        assert sender.stdout.split() == ["SENT", str(len(FRAMES))]
-
+        for name, proc in (("receiver", receiver), ("sender", sender)):
+            ready = proc.stdout.readline()  # blocks until its bus is open
+            assert ready.strip() == "READY", f"{name} did not start: {ready!r} {proc.stderr.read()}"
+        sent_out, sent_err = sender.communicate("GO\n", timeout=TIMEOUT)
+        assert sender.returncode == 0, sent_err
+        assert sent_out.split() == ["SENT", str(len(FRAMES))]
         out, err = receiver.communicate(timeout=TIMEOUT + 30)
     finally:
-        if receiver.poll() is None:
-            receiver.kill()
-            receiver.communicate()
+        watchdog.cancel()
+        for proc in (receiver, sender):
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
     assert receiver.returncode == 0, err
     received = [json.loads(line) for line in out.splitlines()]
     assert _as_tuples(received) == _as_tuples(FRAMES)
@@ -95,7 +106,8 @@ def test_two_processes_exchange_frames(vcan_channel, candump):
     assert log.exists()
     logged = candump.frames()
     assert {f.channel for f in logged} == {vcan_channel}
-    assert [(f.arbitration_id, f.is_extended_id, f.data.hex()) for f in logged] == _as_tuples(FRAMES)
+    as_logged = [(f.arbitration_id, f.is_extended_id, f.data.hex()) for f in logged]
+    assert as_logged == _as_tuples(FRAMES)
     stamps = [f.timestamp for f in logged]
     assert stamps == sorted(stamps)
     assert abs(stamps[-1] - time.time()) < 3600  # real wall-clock timestamps
