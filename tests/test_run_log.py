@@ -8,12 +8,12 @@ import sys
 
 import numpy as np
 import pytest
-
 from can_helpers import ROOT, demo_config
+from test_can_loop import reference
+
 from hil.rig import run
 from hil.telemetry.mcap_io import read_log, to_trajectory
 from hil.telemetry.replay import rerun
-from test_can_loop import reference
 
 TOPICS = ("/joint_state", "/control", "/estimator", "/timing")
 
@@ -27,7 +27,7 @@ def logged(tmp_path_factory):
 
 
 def test_every_cycle_on_every_topic(logged):
-    cfg, report, log = logged
+    _cfg, report, log = logged
     assert log.complete
     n = report.stats.cycles
     assert n == 800
@@ -55,7 +55,7 @@ def test_estimator_reads_back_as_the_controller_state(logged):
 
 
 def test_metadata_and_attachments(logged):
-    cfg, _, log = logged
+    _cfg, _, log = logged
     runinfo = log.run
     assert runinfo["controller"] == "spsdc-ga"
     assert float(runinfo["rate_hz"]) == pytest.approx(400.0)
