@@ -12,8 +12,6 @@ import dataclasses
 import math
 import platform
 import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -50,32 +48,15 @@ def make_io(cfg: RunConfig, bus: Any) -> JointIO:
     raise ConfigError(f"{cfg.path}: drive profile {cfg.run.profile!r} is not available")
 
 
-def git_revision() -> str | None:
-    try:
-        r = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=2,
-            cwd=Path(__file__).resolve().parent,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return r.stdout.strip() or None if r.returncode == 0 else None
-
-
 def run_meta(cfg: RunConfig, start_ns: int) -> dict[str, Any]:
     return {
         "controller": cfg.gains.kind,
         "rig": cfg.telemetry.rig,
         "rate_hz": 1.0 / cfg.run.period_s,
         "period_s": cfg.run.period_s,
-        "package_version": __version__,
-        "git_revision": git_revision(),
-        "host": socket.gethostname(),
+        "package_version": __version__,  # the recorder adds git revision, host, start time
         "python": platform.python_version(),
         "start_time_ns": start_ns,
-        "start_time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start_ns / 1e9)),
         "torque_bounds": list(cfg.robot.torque_bounds),
         "lockstep": cfg.run.lockstep,
         "dry_run": cfg.run.dry_run,
