@@ -123,8 +123,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .rig import run
 
     cfg = _run_config(args, DEFAULT_DEMO)
-    if cfg.bus.interface != "virtual":
-        raise ConfigError(f"{cfg.path}: hil demo runs on the 'virtual' bus; use hil run + hil sim")
+    if cfg.bus.interface not in ("virtual", "hil_inproc"):
+        raise ConfigError(
+            f"{cfg.path}: hil demo runs on an in-process bus ('virtual'); for "
+            f"{cfg.bus.interface!r} use hil sim and hil run in two processes"
+        )
     return _finish(cfg, run(cfg, with_sim=True, quiet=args.quiet))
 
 
@@ -152,8 +155,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, stop)
     mode = "lockstep" if (lockstep or cfg.sim.time_mode == "lockstep") else "realtime"
     print(
-        f"hil sim: {len(cfg.protocol.node_ids)} drives (nodes "
-        f"{', '.join(map(str, cfg.protocol.node_ids))}) on {cfg.bus.interface}:{cfg.bus.channel},"
+        f"hil sim: {len(node.drives)} {cfg.run.profile} drives (nodes "
+        f"{', '.join(str(d.node) for d in node.drives)}) on {cfg.bus.interface}:{cfg.bus.channel},"
         f" {mode}",
         flush=True,
     )
