@@ -51,7 +51,7 @@ class WireTap:
 
     def __init__(self, cfg: RunConfig) -> None:
         self.codec = Codec(cfg.protocol)
-        inline = cfg.run.lockstep and cfg.run.inline_sim  # what hil.rig.run then uses
+        inline = cfg.run.inline_sim  # what hil.rig.run then uses with the simulator in-process
         iface = "hil_inproc" if inline else cfg.bus.interface
         self.bus = can.Bus(interface=iface, channel=cfg.bus.channel)
         self.frames: list[can.Message] = []

@@ -184,7 +184,9 @@ def test_non_finite_controller_output_trips_and_sends_zero(in_place, reason):
 
 
 def test_fault_stays_latched_until_an_explicit_reset():
-    cfg = demo_config(run={"duration_s": 2.0, "exit_on_fault": False, **DROPPY})
+    cfg = demo_config(
+        run={"duration_s": 2.0, "exit_on_fault": False, **DROPPY}, safety={"stale_limit": 3}
+    )
     box = {}
 
     def hook(node):

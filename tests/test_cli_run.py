@@ -68,7 +68,7 @@ def test_demo_real_time_runs_and_reports(tmp_path):
             2,
         ),
         (
-            {"stale_limit = 3": "stale_limit = 3\nstale_lmit = 2"},
+            {"stale_limit = 5": "stale_limit = 5\nstale_lmit = 2"},
             "safety: unknown key 'stale_lmit'",
             2,
         ),

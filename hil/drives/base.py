@@ -138,12 +138,12 @@ class JointIO(ABC):
         end = time.perf_counter() + timeout_s
         recv = self.bus.recv
         while self._n_fresh < self.n:
-            remaining = end - time.perf_counter()
-            if remaining <= 0:
+            # Past the deadline, frames already queued still count: a late wake-up of the
+            # loop must not turn positions that did arrive in time into stale ones.
+            msg = recv(timeout=max(0.0, end - time.perf_counter()))
+            if msg is None:
                 return False
-            msg = recv(timeout=remaining)
-            if msg is not None:
-                self._dispatch(msg)
+            self._dispatch(msg)
         return True
 
     @abstractmethod
