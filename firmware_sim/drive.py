@@ -61,7 +61,7 @@ class Drive:
         self.fault = FaultCode.NONE
         self.torque = 0.0
         self.flags = 0
-        self._deadline = 0.0
+        self.deadline = 0.0  # while ENABLED: when the watchdog expires without a set-point
         self.sync_cycle = -1  # low 16 bits of the latest SYNC
         self._accepted_cycle = -1
         self.accepted = 0
@@ -77,7 +77,7 @@ class Drive:
         if nxt is not DriveState.ENABLED:
             self.torque = 0.0
         if nxt is DriveState.ENABLED and changed:
-            self._deadline = now + max(self.watchdog_s, ENABLE_GRACE_S)
+            self.deadline = now + max(self.watchdog_s, ENABLE_GRACE_S)
         if event in (Event.WATCHDOG, Event.FAULT):
             self.fault = FaultCode.WATCHDOG_TIMEOUT if event is Event.WATCHDOG else code
         elif event is Event.RESET:
@@ -105,9 +105,9 @@ class Drive:
         self.flags = (
             (self.flags | FLAG_TORQUE_LIMITED) if limited else (self.flags & ~FLAG_TORQUE_LIMITED)
         )
-        self._deadline = now + self.watchdog_s
+        self.deadline = now + self.watchdog_s
         self.accepted += 1
         return True
 
     def watchdog_expired(self, now: float) -> bool:
-        return self.state is DriveState.ENABLED and now > self._deadline
+        return self.state is DriveState.ENABLED and now > self.deadline

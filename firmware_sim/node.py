@@ -14,6 +14,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import can
 
@@ -95,8 +96,21 @@ class SimNode(BusNode):
         return time.monotonic() - self._wall_t0
 
     def _advance_realtime(self) -> None:
+        """Integrate up to now; a watchdog that expired meanwhile cuts its torque at its
+        deadline, as a drive checking on its own clock would have, not when we look."""
         now = self.now()
-        dt = now - self.plant.time
+        while True:
+            expiring = [d for d in self.drives if d.state is DriveState.ENABLED]
+            deadline = min((d.deadline for d in expiring), default=now)
+            self._integrate_to(min(now, deadline))
+            if deadline >= now:
+                return
+            for d in expiring:
+                if d.deadline <= deadline:
+                    self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, deadline)
+
+    def _integrate_to(self, t: float) -> None:
+        dt = t - self.plant.time
         while dt > 1e-9:  # a stalled node catches up in steps no longer than a period
             h = min(dt, self.period_s)
             self.plant.advance(h)
@@ -233,7 +247,7 @@ class SimNode(BusNode):
                 if d.state is DriveState.ENABLED:
                     self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, self.now())
         if self.mode is TimeMode.REALTIME:
-            self._check_watchdogs(self.now())
+            self._advance_realtime()  # fires any watchdog at its own deadline
         if wall >= self._hb_wall or (
             self.mode is TimeMode.LOCKSTEP and self._sim_time >= self._hb_sim
         ):
@@ -246,3 +260,11 @@ class SimNode(BusNode):
 
     def positions(self) -> Sequence[float]:
         return self.plant.q
+
+    def install_faults(self, cfg: Any, on_event: Any = None) -> Any:
+        """Install the drives' part of ``[faults]`` on this node (:mod:`firmware_sim.faults`)."""
+        from .faults import SimFaults
+
+        faults = SimFaults(cfg, on_event)
+        faults.install(self)
+        return faults

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from .clock import MonotonicClock
+from .errors import ConfigError
 from .realtime import GcPause, RealtimeConfig, apply_process, apply_thread, rt_on
 from .rig import run
 from .runconfig import RunConfig, load_run_config
@@ -157,6 +158,10 @@ def _ratio(a: float, b: float) -> float | None:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if not 1.0 <= args.rate <= 10000.0:
+        raise ConfigError(f"--rate must be in [1, 10000] Hz, got {args.rate:g}")
+    if not 0.0 < args.duration <= 3600.0:
+        raise ConfigError(f"--duration must be in (0, 3600] s, got {args.duration:g}")
     cfg = load_run_config(args.config)
     if args.rt:
         cfg = dataclasses.replace(cfg, realtime=rt_on(cfg.realtime))

@@ -9,7 +9,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from . import __version__
 from .config import CONTROLLER_NAMES, ConfigError, load_experiment
@@ -109,6 +109,10 @@ def _run_config(args: argparse.Namespace, default: Path | None = None) -> RunCon
         ref = {"spsdc-ga": "spsdc_ga.toml", "l00": "l00.toml", "sk97": "sk97.toml"}[args.controller]
         gains = load_controller(cfg.path.parent / ref)
         cfg = dataclasses.replace(cfg, gains=gains)
+    if getattr(args, "inject", None):
+        from .faults import apply_injections
+
+        cfg = apply_injections(cfg, args.inject)
     return cfg.with_overrides(run=run, log=log, telemetry=telemetry)
 
 
@@ -165,7 +169,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     print("hil sim: stopped", flush=True)
+    print("hil sim: final " + _sim_report(node), flush=True)
     return 0
+
+
+def _sim_report(node: Any) -> str:
+    """JSON: each drive's state and torque, the plant's q/tau and the node's frame counters."""
+    drives = [
+        {"node": d.node, "state": getattr(d.state, "name", str(d.state)), "torque": d.torque}
+        for d in node.drives
+    ]
+    if node.mode.value == "realtime":
+        node._advance_realtime()  # the arm kept moving since the last frame: bring it to now
+    plant = node.plant
+    counters = dataclasses.asdict(node.counters) | {"bad_rx": node.bad_rx}
+    return json.dumps(
+        {"drives": drives, "q": plant.q, "tau": plant.tau, "t": plant.time, "counters": counters}
+    )
 
 
 def cmd_reset(args: argparse.Namespace) -> int:
@@ -228,6 +248,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the simulated rig in one process, on the virtual bus")
     _add_run_options(p, config_required=False)
     p.add_argument("--controller", choices=CONTROLLER_NAMES, default=None)
+    p.add_argument(
+        "--inject",
+        action="append",
+        metavar="NAME[=VALUE]",
+        help="inject a fault ([faults] key or trigger, e.g. node_dies=1.5s, drop_rate=0.01);"
+        " repeatable, see docs/faults.md",
+    )
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="the control loop against drives on a CAN bus")

@@ -278,6 +278,18 @@ class ControlLoop:
                     else FaultReason.DRIVE_FAULT
                 )
                 self._trip(reason, f.text, t, slot)
+            if not safety.faulted and not tm.dry_run:
+                # A drive that left ENABLED on its own (reboot, local disable) no longer
+                # obeys: the others must not go on as if the arm were controlled.
+                for i, st in enumerate(io.drive_state):
+                    if st is not DriveState.ENABLED:
+                        self._trip(
+                            FaultReason.DRIVE_STATE,
+                            f"drive of joint {i + 1} left ENABLED: it reports {st.name}",
+                            t,
+                            slot,
+                        )
+                        break
             if io.bus_off and not safety.faulted:
                 self._trip(FaultReason.BUS_ERROR, "CAN bus-off", t, slot)
             if io.send_failing >= safety.cfg.stale_limit and not safety.faulted:

@@ -28,6 +28,7 @@ from .controllers import make_controller
 from .drives.base import JointIO
 from .drives.default import HilProtocolIO
 from .errors import ConfigError, FaultError, StartupError
+from .faults import FaultInjector
 from .loop import ControlLoop, LoopStats, LoopTiming
 from .model import make_model
 from .realtime import GcPause, apply_process, apply_thread
@@ -71,6 +72,7 @@ class RunReport:
     telemetry: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     wall_s: float = 0.0
+    io_counters: Any = None  # the joint I/O's frame counters (IOCounters)
 
     @property
     def faulted(self) -> bool:
@@ -196,6 +198,7 @@ def run(
         exit_on_fault=cfg.run.exit_on_fault,
         dry_run=cfg.run.dry_run,
     )
+    faults = FaultInjector(cfg, with_sim)  # refuses what cannot be injected, first
     telemetry = None
     if record and (cfg.log.enabled or cfg.telemetry.enabled):
         from .record import RecordLayout
@@ -215,7 +218,7 @@ def run(
             run_meta(cfg, start_ns),
             attachments,
         )
-        warnings += telemetry.start()
+        warnings += telemetry.start(timeout=max(20.0, cfg.run.startup_timeout_s))
     for w in warnings:
         print(f"warning: {w}", file=out)
     bus = sim_bus = node = sim_thread = None
@@ -223,16 +226,20 @@ def run(
     report = RunReport(stats=LoopStats(), warnings=warnings)
     t_wall = time.perf_counter()
     try:
-        inline = with_sim and lockstep and cfg.run.inline_sim
+        # In-process drives are served inline, in the loop's thread, on hil_inproc: no
+        # thread hand-off, no GIL contention. Real time stays real time: the plant still
+        # integrates over wall-clock time with each torque held from its arrival.
+        inline = with_sim and cfg.run.inline_sim
         bus_cfg = dataclasses.replace(cfg.bus, interface="hil_inproc") if inline else cfg.bus
-        bus = open_bus(bus_cfg)
+        bus = faults.wrap("host", open_bus(bus_cfg))
         if with_sim:
             from .plugin import load_simulator
 
-            sim_bus = open_bus(bus_cfg)
+            sim_bus = faults.wrap("sim", open_bus(bus_cfg))
             node = load_simulator().make_node(cfg, sim_bus, lockstep=lockstep)
             if sim_hook is not None:
                 sim_hook(node)
+            faults.on_sim(node)
             if inline:
                 node.attach_inline()
             else:
@@ -241,6 +248,7 @@ def run(
                 )
                 sim_thread.start()
         io = make_io(cfg, bus)
+        report.io_counters = io.counters
         io.startup(cfg.run.startup_timeout_s, enable=False)
         check_start_position(cfg, io.q)
         if not cfg.run.dry_run:
@@ -257,6 +265,7 @@ def run(
         )
         if on_loop is not None:
             on_loop(loop)
+        faults.on_loop(loop, telemetry)
         printer = StatusPrinter(loop, out, cfg.run.status_period_s, quiet)
         result: dict[str, BaseException] = {}
 
@@ -311,12 +320,19 @@ def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
         "max |u| [N m] " + ", ".join(f"{v:.2f}" for v in s.max_abs_u) + f" (bounds T {bound});"
         " min margin " + ", ".join(f"{v:.2f}" for v in s.min_margin),
     ]
+    c = report.io_counters
+    if c is not None:
+        lines.append(
+            f"frames rx {c.rx_frames}: foreign {c.foreign_frames}, bad {c.bad_frames}, "
+            f"stale {c.stale_frames}, error {c.error_frames}; send errors {c.send_errors}"
+        )
     if s.fault:
         lines.append(f"FAULT latched ({s.fault_reason.name}) at cycle {s.fault_cycle}: {s.fault}")
     if report.log_path is not None:
         lines.append(f"log {report.log_path}")
     if report.telemetry.get("dropped"):
         lines.append(f"dropped records {report.telemetry['dropped']}")
+    lines += [f"warning: {w}" for w in report.telemetry.get("warnings", ())]
     return lines
 
 

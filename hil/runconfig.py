@@ -29,6 +29,7 @@ from .config import (
 )
 from .drives.cia402_config import Cia402Config
 from .errors import ConfigError
+from .faults import FaultConfig
 from .realtime import RealtimeConfig
 from .safety import SafetyConfig
 from .telemetry.config import LogConfig, TelemetryConfig
@@ -44,7 +45,7 @@ class RunSection:
     period_s: float = 0.0025
     duration_s: float = 0.0  # 0: until stopped
     lockstep: bool = False
-    inline_sim: bool = True  # lockstep in-process: drives served in the loop's thread
+    inline_sim: bool = True  # in-process drives served in the loop's thread (hil_inproc)
     rx_deadline_fraction: float = 0.6
     lockstep_rx_timeout_s: float = 0.25
     startup_timeout_s: float = 2.0
@@ -97,6 +98,7 @@ class RunConfig:
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     cia402: Cia402Config = field(default_factory=Cia402Config)
     files: tuple[Path, ...] = field(default=())
+    faults: FaultConfig = field(default_factory=FaultConfig)
 
     @property
     def q_d(self) -> tuple[float, ...]:
@@ -124,6 +126,7 @@ class RunConfig:
                 "sim",
                 "telemetry",
                 "log",
+                "faults",
                 "realtime",
                 "cia402",
             )
@@ -155,6 +158,7 @@ _SECTIONS: dict[str, type] = {
     "sim": SimConfig,
     "telemetry": TelemetryConfig,
     "log": LogConfig,
+    "faults": FaultConfig,
     "realtime": RealtimeConfig,
     "cia402": Cia402Config,
 }

@@ -31,6 +31,21 @@ def demo_config(**overrides: dict[str, Any]) -> RunConfig:
     return cfg.with_overrides(**base)
 
 
+def reset_at(loop: Any, cycle: int) -> None:
+    """The operator's reset, pressed as cycle ``cycle`` starts (handled by the next one).
+
+    Triggered from the loop's own thread so a fast lockstep run cannot outrun it.
+    """
+    begin = loop.io.begin_cycle
+
+    def hooked(k: int) -> None:
+        if k == cycle:
+            loop.request_reset()
+        begin(k)
+
+    loop.io.begin_cycle = hooked
+
+
 #: For tests that drop frames on purpose: in lockstep a lost frame costs one rx timeout.
 DROPPY = {"lockstep_rx_timeout_s": 0.03}
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from can_helpers import DROPPY, ROOT, WireTap, demo_config, rows
+from can_helpers import DROPPY, ROOT, WireTap, demo_config, reset_at, rows
 
 from hil.config import load_experiment
 from hil.controllers import make_controller
@@ -187,37 +187,20 @@ def test_fault_stays_latched_until_an_explicit_reset():
     cfg = demo_config(
         run={"duration_s": 2.0, "exit_on_fault": False, **DROPPY}, safety={"stale_limit": 3}
     )
-    box = {}
 
     def hook(node):
         node.state_hook = lambda c, j, counts: None if 100 <= c < 110 else counts
-        box["node"] = node
 
-    def grab(loop):
-        box["loop"] = loop
-
-    import threading
-
-    def resetter():
-        import time
-
-        while "loop" not in box or box["loop"].stats.cycles < 400:
-            time.sleep(0.001)
-        box["at"] = box["loop"].stats.cycles
-        box["loop"].request_reset()
-
-    th = threading.Thread(target=resetter, daemon=True)
-    th.start()
-    rep, rec = run_recorded(cfg, sim_hook=hook, on_loop=grab)
-    th.join(5)
+    rep, rec = run_recorded(cfg, sim_hook=hook, on_loop=lambda loop: reset_at(loop, 400))
+    at = 401
     st = rec["state"]
     cyc = rec["cycle"]
     # Latched from the third stale cycle until the reset, even though feedback came back.
-    faulted = (cyc >= 102) & (cyc < box["at"])
+    faulted = (cyc >= 102) & (cyc < at)
     assert np.all(st[faulted] == 2)  # LoopState.FAULT
     assert np.all(rec["tau"][faulted] == 0.0)
     assert st[-1] == 1  # RUNNING again after the reset
-    assert np.any(rec["tau"][cyc > box["at"] + 5] != 0.0)
+    assert np.any(rec["tau"][cyc > at + 5] != 0.0)
     assert not rep.stats.fault
 
 

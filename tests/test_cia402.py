@@ -17,7 +17,7 @@ import can
 import canopen
 import numpy as np
 import pytest
-from can_helpers import DROPPY, ROOT, demo_config, rows
+from can_helpers import DROPPY, ROOT, demo_config, reset_at, rows
 from test_can_loop import reference
 from test_can_loop import run_recorded as run_default
 
@@ -296,31 +296,19 @@ def test_bad_and_foreign_frames_are_not_obeyed_by_the_host():
 
 def test_a_latched_drive_fault_clears_only_by_an_explicit_reset():
     cfg = cia_config(run={"duration_s": 2.0, "exit_on_fault": False})
-    box = {}
 
     def hook(node):
         node.state_hook = lambda c, j, counts: (
             (node.inject_fault(1) if c == 100 and j == 1 else None) or counts
         )
 
-    def grab(loop):
-        box["loop"] = loop
-
-    def resetter():
-        while "loop" not in box or box["loop"].stats.cycles < 400:
-            time.sleep(0.001)
-        box["at"] = box["loop"].stats.cycles
-        box["loop"].request_reset()
-
-    th = threading.Thread(target=resetter, daemon=True)
-    th.start()
-    rep, rec = run_recorded(cfg, sim_hook=hook, on_loop=grab)
-    th.join(5)
+    rep, rec = run_recorded(cfg, sim_hook=hook, on_loop=lambda loop: reset_at(loop, 400))
+    at = 401
     cyc, st = rec["cycle"], rec["state"]
-    faulted = (cyc >= 100) & (cyc < box["at"])
+    faulted = (cyc >= 100) & (cyc < at)
     assert np.all(st[faulted] == 2) and np.all(rec["tau"][faulted] == 0.0)
     assert st[-1] == 1  # RUNNING again: fault reset by SDO, re-enabled
-    assert np.any(rec["tau"][cyc > box["at"] + 5] != 0.0)
+    assert np.any(rec["tau"][cyc > at + 5] != 0.0)
     assert not rep.stats.fault
 
 

@@ -245,6 +245,8 @@ class Consumer:
                 self._faults.append(msg)
 
     def _record(self, topic: str, log_time: int, data: bytes, sequence: int) -> None:
+        if self._writer is None:  # recording ended (disk full): telemetry goes on
+            return
         try:
             self._writer.add_message(
                 self._channels[topic], log_time, data, log_time, sequence & 0xFFFFFFFF

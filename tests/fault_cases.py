@@ -1,0 +1,514 @@
+"""The injected-fault matrix: its cases, one runner, what each run showed.
+
+Shared by ``tests/test_fault_matrix.py`` (asserts) and ``bench/fault_matrix.py``
+(prints the table of docs/faults.md). A case is a ``[faults]`` table plus the designed
+outcome: the fault reason latched (or none) and within how many cycles of the
+injection's onset. Each run is the whole stack of ``hil demo``: loop, default protocol,
+simulated drives, telemetry process with an MCAP log and Zenoh on loopback. A wire tap
+decodes every torque frame; a Zenoh session of our own (one per matrix, listening on a
+free loopback port that the runs' recorders connect to) queries ``hil/<rig>/status``
+while the run goes on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+from can_helpers import DROPPY, demo_config
+
+from hil.faults import FaultyBus
+from hil.inproc import InProcBus
+from hil.rig import RunReport, run
+from hil.runconfig import RunConfig
+from hil.safety import FaultReason
+from hil.telemetry.mcap_io import LogData, read_log
+from hil.wire import Codec
+
+#: Faults a loaded machine produces on its own in real time (a retry then is fair).
+TIMING = {FaultReason.FEEDBACK_LOST, FaultReason.DRIVE_TIMEOUT, FaultReason.OVERRUN}
+#: The matrix's own rig settings, whatever config/demo.toml says (docs/faults.md).
+BASE = {
+    "safety": {"stale_limit": 3, "fault_reaction": "zero", "reaction_time_s": 0.1,
+               "overrun_limit": 0, "max_speed_deg_s": 1000.0},
+    "sim": {"watchdog_timeout_s": 0.02},
+}  # fmt: skip
+#: Real-time cases run slower, with margins for a shared 2-core machine.
+REALTIME = {
+    "run": {"lockstep": False, "period_s": 0.01, "rx_deadline_fraction": 0.9, "inline_sim": False},
+    "sim": {"watchdog_timeout_s": 0.25},
+    "safety": {"stale_limit": 6},
+}
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    faults: dict[str, Any]
+    expect: FaultReason | None  # None: designed not to latch a fault
+    also: tuple[FaultReason, ...] = ()  # other reasons the design accepts (a race it names)
+    within: int = 0  # detection, in cycles from the onset (inclusive), at most
+    anomaly: str = ""  # for no-fault cases: a counter that must show it ("where.name")
+    realtime: bool = False
+    feedback_loss: bool = False  # torque on the wire is zero from the stale_limit-th cycle
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    lossy_log: bool = False  # the log itself is the victim: records may be lost
+    bug: str = ""  # designed behaviour not met by the current code (xfail, strict)
+    duration_s: float = 1.5
+
+
+S, H = {"side": "sim", "frames": ["state"]}, {"side": "host", "frames": ["torque"]}
+
+CASES: list[Case] = [
+    # ---- feedback frames lost
+    Case("drop-1-state", {**S, "drop_at_cycle": 200, "drop_count": 1}, None,
+         anomaly="stats.stale_cycles"),
+    Case("drop-2-cycles", {**S, "drop_at_cycle": 200, "drop_count": 4}, None,
+         anomaly="stats.stale_cycles"),
+    Case("drop-3-cycles", {**S, "drop_at_cycle": 200, "drop_count": 6},
+         FaultReason.FEEDBACK_LOST, within=3, feedback_loss=True),
+    Case("drop-random-1pc", {**S, "drop_rate": 0.01, "seed": 1}, None, anomaly="sim.dropped"),
+    Case("node-dies", {"node_dies_at_cycle": 300}, FaultReason.FEEDBACK_LOST, within=3,
+         feedback_loss=True),
+    Case("drive-reboot", {"drive_reboot_at_cycle": 300, "drive_joint": 2},
+         FaultReason.FEEDBACK_LOST, within=3, feedback_loss=True,
+         also=(FaultReason.DRIVE_STATE,)),  # once the BOOT state is checked (see below)
+    Case("drive-reboot-fast", {"drive_reboot_at_cycle": 300, "drive_reboot_cycles": 0,
+                               "drive_joint": 2}, FaultReason.DRIVE_STATE, within=1),
+    # ---- set-points lost or replayed
+    Case("drop-torque-5pc", {**H, "drop_rate": 0.05, "seed": 2}, None, anomaly="host.dropped"),
+    Case("drop-torque-burst", {**H, "drop_at_cycle": 200, "drop_count": 40},
+         FaultReason.DRIVE_TIMEOUT, within=10),
+    Case("duplicate-torque", {**H, "duplicate_rate": 1.0}, None,
+         anomaly="node.rejected_setpoints"),
+    Case("duplicate-state", {**S, "duplicate_rate": 1.0}, None, anomaly="io.stale_frames"),
+    Case("reorder-torque", {**H, "reorder_rate": 0.05, "seed": 3}, None,
+         anomaly="node.rejected_setpoints"),
+    Case("reorder-state", {**S, "reorder_rate": 0.02, "seed": 4}, None,
+         anomaly="io.stale_frames"),
+    # ---- bad payloads and strangers
+    Case("corrupt-length-1pc", {**S, "corrupt_rate": 0.01, "seed": 5}, None,
+         anomaly="io.bad_frames"),
+    Case("corrupt-state-byte", {**S, "corrupt": "state", "corrupt_rate": 1.0,
+                                "from_cycle": 300, "until_cycle": 300}, None,
+         anomaly="io.bad_frames"),
+    Case("corrupt-jump", {**S, "corrupt": "jump", "corrupt_rate": 1.0, "from_cycle": 300,
+                          "until_cycle": 300}, FaultReason.POSITION_JUMP, within=1),
+    Case("corrupt-range", {**S, "corrupt": "range", "corrupt_rate": 1.0, "from_cycle": 300,
+                           "until_cycle": 300}, FaultReason.POSITION_JUMP, within=1),
+    Case("unknown-id-to-host", {**S, "unknown_id_rate": 1.0}, None,
+         anomaly="io.foreign_frames"),
+    Case("unknown-id-to-drives", {**H, "unknown_id_rate": 1.0}, None,
+         anomaly="node.bad_frames"),
+    # ---- the bus itself
+    Case("bus-off", {"side": "host", "error_frame_at_cycle": 200}, FaultReason.BUS_ERROR,
+         within=1),
+    Case("error-frame-no-bus-off", {"side": "host", "error_frame_at_cycle": 200,
+                                    "error_frame_class": 0x04}, None,
+         anomaly="io.error_frames"),
+    Case("send-failures", {"side": "host", "tx_fail_at_cycle": 200, "tx_fail_count": 9},
+         FaultReason.BUS_ERROR, within=2),
+    # ---- drives and controller
+    Case("drive-fault", {"drive_fault_at_cycle": 300, "drive_joint": 2},
+         FaultReason.DRIVE_FAULT, within=1),
+    Case("phi_c-inf", {"poison_at_cycle": 300, "poison": "phi_c", "poison_value": "inf"},
+         FaultReason.CONTROLLER_STATE, within=1),
+    Case("q_c-nan", {"poison_at_cycle": 300, "poison": "q_c"}, FaultReason.CONTROLLER_STATE,
+         within=1),
+    # ---- telemetry and log
+    Case("telemetry-stall-1s", {"telemetry_stall_at_cycle": 100, "telemetry_stall_s": 1.0},
+         None),
+    Case("log-disk-full", {"log_full_at_cycle": 200}, None, lossy_log=True),
+    # ---- real time: faults about time
+    Case("delay-within-deadline", {**S, "delay_s": 0.002, "from_cycle": 20}, None,
+         anomaly="sim.delayed", realtime=True),
+    Case("delay-beyond-deadline", {**S, "delay_s": 0.015, "from_cycle": 50},
+         FaultReason.FEEDBACK_LOST, within=6, feedback_loss=True, realtime=True),
+    Case("loop-stall-30ms", {"loop_stall_at_cycle": 50, "loop_stall_s": 0.03}, None,
+         anomaly="stats.missed", realtime=True),
+    Case("loop-stall-500ms", {"loop_stall_at_cycle": 50, "loop_stall_s": 0.5},
+         FaultReason.DRIVE_TIMEOUT, within=3, realtime=True,
+         also=(FaultReason.SOFT_LIMIT, FaultReason.POSITION_JUMP),
+         overrides={"sim": {"watchdog_timeout_s": 0.1}}),
+    Case("babble-high-priority", {"side": "sim", "babble_at_cycle": 50},
+         FaultReason.FEEDBACK_LOST, within=6, feedback_loss=True, realtime=True),
+    Case("babble-low-priority", {"side": "sim", "babble_at_cycle": 50, "babble_id": 0x7F0},
+         None, anomaly="io.foreign_frames", realtime=True),
+]  # fmt: skip
+
+
+@dataclass
+class Outcome:
+    case: Case
+    report: RunReport
+    stdout: str
+    onset: int | None  # cycle of the first inject_* event
+    detect: int | None  # cycles the loop ran from the onset to the latching one, inclusive
+    max_tau: list[float]  # per joint, on the wire
+    over_bound: int  # torque frames beyond tau_max on the wire
+    torque_frames: int
+    malformed_torque: int
+    nonzero_after_reaction: int  # feedback-loss cases: non-zero torque after the deadline
+    nonzero_after_fault: int  # non-zero torque frames answering the latching cycle or later
+    log: LogData | None
+    log_error: str
+    records_lost: int
+    status: dict[str, Any] | None  # the status reply that was checked
+    counters: dict[str, int]
+    attempts: int = 1
+    period_s: float = 0.0
+
+    @property
+    def detect_s(self) -> float | None:
+        """Seconds from the onset to the latching cycle."""
+        s = self.report.stats
+        if not s.fault or self.onset is None:
+            return None
+        return (s.fault_cycle - self.onset) * self.period_s
+
+    @property
+    def reason(self) -> FaultReason:
+        return self.report.stats.fault_reason
+
+    def reaction(self) -> str:
+        s = self.report.stats
+        if not s.fault:
+            what = self.case.anomaly
+            return f"none; {what} = {self.counters.get(what, 0)}" if what else "none"
+        disabled = any(e[2] == "drives_disabled" for e in self.report_events())
+        return f"{s.fault_reason.name}, torque 0" + (", disabled" if disabled else "")
+
+    def report_events(self) -> list[tuple[float, str, str, str]]:
+        return list(self._events)
+
+    _events: list[tuple[float, str, str, str]] = field(default_factory=list)
+
+
+class StatusProbe:
+    """A Zenoh peer on loopback that the runs' recorders connect to; queries their status."""
+
+    def __init__(self, port: int) -> None:
+        import zenoh
+
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        zc = zenoh.Config()
+        zc.insert_json5("mode", '"peer"')
+        zc.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+        zc.insert_json5("connect/endpoints", "[]")
+        zc.insert_json5("scouting/multicast/enabled", "false")
+        zc.insert_json5("scouting/gossip/enabled", "false")
+        self.session = zenoh.open(zc)
+
+    def query(self, rig: str, timeout: float = 0.5) -> dict[str, Any] | None:
+        for reply in self.session.get(f"hil/{rig}/status", timeout=timeout):
+            if reply.ok is not None:
+                out: dict[str, Any] = json.loads(reply.ok.payload.to_bytes())
+                return out
+        return None
+
+    def close(self) -> None:
+        self.session.close()
+
+
+class _Watcher:
+    """Queries the status while a run goes on; the loop waits for it where that is harmless."""
+
+    def __init__(self, probe: StatusProbe | None, rig: str) -> None:
+        self.probe = probe
+        self.rig = rig
+        self.replies: list[dict[str, Any]] = []
+        self.fault_reply: dict[str, Any] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._poll, name="status-probe", daemon=True)
+
+    def start(self) -> None:
+        if self.probe is not None:
+            self._thread.start()
+
+    def _poll(self) -> None:
+        assert self.probe is not None
+        while not self._stop.is_set():
+            try:
+                st = self.probe.query(self.rig)
+            except Exception:  # zenoh errors while the recorder comes and goes
+                st = None
+            if st is not None:
+                self.replies.append(st)
+                if self.fault_reply is None and any(
+                    f["code"].startswith("fault_") for f in st["faults"]
+                ):
+                    self.fault_reply = st
+            self._stop.wait(0.05)
+
+    def wait(self, cond: Any, timeout: float = 15.0) -> None:
+        end = time.monotonic() + timeout
+        while self.probe is not None and not cond() and time.monotonic() < end:
+            time.sleep(0.01)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)
+
+
+class _Tap:
+    """Every frame on the rig's channel, as the wire carried it (opened from ``sim_hook``,
+    on the interface the run really uses)."""
+
+    def __init__(self) -> None:
+        self.bus: can.BusABC | None = None
+        self.frames: list[can.Message] = []
+
+    def open_like(self, bus: can.BusABC, channel: str) -> None:
+        inner = bus.inner if isinstance(bus, FaultyBus) else bus
+        iface = "hil_inproc" if isinstance(inner, InProcBus) else "virtual"
+        self.bus = can.Bus(interface=iface, channel=channel)
+
+    def close(self) -> None:
+        if self.bus is None:
+            return
+        while (m := self.bus.recv(timeout=0.05)) is not None:
+            self.frames.append(m)
+        self.bus.shutdown()
+
+
+def case_config(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> RunConfig:
+    ov: dict[str, dict[str, Any]] = {
+        "run": {"duration_s": case.duration_s, "exit_on_fault": True, **DROPPY},
+        "log": {"enabled": True, "path": str(tmp / f"{tag}.mcap"), "flush_period_s": 0.2},
+        "telemetry": {
+            "enabled": probe is not None,
+            "rig": tag,
+            "listen": (),
+            "connect": (probe.endpoint,) if probe is not None else (),
+        },
+    }
+    for k, v in BASE.items():
+        ov.setdefault(k, {}).update(v)
+    if case.realtime:
+        for k, v in REALTIME.items():
+            ov.setdefault(k, {}).update(v)
+    for k, v in case.overrides.items():
+        ov.setdefault(k, {}).update(v)
+    cfg = demo_config(**ov)
+    faults = {k: tuple(v) if isinstance(v, list) else v for k, v in case.faults.items()}
+    return cfg.with_overrides(faults=faults)
+
+
+def _counters(loop: Any, node: Any) -> dict[str, int]:
+    out: dict[str, int] = {}
+    if loop is not None:
+        s = loop.stats
+        out |= {"stats.stale_cycles": s.stale_cycles, "stats.missed": s.missed}
+        c = loop.io.counters
+        for k in ("stale_frames", "foreign_frames", "bad_frames", "error_frames", "send_errors"):
+            out[f"io.{k}"] = getattr(c, k)
+        if isinstance(loop.io.bus, FaultyBus):
+            out |= {f"host.{k}": v for k, v in vars(loop.io.bus.counters).items()}
+    if node is not None:
+        out |= {f"node.{k}": v for k, v in vars(node.counters).items()}
+        if isinstance(node.bus, FaultyBus):
+            out |= {f"sim.{k}": v for k, v in vars(node.bus.counters).items()}
+    return out
+
+
+def _spurious(o: Outcome) -> bool:
+    """A real-time run whose machine, not the injection, latched the fault."""
+    s = o.report.stats
+    if not o.case.realtime or not s.fault:
+        return False
+    if o.onset is None or s.fault_cycle < o.onset:
+        return True
+    return o.case.expect is None and s.fault_reason in TIMING
+
+
+def run_case(case: Case, tmp: Path, probe: StatusProbe | None, attempts: int = 3) -> Outcome:
+    """Run ``case``; a real-time run spoiled by the machine is retried (``attempts`` in all)."""
+    for k in range(1, attempts + 1):
+        o = _run_once(case, tmp, probe, f"fm-{case.name}-{k}")
+        o.attempts = k
+        if not _spurious(o):
+            break
+    return o
+
+
+def _run_once(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> Outcome:
+    cfg = case_config(case, tmp, probe, tag)
+    box: dict[str, Any] = {}
+    watcher = _Watcher(probe, tag)
+    tap = _Tap()
+    end_cycle = round(case.duration_s / cfg.run.period_s) - 5
+
+    def sim_hook(node: Any) -> None:
+        box["node"] = node
+        tap.open_like(node.bus, cfg.bus.channel)
+
+    def on_loop(loop: Any) -> None:
+        box["loop"] = loop
+        begin = loop.io.begin_cycle
+
+        def begin_cycle(cycle: int) -> None:
+            # Harmless pauses: after a latched fault, or in lockstep (no wall-clock deadline).
+            if loop.stats.fault and "waited" not in box:
+                box["waited"] = True
+                watcher.wait(lambda: watcher.fault_reply is not None)
+            elif cfg.run.lockstep and cycle == end_cycle and "waited" not in box:
+                box["waited"] = True
+                watcher.wait(lambda: bool(watcher.replies))
+            begin(cycle)
+
+        loop.io.begin_cycle = begin_cycle
+        watcher.start()
+
+    out = io.StringIO()
+    try:
+        report = run(cfg, with_sim=True, out=out, quiet=True, sim_hook=sim_hook, on_loop=on_loop)
+    finally:
+        watcher.stop()
+        tap.close()
+    loop = box.get("loop")
+    events = list(loop.events) if loop is not None else []
+    onsets = [round(t / cfg.run.period_s) for t, _, code, _ in events
+              if code.startswith("inject_") and code != "inject_summary"]  # fmt: skip
+    onset = min(onsets) if onsets else None
+    s = report.stats
+    # the log (read first: detection counts the cycles the loop executed, not skipped slots)
+    log: LogData | None = None
+    log_error = ""
+    try:
+        assert report.log_path is not None
+        log = read_log(report.log_path)
+    except Exception as exc:
+        log_error = f"{type(exc).__name__}: {exc}"
+    rows = log.messages("/timing") if log is not None else []
+    executed = sorted(m["cycle"] for m in rows if onset is not None and m["cycle"] >= onset)
+    detect = None
+    if s.fault and onset is not None:
+        ran = [c for c in executed if c <= s.fault_cycle]
+        detect = len(ran) if ran and ran[-1] == s.fault_cycle else s.fault_cycle - onset + 1
+    # the wire
+    codec = Codec(cfg.protocol)
+    bounds = dict(zip(cfg.protocol.node_ids, cfg.safety.tau_max))
+    ids = {codec.torque_id(n): n for n in cfg.protocol.node_ids}
+    max_tau = dict.fromkeys(cfg.protocol.node_ids, 0.0)
+    over = n_torque = malformed = nonzero_after = nonzero_fault = 0
+    react_from = None  # the stale_limit-th cycle the loop ran from the onset
+    if case.feedback_loss and onset is not None:
+        k = cfg.safety.stale_limit - 1
+        react_from = executed[k] if len(executed) > k else onset + k
+    for m in tap.frames:
+        node = ids.get(m.arbitration_id)
+        if node is None or m.is_error_frame:
+            continue
+        try:
+            raw, c16 = codec.decode_torque_fast(m.data)
+        except Exception:
+            malformed += 1
+            continue
+        n_torque += 1
+        tau = codec.raw_to_torque(raw)
+        max_tau[node] = max(max_tau[node], abs(tau))
+        if not (math.isfinite(tau) and abs(tau) <= bounds[node] + codec.cfg.torque_lsb / 2):
+            over += 1
+        if react_from is not None and c16 >= react_from and tau != 0.0:
+            nonzero_after += 1
+        if s.fault and c16 >= s.fault_cycle and tau != 0.0:
+            nonzero_fault += 1
+    st = watcher.fault_reply if s.fault else (watcher.replies[-1] if watcher.replies else None)
+    o = Outcome(
+        case=case,
+        report=report,
+        stdout=out.getvalue(),
+        onset=onset,
+        detect=detect,
+        max_tau=[max_tau[n] for n in cfg.protocol.node_ids],
+        over_bound=over,
+        torque_frames=n_torque,
+        malformed_torque=malformed,
+        nonzero_after_reaction=nonzero_after,
+        nonzero_after_fault=nonzero_fault,
+        log=log,
+        log_error=log_error,
+        records_lost=s.cycles - len(rows),
+        status=st,
+        counters=_counters(loop, box.get("node")),
+        period_s=cfg.run.period_s,
+    )
+    o._events = events
+    return o
+
+
+def problems(o: Outcome) -> list[str]:
+    """What is wrong with an outcome against its case's design; [] when all holds."""
+    c, s = o.case, o.report.stats
+    bad: list[str] = []
+    if o.over_bound:
+        bad.append(f"{o.over_bound} torque frames beyond tau_max on the wire")
+    if o.torque_frames == 0:
+        bad.append("no torque frame on the wire at all")
+    if o.onset is None:
+        bad.append("the injection never announced itself (no inject_* event)")
+    if o.log is None:
+        bad.append(f"log unreadable: {o.log_error}")
+    elif not c.lossy_log:
+        if o.records_lost or o.report.telemetry.get("dropped"):
+            bad.append(
+                f"records lost: {o.records_lost}, dropped {o.report.telemetry.get('dropped')}"
+            )
+        if not o.log.complete:
+            bad.append("log not finalized")
+    codes = [e["code"] for e in o.log.messages("/events")] if o.log is not None else []
+    if c.expect is None:
+        if s.fault:
+            bad.append(f"latched {s.fault_reason.name} at cycle {s.fault_cycle}: {s.fault}")
+        if c.anomaly and not o.counters.get(c.anomaly):
+            bad.append(f"counter {c.anomaly} does not show the anomaly: {o.counters}")
+        if o.status is None:
+            bad.append("no status reply from Zenoh")
+        elif o.status["faults"]:
+            bad.append(f"status lists faults: {o.status['faults']}")
+        if c.lossy_log and not any("log failed" in w for w in o.report.telemetry["warnings"]):
+            bad.append(f"no log failure reported: {o.report.telemetry['warnings']}")
+        return bad
+    code = f"fault_{s.fault_reason.name.lower()}"
+    if s.fault_reason is not c.expect and s.fault_reason not in c.also:
+        bad.append(f"latched {s.fault_reason.name} ({s.fault!r}), designed {c.expect.name}")
+        return bad
+    if o.detect is None or not 1 <= o.detect <= c.within:
+        bad.append(f"detected after {o.detect} cycles, designed within {c.within}")
+    if o.nonzero_after_fault:
+        bad.append(f"{o.nonzero_after_fault} non-zero torque frames from the latching cycle on")
+    if c.feedback_loss and o.nonzero_after_reaction:
+        bad.append(f"{o.nonzero_after_reaction} non-zero torque frames after the fault reaction")
+    if code not in codes:
+        bad.append(f"{code} not in the log's /events: {codes}")
+    if o.status is None or not any(f["code"] == code for f in o.status["faults"]):
+        bad.append(f"{code} not in the Zenoh status: {o.status}")
+    if f"{code}:" not in o.stdout:
+        bad.append(f"{code} not printed: {o.stdout!r}")
+    if s.state.name != "STOPPED":
+        bad.append(f"loop ended in state {s.state.name}")
+    return bad
+
+
+@contextlib.contextmanager
+def status_probe() -> Iterator[StatusProbe]:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = int(sock.getsockname()[1])
+    probe = StatusProbe(port)
+    try:
+        yield probe
+    finally:
+        probe.close()
