@@ -9,6 +9,7 @@ Fixtures:
     candump       -> a started ``Candump`` recorder (``candump -L vcan0`` into a
                      file in tmp_path); ``candump.stop()`` returns the log path,
                      ``candump.frames()`` parses it.
+    module_candump -> the same, shared by the tests of one module.
     cansend       -> ``cansend("123#DEADBEEF")`` runs ``cansend vcan0 123#DEADBEEF``.
 """
 
@@ -229,6 +230,17 @@ def vcan_channel() -> str:
 def candump(vcan_channel: str, tmp_path: Path):
     """A running ``candump -L vcan0`` recorder; call ``.stop()`` to get the log path."""
     recorder = Candump(vcan_channel, tmp_path / "candump.log").start()
+    try:
+        yield recorder
+    finally:
+        recorder.stop()
+
+
+@pytest.fixture(scope="module")
+def module_candump(tmp_path_factory: pytest.TempPathFactory):
+    """Like ``candump`` but shared by a module's tests (one recorded run, several checks)."""
+    path = tmp_path_factory.mktemp("candump") / "candump.log"
+    recorder = Candump(VCAN_CHANNEL, path).start()
     try:
         yield recorder
     finally:

@@ -1,0 +1,641 @@
+"""The two-process rig on real SocketCAN: ``hil sim`` and ``hil run`` as separate processes.
+
+Each test starts its own ``hil sim`` (simulated drives and arm) and ``hil run`` (the
+control loop) as python processes talking through python-can's socketcan interface
+on vcan0, with a per-test config written into tmp_path from ``config/sim_vcan.toml``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+pytestmark = pytest.mark.vcan
+
+ROOT = Path(__file__).resolve().parents[2]
+BASE_CONFIG = ROOT / "config" / "sim_vcan.toml"
+DBC = ROOT / "config" / "hil_protocol.dbc"
+TIMEOUT = float(os.environ.get("VCAN_TEST_TIMEOUT", "120"))
+
+
+# --------------------------------------------------------------------------- configs
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML for {v!r}")
+
+
+def write_config(path: Path, **sections: dict[str, Any]) -> Path:
+    """``config/sim_vcan.toml`` with ``sections`` merged in, robot/controller made absolute."""
+    data = tomllib.loads(BASE_CONFIG.read_text())
+    run = data["run"]
+    for key in ("robot", "controller"):
+        run[key] = str((BASE_CONFIG.parent / run[key]).resolve())
+    data.setdefault("log", {})["dir"] = str(path.parent)
+    for name, fields in sections.items():
+        data.setdefault(name, {}).update(fields)
+    lines = []
+    for name, fields in data.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in fields.items()]
+        lines.append("")
+    path.write_text("\n".join(lines))
+    return path
+
+
+# --------------------------------------------------------------------------- processes
+
+
+class HilProcess:
+    """``python -m hil.cli ARGS`` in its own session, stdout and stderr into files."""
+
+    def __init__(self, name: str, args: list[str], cwd: Path) -> None:
+        self.name = name
+        self.out_path = cwd / f"{name}.stdout"
+        self.err_path = cwd / f"{name}.stderr"
+        with self.out_path.open("wb") as out, self.err_path.open("wb") as err:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "hil.cli", *args],
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=err,
+                cwd=cwd,
+                start_new_session=True,  # its own process group: cleanup() reaches its children
+            )
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self.proc.poll()
+
+    def stdout(self) -> str:
+        return self.out_path.read_text(errors="replace")
+
+    def stderr(self) -> str:
+        return self.err_path.read_text(errors="replace")
+
+    def describe(self) -> str:
+        def tail(text: str) -> str:
+            return "\n".join(text.splitlines()[-25:])
+
+        return (
+            f"--- {self.name} (pid {self.pid}, exit {self.proc.poll()}) stdout:\n"
+            f"{tail(self.stdout())}\n--- {self.name} stderr:\n{tail(self.stderr())}"
+        )
+
+    def wait(self, timeout: float = TIMEOUT) -> int:
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{self.name} did not exit within {timeout:g} s\n{self.describe()}")
+
+    def kill(self, sig: signal.Signals) -> None:
+        """``sig`` to this process only (not its children)."""
+        os.kill(self.pid, sig)
+
+    def cleanup(self) -> None:
+        """SIGKILL whatever is left of the process group (e.g. an orphaned telemetry child)."""
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.pid, signal.SIGKILL)
+        self.proc.wait()
+
+
+@pytest.fixture
+def hil(tmp_path: Path):
+    """``hil(name, *args)`` starts ``python -m hil.cli *args``; all are killed at teardown."""
+    procs: list[HilProcess] = []
+
+    def start(name: str, *args: str) -> HilProcess:
+        proc = HilProcess(name, list(args), tmp_path)
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        proc.cleanup()
+
+
+def start_rig(start, cfg: Path, out: Path, *run_args: str, lockstep: bool):
+    """``hil sim`` and ``hil run`` at once (the run waits run.startup_timeout_s for the drives)."""
+    ls = ["--lockstep"] if lockstep else []
+    sim = start("sim", "sim", "--config", str(cfg), *ls)
+    run = start("run", "run", "--config", str(cfg), *ls, "--out", str(out), "--no-telemetry",
+                *run_args)  # fmt: skip
+    return sim, run
+
+
+def stop_sim(sim: HilProcess) -> dict[str, Any]:
+    """SIGTERM ``hil sim``; its final report: drive states and torques, plant, counters."""
+    if sim.returncode is None:
+        sim.kill(signal.SIGTERM)
+    rc = sim.wait()
+    assert rc == 0, sim.describe()
+    m = re.search(r"^hil sim: final (\{.*\})$", sim.stdout(), re.M)
+    assert m, f"no final report from hil sim\n{sim.describe()}"
+    report: dict[str, Any] = json.loads(m.group(1))
+    return report
+
+
+def cycles_line(run: HilProcess) -> str:
+    """``cycles N (S s at F Hz, wall W s)`` from ``hil run``'s summary."""
+    m = re.search(r"^cycles .*$", run.stdout(), re.M)
+    return m.group(0) if m else "(no summary)"
+
+
+def summary(run: HilProcess) -> dict[str, int]:
+    """The host's frame counters from ``hil run``'s summary."""
+    m = re.search(
+        r"^frames rx (\d+): foreign (\d+), bad (\d+), stale (\d+), error (\d+); send errors (\d+)$",
+        run.stdout(),
+        re.M,
+    )
+    assert m, f"no frame counters in hil run's summary\n{run.describe()}"
+    keys = ("rx", "foreign", "bad", "stale", "error", "send_errors")
+    return dict(zip(keys, map(int, m.groups())))
+
+
+# --------------------------------------------------------------------------- the bus, live
+
+
+_LINE = re.compile(r"^\((\d+\.\d+)\) \S+ ([0-9A-F]{3})#([0-9A-F]*)$")
+
+
+class BusWatch:
+    """Reads the frames candump has logged so far, incrementally (standard ids only)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._pos = 0
+        self.last_sync: int | None = None
+
+    def poll(self) -> list[tuple[float, int, bytes]]:
+        with self.path.open("rb") as fh:
+            fh.seek(self._pos)
+            chunk = fh.read()
+        end = chunk.rfind(b"\n") + 1
+        self._pos += end
+        frames = []
+        for line in chunk[:end].decode().splitlines():
+            m = _LINE.match(line)
+            if m:
+                arb, data = int(m.group(2), 16), bytes.fromhex(m.group(3))
+                frames.append((float(m.group(1)), arb, data))
+                if arb == 0x080 and len(data) == 4:
+                    self.last_sync = int.from_bytes(data, "little")
+        return frames
+
+    def wait_sync(self, cycle: int, *procs: HilProcess, timeout: float = TIMEOUT) -> None:
+        """Until the host has sent SYNC ``cycle`` (or later); fails if a process ends first."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.poll()
+            if self.last_sync is not None and self.last_sync >= cycle:
+                return
+            for p in procs:
+                if p.returncode is not None:
+                    pytest.fail(f"{p.name} ended before SYNC {cycle}\n" + _all(procs))
+            time.sleep(0.1)
+        pytest.fail(f"no SYNC {cycle} within {timeout:g} s (last {self.last_sync})\n" + _all(procs))
+
+
+def _all(procs: tuple[HilProcess, ...] | list[HilProcess]) -> str:
+    return "\n".join(p.describe() for p in procs)
+
+
+# --------------------------------------------------------------------------- results
+
+
+def load_cfg(path: Path):
+    from hil.runconfig import load_run_config
+
+    return load_run_config(path)
+
+
+def reference(cfg):
+    """The CAN-free closed loop with the wire's quantizers (as in tests/test_can_loop.py)."""
+    from hil.controllers import make_controller
+    from hil.experiment import closed_loop, quantizer
+    from hil.model import make_model
+    from hil.plugin import load_simulator
+
+    model = make_model(cfg.robot)
+    ctrl = make_controller(model, cfg.gains, cfg.run.period_s, cfg.q_d)
+    plant = load_simulator().make_plant(cfg.robot)
+    return closed_loop(
+        ctrl,
+        plant,
+        [math.radians(v) for v in cfg.sim.q0_deg],
+        round(cfg.run.duration_s / cfg.run.period_s),
+        cfg.robot.torque_bounds,
+        position_quantizer=quantizer(2 * math.pi / cfg.protocol.counts_per_rev),
+        torque_quantizer=quantizer(cfg.protocol.torque_lsb),
+    )
+
+
+def assert_matches_reference(log, cfg) -> None:
+    """Every cycle of the MCAP log equals the CAN-free reference to float precision."""
+    import numpy as np
+
+    from hil.telemetry.mcap_io import to_trajectory
+
+    tr = to_trajectory(log)
+    ref = reference(cfg)
+    steps = len(ref.t)
+    assert list(tr.meta["cycles"]) == list(range(steps))
+    assert np.max(np.abs(tr.q - ref.q)) < 1e-12
+    assert np.max(np.abs(tr.u - ref.u)) < 1e-9
+    # The log's tau is the clamped torque before the wire's rounding to one LSB.
+    assert np.max(np.abs(tr.tau - ref.tau)) <= cfg.protocol.torque_lsb / 2 + 1e-9
+    assert np.max(np.abs(tr.theta_hat - ref.theta_hat)) < 1e-12
+    assert np.max(np.abs(tr.phi_c - ref.phi_c)) < 1e-12
+
+
+def fault_events(log) -> list[dict[str, Any]]:
+    return [e for e in log.messages("/events") if e["code"].startswith("fault_")]
+
+
+# Config sections shared by the lockstep tests: generous wall-clock timeouts for a slow,
+# software-emulated guest on a loaded machine (a lockstep cycle normally takes milliseconds).
+LOCKSTEP = {
+    "run": {"lockstep_rx_timeout_s": 10.0, "startup_timeout_s": 90.0, "shutdown_timeout_s": 5.0},
+    "sim": {"silence_timeout_s": 60.0},
+}
+
+
+def lockstep_config(path: Path, duration_s: float, **extra: dict[str, Any]) -> Path:
+    sections = {k: dict(v) for k, v in LOCKSTEP.items()}
+    sections["run"]["duration_s"] = duration_s
+    for k, v in extra.items():
+        sections.setdefault(k, {}).update(v)
+    return write_config(path, **sections)
+
+
+# --------------------------------------------------------------------------- 1 + 3: lockstep
+
+
+PAPER_S = 4.0  # simulated seconds: SP-SDc-ga settles in about 1 s
+
+
+@pytest.fixture(scope="module")
+def paper_run(tmp_path_factory, module_candump):
+    """The paper's experiment, hil sim --lockstep + hil run --lockstep, recorded by candump."""
+    from hil.telemetry.mcap_io import read_log
+
+    tmp = tmp_path_factory.mktemp("paper")
+    cfg_path = lockstep_config(tmp / "rig.toml", PAPER_S)
+    out = tmp / "run.mcap"
+    procs: list[HilProcess] = []
+
+    def start(name: str, *args: str) -> HilProcess:
+        procs.append(HilProcess(name, list(args), tmp))
+        return procs[-1]
+
+    try:
+        t0 = time.monotonic()
+        sim, run = start_rig(start, cfg_path, out, lockstep=True)
+        rc = run.wait(timeout=3 * TIMEOUT)
+        wall = time.monotonic() - t0
+        report = stop_sim(sim)
+        module_candump.stop()
+    finally:
+        for p in procs:
+            p.cleanup()
+    assert rc == 0, _all(procs)
+    print(f"\n  lockstep, {wall:.1f} s from start to exit: {cycles_line(run)}")
+    return {
+        "cfg": load_cfg(cfg_path),
+        "log": read_log(out),
+        "run": run,
+        "sim": report,
+        "frames": module_candump.frames(),
+    }
+
+
+def test_lockstep_two_processes_reproduce_the_paper_experiment(paper_run):
+    import numpy as np
+
+    from hil.trajectory import summarize
+    from hil.tuning import check
+
+    cfg, log, run = paper_run["cfg"], paper_run["log"], paper_run["run"]
+    steps = round(PAPER_S / cfg.run.period_s)
+    assert f"cycles {steps} " in run.stdout()
+    assert "missed deadlines 0, stale cycles 0, clamp events 0" in run.stdout()
+    assert log.complete
+    assert not fault_events(log)
+    assert_matches_reference(log, cfg)
+
+    # SP-SDc-ga's claims (paper section 5, eq. 5): regulation in about one second, and
+    # |u_i| <= M_Pi + M_Di + B^Ma_gi < T_i at every sample, so the actuators never saturate.
+    from hil.telemetry.mcap_io import to_trajectory
+
+    tr = to_trajectory(log)
+    s = summarize(tr)
+    assert s["settle_time_s"] is not None and 0.5 <= s["settle_time_s"] <= 2.0, s
+    assert max(abs(e) for e in s["final_error_deg"]) < 1.0, s
+    bound = np.array(check(cfg.robot, cfg.gains).input_bound)
+    assert bound == pytest.approx([30 + 50 + 53, 3 + 6 + 3])
+    assert np.all(bound < np.array(cfg.robot.torque_bounds))
+    assert np.all(np.abs(tr.u) <= bound + 1e-9)
+    assert s["clamp_events"] == 0
+
+    # The drives obeyed every set-point and were disabled at the end.
+    sim = paper_run["sim"]
+    assert [d["state"] for d in sim["drives"]] == ["DISABLED", "DISABLED"], sim
+    assert [d["torque"] for d in sim["drives"]] == [0.0, 0.0], sim
+    assert sim["counters"]["syncs"] >= steps
+    assert sim["counters"]["bad_frames"] == 0 and sim["counters"]["rejected_setpoints"] == 0, sim
+    assert summary(run)["foreign"] == 0 and summary(run)["bad"] == 0
+
+
+def test_candump_torque_frames_are_what_the_log_says_went_on_the_wire(paper_run):
+    import cantools
+
+    cfg, log, frames = paper_run["cfg"], paper_run["log"], paper_run["frames"]
+    db = cantools.database.load_file(str(DBC))
+    nodes = list(cfg.protocol.node_ids)
+    torque_ids = {cfg.protocol.torque_base + n: n for n in nodes}
+    on_wire: dict[tuple[int, int], float] = {}
+    for f in frames:
+        if f.arbitration_id in torque_ids:
+            sig = db.decode_message(f.arbitration_id, f.data, decode_choices=False)
+            key = (torque_ids[f.arbitration_id], int(sig["cycle"]))
+            assert key not in on_wire, f"two torque frames for node/cycle {key}"
+            on_wire[key] = float(sig["torque"])
+    logged: dict[tuple[int, int], float] = {}
+    for m in log.messages("/control"):
+        for node, tau in zip(nodes, m["tau"]):
+            logged[(node, m["cycle"] & 0xFFFF)] = tau
+    steps = round(PAPER_S / cfg.run.period_s)
+    assert len(logged) == len(nodes) * steps
+    assert on_wire.keys() == logged.keys()
+    lsb = cfg.protocol.torque_lsb
+    worst = max(abs(on_wire[k] - logged[k]) for k in logged)
+    assert worst <= lsb * (1 + 1e-6), f"worst torque mismatch {worst} N m"
+    assert any(abs(v) > 1.0 for v in on_wire.values())  # real torques, not zeros
+
+
+# --------------------------------------------------------------------------- 4: injection
+
+
+def test_foreign_and_garbage_frames_are_not_obeyed(hil, tmp_path, candump, cansend):
+    from hil.telemetry.mcap_io import read_log
+
+    cfg_path = lockstep_config(tmp_path / "rig.toml", 3.0)
+    out = tmp_path / "run.mcap"
+    watch = BusWatch(candump.path)
+    sim, run = start_rig(hil, cfg_path, out, lockstep=True)
+    watch.wait_sync(100, sim, run, timeout=3 * TIMEOUT)
+    now16 = watch.last_sync & 0xFFFF
+    injected = [
+        "201#40420F0001000000",  # +100 N m for joint 1, answering cycle 1: long stale
+        f"203#40420F00{now16 & 0xFF:02X}{now16 >> 8:02X}0000",  # node 3: not configured
+        "201#DEADBE",  # a torque id with 3 bytes: not a torque frame
+        "555#0011223344556677",  # nobody's id
+    ]
+    for frame in injected:
+        cansend(frame)
+    watch.poll()
+    watch.wait_sync(watch.last_sync + 20, sim, run)  # the loop kept running after them all
+    rc = run.wait(timeout=3 * TIMEOUT)
+    report = stop_sim(sim)
+    candump.stop()
+    assert rc == 0, _all([run, sim])
+    print(f"\n  injected at SYNC {now16}: {cycles_line(run)}")
+
+    # The injected frames were on the bus while the loop ran: SYNCs before and after each.
+    frames = [(f.arbitration_id, f.data.hex().upper()) for f in candump.frames()]
+    syncs = [i for i, (arb, _) in enumerate(frames) if arb == 0x080]
+    for frame in injected:
+        arb, data = frame.split("#")
+        i = frames.index((int(arb, 16), data))
+        assert syncs[0] < i < syncs[-1], frame
+
+    # Nothing moved the arm: the trajectory is still the CAN-free reference, exactly.
+    cfg, log = load_cfg(cfg_path), read_log(out)
+    assert log.complete
+    assert not fault_events(log)
+    assert_matches_reference(log, cfg)
+
+    # Both sides counted them: the drives refused the stale set-point and dropped the three
+    # frames they cannot decode; the host saw four frames that are not its to read and
+    # logged a warning for the torque id (another master on the bus?).
+    counters = report["counters"]
+    assert counters["rejected_setpoints"] == 1, report
+    assert counters["bad_frames"] == 3, report
+    host = summary(run)
+    assert host["foreign"] == 4 and host["bad"] == 0, host
+    warned = [e for e in log.messages("/events") if e["code"] == "foreign_master"]
+    assert warned and "0x201" in warned[0]["text"], log.messages("/events")
+    assert [d["state"] for d in report["drives"]] == ["DISABLED", "DISABLED"], report
+
+
+# --------------------------------------------------------------------------- real time
+
+
+# Real time in a software-emulated guest is a functional check (a lockstep run checks the
+# numbers): 100 Hz, and the arm starts at its target. The plant runs on wall-clock time, so
+# while a starved guest stalls the loop the drives hold the last set-point; from the paper's
+# start (an 80 N m step) that throws the light link 2 into its soft limit, and the test would
+# see that rather than the timing. Short limits turn a stall into a timing fault first.
+REALTIME = {
+    "run": {
+        "period_s": 0.01,
+        "rx_deadline_fraction": 0.9,
+        "startup_timeout_s": 90.0,
+        "shutdown_timeout_s": 5.0,
+    },
+    "safety": {"stale_limit": 5},
+    "sim": {
+        "watchdog_timeout_s": 0.1,
+        "q0_deg": tomllib.loads(BASE_CONFIG.read_text())["run"]["q_d_deg"],
+    },
+    "log": {"compression": "none"},  # less CPU for the recorder
+}
+TIMING_FAULTS = ("FEEDBACK_LOST", "DRIVE_TIMEOUT", "OVERRUN")
+
+
+def realtime_config(path: Path, duration_s: float, **extra: dict[str, Any]) -> Path:
+    sections = {k: dict(v) for k, v in REALTIME.items()}
+    sections["run"]["duration_s"] = duration_s
+    for k, v in extra.items():
+        sections.setdefault(k, {}).update(v)
+    return write_config(path, **sections)
+
+
+def test_real_time_two_processes_regulate_or_end_in_a_timing_fault(hil, tmp_path):
+    import numpy as np
+
+    from hil.telemetry.mcap_io import read_log, to_trajectory
+    from hil.tuning import check
+
+    cfg_path = realtime_config(tmp_path / "rig.toml", 4.0)
+    out = tmp_path / "run.mcap"
+    sim, run = start_rig(hil, cfg_path, out, lockstep=False)
+    rc = run.wait(timeout=3 * TIMEOUT)
+    report = stop_sim(sim)
+    assert rc in (0, 4), _all([run, sim])
+    cfg = load_cfg(cfg_path)
+    log = read_log(out)
+    assert log.complete
+    tr = to_trajectory(log)
+    assert len(tr.t) > 0
+    # Whatever the timing, |u| stays within the paper's bound and tau within tau_max.
+    assert np.all(np.abs(tr.u) <= np.array(check(cfg.robot, cfg.gains).input_bound) + 1e-9)
+    assert np.all(np.abs(tr.tau) <= np.array(cfg.safety.tau_max) + 1e-12)
+    faults = fault_events(log)
+    m = re.search(r"^FAULT latched \((\w+)\) at cycle (\d+)", run.stdout(), re.M)
+    if rc == 0:
+        assert m is None and not faults, run.describe()
+        assert np.degrees(np.abs(tr.q_err[-1])).max() < 2.0, tr.q_err[-1]
+    else:
+        assert m is not None and m.group(1) in TIMING_FAULTS, run.describe()
+        assert faults and faults[0]["code"] == f"fault_{m.group(1).lower()}", faults
+        after = tr.meta["cycles"] >= int(m.group(2))
+        assert np.all(tr.tau[after] == 0.0)  # the fault reaction: zero torque on the wire
+    outcome = m.group(0) if m else "no fault"
+    print(f"\n  real time: exit {rc}, {len(tr.t)} cycles logged, {outcome}")
+    # Ended by the host (disabled) or by the drives' own watchdog: no torque either way.
+    assert all(d["state"] in ("DISABLED", "TIMEOUT") for d in report["drives"]), report
+    assert [d["torque"] for d in report["drives"]] == [0.0, 0.0] and report["tau"] == [0.0, 0.0]
+
+
+def test_sigkill_of_the_loop_trips_the_drive_watchdogs(hil, tmp_path, candump):
+    import cantools
+
+    # The loop must still be running when it is killed, however the emulated guest stalls:
+    # a watchdog longer than its stalls, and the loop's own checks (the other tests' subject)
+    # wide open, so that an arm thrown about by a starved loop does not end the run first.
+    watchdog_s = 1.0
+    cfg_path = realtime_config(
+        tmp_path / "rig.toml",
+        600.0,  # killed long before
+        safety={
+            "stale_limit": 200,
+            "soft_limits_deg": [[-3600.0, 3600.0], [-3600.0, 3600.0]],
+            "max_speed_deg_s": 1e6,
+        },
+        sim={"watchdog_timeout_s": watchdog_s},
+    )
+    cfg = load_cfg(cfg_path)
+    nodes = list(cfg.protocol.node_ids)
+    db = cantools.database.load_file(str(DBC))
+    watch = BusWatch(candump.path)
+    # No log: one process fewer to start (the recorder), and a killed run's log is not the point.
+    sim, run = start_rig(hil, cfg_path, tmp_path / "run.mcap", "--no-log", lockstep=False)
+    watch.wait_sync(30, sim, run, timeout=3 * TIMEOUT)  # 0.3 s into the loop, drives enabled
+    run.kill(signal.SIGKILL)
+    t_kill = time.time()  # candump's timestamps are wall-clock time too
+    assert run.wait() == -signal.SIGKILL
+
+    emcy = {cfg.protocol.emcy_base + n: n for n in nodes}
+    timed_out: dict[int, float] = {}
+    deadline = time.monotonic() + TIMEOUT
+    while len(timed_out) < len(nodes) and time.monotonic() < deadline:
+        for ts, arb, data in watch.poll():
+            if arb in emcy:
+                sig = db.decode_message(arb, data, decode_choices=False)
+                assert (sig["code"], sig["state"]) == (0x8130, 4), sig
+                timed_out[emcy[arb]] = ts
+        time.sleep(0.1)
+    assert len(timed_out) == len(nodes), f"EMCY from {sorted(timed_out)} only\n{sim.describe()}"
+    time.sleep(1.0)  # a few heartbeats in TIMEOUT
+    report = stop_sim(sim)
+    candump.stop()
+    frames = candump.frames()
+
+    held = []
+    for n in nodes:
+        torques = [f for f in frames if f.arbitration_id == cfg.protocol.torque_base + n]
+        beats = [
+            (f.timestamp, db.decode_message(f.arbitration_id, f.data, decode_choices=False))
+            for f in frames
+            if f.arbitration_id == cfg.protocol.heartbeat_base + n
+        ]
+        t_last = torques[-1].timestamp
+        assert t_last <= t_kill + 0.05
+        last = db.decode_message(torques[-1].arbitration_id, torques[-1].data)["torque"]
+        print(f"\n  node {n}: last set-point before the kill {last:+.4f} N m")
+        held.append(last)
+        # Enabled up to the kill, the watchdog's TIMEOUT within its timeout (plus the
+        # emulated guest's scheduling slack) after the last set-point.
+        assert any(s["state"] == 2 for t, s in beats if t < t_kill), beats[-5:]
+        assert timed_out[n] > t_kill - 0.05
+        delay = timed_out[n] - t_last
+        print(f"\n  node {n}: watchdog {watchdog_s} s, TIMEOUT {delay:.3f} s after the last torque")
+        assert delay <= watchdog_s + 1.0
+        after = [s for t, s in beats if t > timed_out[n]]
+        assert after and all((s["state"], s["fault"]) == (4, 0x8130) for s in after), after
+    # The plant: the drives held real torque before the kill; now they are in TIMEOUT and
+    # the arm gets zero torque (it swings under gravity alone).
+    assert any(abs(t) > 0.1 for t in held), held
+    assert [d["state"] for d in report["drives"]] == ["TIMEOUT", "TIMEOUT"], report
+    assert [d["torque"] for d in report["drives"]] == [0.0, 0.0] and report["tau"] == [0.0, 0.0]
+
+
+def test_sigkill_of_the_drives_latches_feedback_lost(hil, tmp_path, candump):
+    from hil.telemetry.mcap_io import read_log
+
+    stale_limit = 5
+    cfg_path = lockstep_config(
+        tmp_path / "rig.toml",
+        600.0,  # ended by the fault
+        run={"lockstep_rx_timeout_s": 2.0, "shutdown_timeout_s": 1.0},  # one lost cycle: 2 s
+        safety={"stale_limit": stale_limit, "reaction_time_s": 0.0},
+    )
+    out = tmp_path / "run.mcap"
+    watch = BusWatch(candump.path)
+    sim, run = start_rig(hil, cfg_path, out, lockstep=True)
+    watch.wait_sync(200, sim, run, timeout=3 * TIMEOUT)
+    sim.kill(signal.SIGKILL)
+    killed_at, t_kill = watch.last_sync, time.monotonic()
+    assert sim.wait() == -signal.SIGKILL
+    rc = run.wait(timeout=TIMEOUT)
+    took = time.monotonic() - t_kill
+    print(f"\n  drives killed after SYNC {killed_at}: hil run exit {rc} {took:.1f} s later")
+    assert rc == 4, run.describe()
+    m = re.search(r"^FAULT latched \(FEEDBACK_LOST\) at cycle (\d+): (.*)$", run.stdout(), re.M)
+    assert m, run.describe()
+    fault_cycle = int(m.group(1))
+    assert f"for {stale_limit} cycles (limit {stale_limit})" in m.group(2)
+
+    log = read_log(out)
+    assert log.complete
+    faults = fault_events(log)
+    assert [e["code"] for e in faults] == ["fault_feedback_lost"], faults
+    # Detected exactly stale_limit cycles after the last fresh position.
+    timing = {t["cycle"]: t["stale"] for t in log.messages("/timing")}
+    last_fresh = max(c for c, stale in timing.items() if stale == 0)
+    assert fault_cycle - last_fresh == stale_limit, (fault_cycle, last_fresh)
+    assert all(timing[c] == 1 for c in range(last_fresh + 1, fault_cycle))
+    # On the bus: no position answered a SYNC after the last fresh cycle.
+    candump.stop()
+    states = [f for f in candump.frames() if f.arbitration_id in (0x181, 0x182)]
+    assert max(int.from_bytes(f.data[4:6], "little") for f in states) <= last_fresh + 1
