@@ -61,6 +61,20 @@ def rows(ring: RecordRing) -> dict[str, np.ndarray]:
     return out
 
 
+def run_recorded(cfg: RunConfig, **kw: Any) -> tuple[Any, dict[str, np.ndarray]]:
+    """Run the rig in-process, every cycle's record kept in a ring big enough for all."""
+    from hil.rig import run
+
+    ring = RecordRing(
+        RecordLayout(2, 2), capacity=round(cfg.run.duration_s / cfg.run.period_s) + 16
+    )
+    try:
+        rep = run(cfg, with_sim=True, quiet=True, record=False, ring=ring, **kw)
+        return rep, rows(ring)
+    finally:
+        ring.close()
+
+
 class WireTap:
     """A listener on the bus that decodes every torque frame (what went on the wire)."""
 

@@ -6,27 +6,15 @@ import math
 
 import numpy as np
 import pytest
-from can_helpers import DROPPY, ROOT, WireTap, demo_config, reset_at, rows
+from can_helpers import DROPPY, ROOT, WireTap, demo_config, reset_at, run_recorded
 
 from hil.config import load_experiment
 from hil.controllers import make_controller
 from hil.experiment import closed_loop, quantizer
 from hil.model import make_model
 from hil.plugin import load_simulator
-from hil.record import RecordLayout, RecordRing
 from hil.rig import run
 from hil.safety import FaultReason
-
-
-def run_recorded(cfg, **kw):
-    ring = RecordRing(
-        RecordLayout(2, 2), capacity=round(cfg.run.duration_s / cfg.run.period_s) + 16
-    )
-    try:
-        rep = run(cfg, with_sim=True, quiet=True, record=False, ring=ring, **kw)
-        return rep, rows(ring)
-    finally:
-        ring.close()
 
 
 def reference(cfg, encoder_counts=None, torque_lsb=None):

@@ -17,9 +17,8 @@ import can
 import canopen
 import numpy as np
 import pytest
-from can_helpers import DROPPY, ROOT, demo_config, reset_at, rows
+from can_helpers import DROPPY, ROOT, demo_config, reset_at, run_recorded
 from test_can_loop import reference
-from test_can_loop import run_recorded as run_default
 
 from firmware_sim.cia402_node import TRANSITIONS, Cia402SimNode, Cmd, decode_controlword
 from firmware_sim.node import TimeMode
@@ -39,8 +38,6 @@ from hil.drives.cia402_config import Cia402Config
 from hil.errors import ConfigError, StartupError
 from hil.experiment import closed_loop, quantizer
 from hil.plugin import load_simulator
-from hil.record import RecordLayout, RecordRing
-from hil.rig import run
 from hil.runconfig import load_run_config
 from hil.safety import FaultReason
 
@@ -62,17 +59,6 @@ def cia_config(**overrides):
     for k, v in overrides.items():
         base.setdefault(k, {}).update(v)
     return cfg.with_overrides(**base)
-
-
-def run_recorded(cfg, **kw):
-    ring = RecordRing(
-        RecordLayout(2, 2), capacity=round(cfg.run.duration_s / cfg.run.period_s) + 16
-    )
-    try:
-        rep = run(cfg, with_sim=True, quiet=True, record=False, ring=ring, **kw)
-        return rep, rows(ring)
-    finally:
-        ring.close()
 
 
 def cia402_reference(cfg, steps):
@@ -162,7 +148,7 @@ def test_lockstep_reproduces_the_closed_loop_with_cia402_quantization(capsys):
     assert np.max(np.abs(rec["phi_c"] - ref.phi_c)) < 1e-12
     # The same experiment over the default protocol (int32 torque at 1e-4 N m, same encoder).
     dcfg = demo_config(run={"duration_s": 3.0})
-    _, drec = run_default(dcfg)
+    _, drec = run_recorded(dcfg)
     dref = reference(dcfg, dcfg.protocol.counts_per_rev, dcfg.protocol.torque_lsb)
     assert np.max(np.abs(drec["q"] - dref.q)) < 1e-12
     dq = np.degrees(np.max(np.abs(rec["q"] - drec["q"]), axis=0))

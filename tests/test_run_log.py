@@ -78,9 +78,21 @@ def test_rerun_of_a_real_run_reproduces_u_exactly(logged):
 def test_hil_replay_prints_the_paper_summary(logged, tmp_path):
     _, _, log = logged
     r = subprocess.run(
-        [sys.executable, "-m", "hil.cli", "replay", str(log.path), "--plot",
-         str(tmp_path / "p.png"), "--csv", str(tmp_path / "csv")],
-        capture_output=True, text=True, timeout=120, cwd=ROOT,
+        [
+            sys.executable,
+            "-m",
+            "hil.cli",
+            "replay",
+            str(log.path),
+            "--plot",
+            str(tmp_path / "p.png"),
+            "--csv",
+            str(tmp_path / "csv"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
     )
     assert r.returncode == 0, r.stderr
     assert "spsdc-ga" in r.stdout and "settle" in r.stdout
