@@ -25,7 +25,7 @@ from ..errors import ConfigError, LogError
 from ..trajectory import format_table, summarize
 from .config import TelemetryConfig
 from .mcap_io import LogData, read_log, recover, to_trajectory
-from .messages import CONTROL, FIELDS, JOINT_STATE, TOPICS, dumps
+from .messages import CONTROL, FIELDS, JOINT_STATE, TIMING, TOPICS, dumps
 
 DEFAULT_ENDPOINT = TelemetryConfig().listen[0]
 
@@ -159,11 +159,16 @@ def rerun(log: LogData) -> RerunResult:
     check_dimensions(robot, gains, source)
     controller = make_controller(make_model(robot), gains, period, q_d)
     logged_u = {m["cycle"]: m["u"] for m in log.messages(CONTROL)}
+    timing = {m["cycle"]: m for m in log.messages(TIMING)}
     states = [m for m in log.messages(JOINT_STATE) if m["cycle"] in logged_u]
     worst = 0.0
     compared = 0
-    for k, m in enumerate(states):
-        if m["cycle"] != states[0]["cycle"] + k:
+    for m in states:
+        # Cycle numbers are time slots: a slot skipped in real time is no gap. The chain
+        # breaks at a dropped record (the counter is read at drain time, so this stops at or
+        # before the first loss) and at a fault (the controller no longer steps).
+        tm = timing.get(m["cycle"])
+        if tm is None or tm["dropped_records"] or tm.get("state") not in ("RUNNING", "DRY_RUN"):
             break
         if m["q_d"] != controller.q_d:
             controller.set_target(m["q_d"])

@@ -49,6 +49,7 @@ def recorded(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     bounds = robot.torque_bounds
     rows = []
     for k in range(CYCLES):
+        slot = k if k < 600 else k + 3  # slots 600-602 skipped, as after a real-time overrun
         decay = 0.4 * math.exp(-k / 250)
         q = [q_d[0] + decay * math.cos(k / 40), q_d[1] + decay * math.sin(k / 60)]
         u = list(ctrl.step(q))
@@ -56,8 +57,8 @@ def recorded(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
         rows.append(
             row(
                 {
-                    "t": k * PERIOD,
-                    "cycle": k,
+                    "t": slot * PERIOD,
+                    "cycle": slot,
                     "q": q,
                     "q_d": ctrl.q_d,
                     "u": u,
@@ -112,6 +113,7 @@ def test_trajectory_and_summary(recorded: Path) -> None:
 
 
 def test_rerun_reproduces_u_exactly(recorded: Path) -> None:
+    """Across skipped slots too: the controller stepped once per cycle that ran."""
     r = rerun(read_log(recorded))
     assert r.cycles == r.logged == CYCLES
     assert r.max_abs_du == 0.0
