@@ -8,6 +8,7 @@ call the protocol's :meth:`handle` for each frame and :meth:`timers` after it.
 
 from __future__ import annotations
 
+import enum
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -15,13 +16,53 @@ from typing import Any
 
 import can
 
+from .plant import Plant
+
+
+class TimeMode(enum.Enum):
+    REALTIME = "realtime"
+    LOCKSTEP = "lockstep"
+
 
 class BusNode(ABC):
-    bus: can.BusABC
+    """Bus service and time base shared by the simulated drive nodes.
 
-    def __init__(self) -> None:
+    Lockstep time is the simulated seconds the SYNCs advanced; real time is wall-clock
+    seconds since the node started, over which the plant is integrated.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        plant: Plant,
+        period_s: float,
+        mode: TimeMode,
+        silence_timeout_s: float,
+    ) -> None:
+        self.bus = bus
+        self.plant = plant
+        self.period_s = period_s
+        self.mode = mode
+        self.silence_timeout_s = silence_timeout_s
+        self._sim_time = 0.0
+        self._wall_t0 = time.monotonic()
+        self._wall_last_rx = self._wall_t0
         self._stop = threading.Event()
         self.bad_rx = 0  # receive errors reported by the bus itself
+
+    def now(self) -> float:
+        """The drives' time base: simulated seconds in lockstep, wall seconds in real time."""
+        if self.mode is TimeMode.LOCKSTEP:
+            return self._sim_time
+        return time.monotonic() - self._wall_t0
+
+    def _integrate_to(self, t: float) -> None:
+        """Advance the plant to node time ``t`` with the held torque, a period at most a step."""
+        dt = t - self.plant.time
+        while dt > 1e-9:
+            h = min(dt, self.period_s)
+            self.plant.advance(h)
+            dt -= h
 
     @abstractmethod
     def boot(self) -> None:

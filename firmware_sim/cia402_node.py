@@ -74,8 +74,8 @@ from hil.drives.cia402 import (
 )
 from hil.drives.cia402_config import Cia402Config
 
-from .bus_node import BusNode
-from .node import NodeCounters, TimeMode
+from .bus_node import BusNode, TimeMode
+from .node import NodeCounters
 from .plant import Plant
 
 if TYPE_CHECKING:
@@ -245,22 +245,14 @@ class Cia402SimNode(BusNode):
         encoder_counts_per_rev: int = 0,
         actuate_at_next_sync: bool = False,
     ) -> None:
-        super().__init__()
-        self.bus = bus
+        super().__init__(bus, plant, period_s, mode, silence_timeout_s)
         self.cfg = cfg
-        self.plant = plant
-        self.period_s = period_s
-        self.mode = mode
-        self.silence_timeout_s = silence_timeout_s
         self.actuate_at_next_sync = actuate_at_next_sync
         self.counters = NodeCounters()
         self._count_step = 2 * math.pi / cfg.counts_per_rev
         self._enc_step = 2 * math.pi / encoder_counts_per_rev if encoder_counts_per_rev else 0.0
-        self._sim_time = 0.0
         self._synced = False
         self._cycle = -1
-        self._wall_t0 = time.monotonic()
-        self._wall_last_rx = self._wall_t0
         self._heartbeats: dict[int, _Heartbeat] = {}
         self._tau = [0.0] * plant.n
         self.network = _SimNetwork(self)
@@ -282,18 +274,8 @@ class Cia402SimNode(BusNode):
             self._compile(d)
 
     # ---------------------------------------------------------------- time
-    def now(self) -> float:
-        """The drives' time base: simulated seconds in lockstep, wall seconds in real time."""
-        if self.mode is TimeMode.LOCKSTEP:
-            return self._sim_time
-        return time.monotonic() - self._wall_t0
-
     def _advance_realtime(self) -> None:
-        dt = self.now() - self.plant.time
-        while dt > 1e-9:
-            h = min(dt, self.period_s)
-            self.plant.advance(h)
-            dt -= h
+        self._integrate_to(self.now())
 
     # ---------------------------------------------------------------- frames out
     def _send(self, arb: int, data: bytes) -> None:

@@ -9,7 +9,6 @@ timeout still trips the drives' watchdogs when the host vanishes.
 
 from __future__ import annotations
 
-import enum
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -29,14 +28,9 @@ from hil.wire import (
     Heartbeat,
 )
 
-from .bus_node import BusNode
+from .bus_node import BusNode, TimeMode
 from .drive import COMMAND_EVENTS, Drive, Event
 from .plant import Plant
-
-
-class TimeMode(enum.Enum):
-    REALTIME = "realtime"
-    LOCKSTEP = "lockstep"
 
 
 @dataclass
@@ -63,23 +57,15 @@ class SimNode(BusNode):
         silence_timeout_s: float = 1.0,
         encoder_counts_per_rev: int = 0,
     ) -> None:
-        super().__init__()
-        self.bus = bus
+        super().__init__(bus, plant, period_s, mode, silence_timeout_s)
         self.codec = codec
-        self.plant = plant
-        self.period_s = period_s
-        self.mode = mode
         self.heartbeat_period_s = heartbeat_period_s
-        self.silence_timeout_s = silence_timeout_s
         nodes = codec.cfg.node_ids
         self.drives = [Drive(n, t, watchdog_s) for n, t in zip(nodes, plant.torque_bounds)]
         self._by_node = {d.node: d for d in self.drives}
         self._state_ids = [codec.state_id(n) for n in nodes]
         self.counters = NodeCounters()
-        self._sim_time = 0.0
         self._last_cycle: int | None = None
-        self._wall_last_rx = time.monotonic()
-        self._wall_t0 = time.monotonic()
         self._hb_wall = 0.0
         self._hb_sim = 0.0
         self._hb_counter = 0
@@ -89,12 +75,6 @@ class SimNode(BusNode):
         self.state_hook: Callable[[int, int, int], int | None] | None = None
 
     # ---------------------------------------------------------------- time
-    def now(self) -> float:
-        """The drives' time base: simulated seconds in lockstep, wall seconds in real time."""
-        if self.mode is TimeMode.LOCKSTEP:
-            return self._sim_time
-        return time.monotonic() - self._wall_t0
-
     def _advance_realtime(self) -> None:
         """Integrate up to now; a watchdog that expired meanwhile cuts its torque at its
         deadline, as a drive checking on its own clock would have, not when we look."""
@@ -108,13 +88,6 @@ class SimNode(BusNode):
             for d in expiring:
                 if d.deadline <= deadline:
                     self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, deadline)
-
-    def _integrate_to(self, t: float) -> None:
-        dt = t - self.plant.time
-        while dt > 1e-9:  # a stalled node catches up in steps no longer than a period
-            h = min(dt, self.period_s)
-            self.plant.advance(h)
-            dt -= h
 
     # ---------------------------------------------------------------- frames out
     def _send(self, arb: int, data: bytes, slot: int | None = None) -> None:

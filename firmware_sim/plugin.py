@@ -10,7 +10,8 @@ import can
 from hil.config import RobotConfig
 from hil.wire import Codec
 
-from .node import SimNode, TimeMode
+from .bus_node import TimeMode
+from .node import SimNode
 from .plant import Arm2DofPlant, Plant
 
 if TYPE_CHECKING:

@@ -20,8 +20,8 @@ import pytest
 from can_helpers import DROPPY, ROOT, demo_config, reset_at, run_recorded
 from test_can_loop import reference
 
+from firmware_sim.bus_node import TimeMode
 from firmware_sim.cia402_node import TRANSITIONS, Cia402SimNode, Cmd, decode_controlword
-from firmware_sim.node import TimeMode
 from hil.config import load_section
 from hil.drives.cia402 import (
     CW_ENABLE_OPERATION,

@@ -9,8 +9,9 @@ import can
 import pytest
 from can_helpers import demo_config
 
+from firmware_sim.bus_node import TimeMode
 from firmware_sim.drive import TRANSITIONS, Drive, Event
-from firmware_sim.node import SimNode, TimeMode
+from firmware_sim.node import SimNode
 from firmware_sim.plant import Arm2DofPlant
 from hil.wire import (
     Codec,

@@ -172,8 +172,9 @@ def test_error_frames_send_failures_and_corruption():
 
 
 def test_delay_and_babble_threads_are_bounded_and_stop_with_the_bus():
+    # The count bounds this babbler (its 2 s time budget is ample even on a loaded machine).
     fb, rx = pair(delay_s=0.05, frames=("torque",), babble_at_cycle=2, babble_frames=50,
-                  babble_s=0.1, babble_starves=False)  # fmt: skip
+                  babble_s=2.0, babble_starves=False)  # fmt: skip
     try:
         fb.send(sync(1))
         t0 = time.monotonic()
@@ -184,7 +185,8 @@ def test_delay_and_babble_threads_are_bounded_and_stop_with_the_bus():
         assert delayed is not None and delayed.arbitration_id == CODEC.torque_id(1)
         assert time.monotonic() - t0 >= 0.04
         fb.send(sync(2))
-        time.sleep(0.3)
+        assert fb._babbler is not None
+        fb._babbler.join(10.0)
         babble = [m for m in received(rx) if m.arbitration_id == 0x001]
     finally:
         fb.shutdown()
