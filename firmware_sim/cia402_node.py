@@ -717,9 +717,6 @@ class Cia402SimNode(BusNode):
     def poll_s(self) -> float:
         return min(0.05, min(d.watchdog_s for d in self.drives) / 4)
 
-    def positions(self) -> Sequence[float]:
-        return self.plant.q
-
 
 def make_cia402_node(
     cfg: RunConfig, bus: can.BusABC, plant: Plant, lockstep: bool

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -230,9 +230,6 @@ class SimNode(BusNode):
 
     def poll_s(self) -> float:
         return min(0.05, self.heartbeat_period_s / 2, self.drives[0].watchdog_s / 4)
-
-    def positions(self) -> Sequence[float]:
-        return self.plant.q
 
     def install_faults(self, cfg: Any, on_event: Any = None) -> Any:
         """Install the drives' part of ``[faults]`` on this node (:mod:`firmware_sim.faults`)."""

@@ -21,10 +21,6 @@ class Clock(ABC):
     def sleep_until(self, t: float) -> None:
         """Return at (or as soon as possible after) time ``t``."""
 
-    @property
-    def is_real(self) -> bool:
-        return False
-
 
 class MonotonicClock(Clock):
     def __init__(self, spin_s: float = 200e-6) -> None:
@@ -39,10 +35,6 @@ class MonotonicClock(Clock):
             time.sleep(remaining - self.spin_s)
         while time.perf_counter() < t:
             pass
-
-    @property
-    def is_real(self) -> bool:
-        return True
 
 
 class ManualClock(Clock):

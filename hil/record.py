@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from multiprocessing import shared_memory
 from typing import Any
 
-_HEADER = 8  # int64 words: write count, read count, dropped, producer-closed, spare
+_HEADER = 8  # int64 words: write count, read count, dropped, then spare
 
 
 class LoopState(enum.IntEnum):
@@ -99,7 +99,6 @@ class RecordRing:
         if self._owner:
             for i in range(_HEADER):
                 self._hdr[i] = 0
-        self._slot_base = 0
 
     @property
     def name(self) -> str:
@@ -112,16 +111,10 @@ class RecordRing:
         if w - self._hdr[1] >= self.capacity:
             self._hdr[2] += 1
             return -1
-        base = (w % self.capacity) * self.width
-        self._slot_base = base
-        return base
+        return (w % self.capacity) * self.width
 
     def publish(self) -> None:
         self._hdr[0] += 1
-
-    def close_producer(self) -> None:
-        """Tell the consumer no more rows will come."""
-        self._hdr[3] = 1
 
     @property
     def dropped(self) -> int:
@@ -130,10 +123,6 @@ class RecordRing:
     @property
     def written(self) -> int:
         return int(self._hdr[0])
-
-    @property
-    def producer_closed(self) -> bool:
-        return bool(self._hdr[3])
 
     # ---------------------------------------------------------------- consumer
     def available(self) -> int:

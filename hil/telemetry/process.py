@@ -170,9 +170,8 @@ class TelemetryProcess:
             return self._stats
         if self._proc is None:
             raise LogError("telemetry: stop() before start()")
-        self.ring.close_producer()
         with contextlib.suppress(Exception):
-            self._events.put_nowait(None)
+            self._events.put_nowait(None)  # the end of the run, after every row of it
         msg = self._receive(timeout)
         if msg is None and self._proc.is_alive():
             self._proc.terminate()  # it finalizes on SIGTERM
