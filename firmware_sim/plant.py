@@ -70,6 +70,12 @@ class Arm2DofPlant(Plant):
         self.c1, self.c2 = p.coulomb if p.coulomb_enabled else (0.0, 0.0)
         self.v_scale = p.coulomb_velocity_scale
         self.counts = p.encoder_counts_per_rev
+        # _accel's constants in one tuple: one load per call, not ten (it runs 8 times a period).
+        self._k: tuple[float, ...] = (
+            *(self.a11, self.a_cos, self.a12, self.a12_cos, self.a22, self.h0),
+            *self.theta,
+            *(self.f1, self.f2),
+        )
 
     def inertia(self, q: Sequence[float]) -> tuple[tuple[float, float], tuple[float, float]]:
         c2 = math.cos(q[1])
@@ -93,29 +99,22 @@ class Arm2DofPlant(Plant):
     def _accel(
         self, q1: float, q2: float, v1: float, v2: float, t1: float, t2: float
     ) -> tuple[float, float]:
+        a11, a_cos, a12, a12_cos, a22, h0, th1, th2, f1, f2 = self._k
         c2 = math.cos(q2)
-        s2 = math.sin(q2)
         s12 = math.sin(q1 + q2)
-        h11 = self.a11 + self.a_cos * c2
-        h12 = self.a12 + self.a12_cos * c2
-        h22 = self.a22
-        h = -self.h0 * s2
-        th2s = self.theta[1] * s12
+        h11 = a11 + a_cos * c2
+        h12 = a12 + a12_cos * c2
+        h = -h0 * math.sin(q2)
+        th2s = th2 * s12
         # C(q, q̇) q̇ with C = [[h q̇2, h (q̇1 + q̇2)], [−h q̇1, 0]]
-        r1 = (
-            t1
-            - (h * v2 * v1 + h * (v1 + v2) * v2)
-            - self.f1 * v1
-            - self.theta[0] * math.sin(q1)
-            - th2s
-        )
-        r2 = t2 + h * v1 * v1 - self.f2 * v2 - th2s
+        r1 = t1 - (h * v2 * v1 + h * (v1 + v2) * v2) - f1 * v1 - th1 * math.sin(q1) - th2s
+        r2 = t2 + h * v1 * v1 - f2 * v2 - th2s
         if self.c1 or self.c2:
             vs = self.v_scale
             r1 -= self.c1 * math.tanh(v1 / vs)
             r2 -= self.c2 * math.tanh(v2 / vs)
-        det = h11 * h22 - h12 * h12
-        return ((h22 * r1 - h12 * r2) / det, (h11 * r2 - h12 * r1) / det)
+        det = h11 * a22 - h12 * h12
+        return ((a22 * r1 - h12 * r2) / det, (h11 * r2 - h12 * r1) / det)
 
     def advance(self, dt: float) -> None:
         q1, q2 = self.q

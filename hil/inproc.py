@@ -6,6 +6,11 @@ sender's thread. Lockstep runs use that to put the simulated drives inline
 behind the host's sends: one thread, no hand-offs, the same frames, codec and
 drive logic, deterministic and several times faster. Registered with
 python-can as interface ``hil_inproc``.
+
+The send path is on every control cycle, so it is kept lean: the peer list is
+a tuple rebuilt only when a bus opens or closes, a received copy is built slot
+by slot instead of through ``Message.__init__`` (a quarter of the cost), and a
+queued receiver is notified only when it is actually waiting.
 """
 
 from __future__ import annotations
@@ -18,8 +23,28 @@ from typing import Any
 
 import can
 
-_CHANNELS: dict[Any, list[InProcBus]] = {}
+_CHANNELS: dict[Any, tuple[InProcBus, ...]] = {}
 _LOCK = threading.Lock()
+_new = can.Message.__new__
+_Message = can.Message
+
+
+def copy_message(msg: can.Message, timestamp: float, channel: Any, is_rx: bool) -> can.Message:
+    """What a receiver gets: its own Message, so a sender reusing ``msg`` cannot change it."""
+    c = _new(_Message)
+    c.timestamp = timestamp
+    c.arbitration_id = msg.arbitration_id
+    c.is_extended_id = msg.is_extended_id
+    c.is_remote_frame = msg.is_remote_frame
+    c.is_error_frame = msg.is_error_frame
+    c.is_fd = msg.is_fd
+    c.bitrate_switch = msg.bitrate_switch
+    c.error_state_indicator = msg.error_state_indicator
+    c.dlc = msg.dlc
+    c.data = bytearray(msg.data)
+    c.channel = channel
+    c.is_rx = is_rx
+    return c
 
 
 class InProcBus(can.BusABC):
@@ -33,55 +58,59 @@ class InProcBus(can.BusABC):
         self.handler: Callable[[can.Message], None] | None = None
         self._queue: deque[can.Message] = deque()
         self._ready = threading.Condition()
+        self._waiters = 0  # receivers about to wait, counted under the condition's lock
         self._open = True
         with _LOCK:
-            _CHANNELS.setdefault(channel, []).append(self)
+            _CHANNELS[channel] = (*_CHANNELS.get(channel, ()), self)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._open:
             raise can.CanOperationError("bus is shut down")
         ts = time.time()
-        for bus in tuple(_CHANNELS.get(self.channel_id, ())):
-            if bus is self and not self.receive_own_messages:
+        channel = self.channel_id
+        for bus in _CHANNELS.get(channel, ()):
+            if bus is self:
+                if self.receive_own_messages:
+                    bus._deliver(copy_message(msg, ts, channel, False))
                 continue
-            copy = can.Message(
-                timestamp=ts,
-                arbitration_id=msg.arbitration_id,
-                is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame,
-                is_error_frame=msg.is_error_frame,
-                dlc=msg.dlc,
-                data=bytes(msg.data),
-                channel=self.channel_id,
-                is_rx=bus is not self,
-                check=False,
-            )
-            bus._deliver(copy)
+            bus._deliver(copy_message(msg, ts, channel, True))
 
     def _deliver(self, msg: can.Message) -> None:
         if self.handler is not None:
             self.handler(msg)
             return
-        with self._ready:
-            self._queue.append(msg)
-            self._ready.notify()
+        self._queue.append(msg)
+        if self._waiters:  # read after the append: a receiver that saw an empty queue waits
+            with self._ready:
+                self._ready.notify()
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Frames already queued are returned without the base class's timing and logging."""
+        q = self._queue
+        if q and self._filters is None:
+            return q.popleft()
+        return super().recv(timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         q = self._queue
         if q:
             return q.popleft(), False
         with self._ready:
-            if not q and not self._ready.wait_for(lambda: bool(q), timeout):
-                return None, False
+            self._waiters += 1
+            try:
+                if not q and not self._ready.wait_for(lambda: bool(q), timeout):
+                    return None, False
+            finally:
+                self._waiters -= 1
             return q.popleft(), False
 
     def shutdown(self) -> None:
         if self._open:
             self._open = False
             with _LOCK:
-                peers = _CHANNELS.get(self.channel_id, [])
-                if self in peers:
-                    peers.remove(self)
-                if not peers:
+                peers = tuple(b for b in _CHANNELS.get(self.channel_id, ()) if b is not self)
+                if peers:
+                    _CHANNELS[self.channel_id] = peers
+                else:
                     _CHANNELS.pop(self.channel_id, None)
         super().shutdown()
