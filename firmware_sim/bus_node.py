@@ -9,6 +9,7 @@ call the protocol's :meth:`handle` for each frame and :meth:`timers` after it.
 from __future__ import annotations
 
 import enum
+import math
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -57,12 +58,14 @@ class BusNode(ABC):
         return time.monotonic() - self._wall_t0
 
     def _integrate_to(self, t: float) -> None:
-        """Advance the plant to node time ``t`` with the held torque, a period at most a step."""
+        """Advance the plant to node time ``t`` with the held torque.
+
+        The step is at most ``period / substeps``, as in lockstep; the short spans between
+        a SYNC and the torque frames that answer it take one RK4 step, not a period's worth.
+        """
         dt = t - self.plant.time
-        while dt > 1e-9:
-            h = min(dt, self.period_s)
-            self.plant.advance(h)
-            dt -= h
+        if dt > 1e-9:
+            self.plant.advance(dt, math.ceil(dt * self.plant.substeps / self.period_s - 1e-9))
 
     @abstractmethod
     def boot(self) -> None:

@@ -122,6 +122,10 @@ class SimNode(BusNode):
     def _apply_torques(self) -> None:
         self.plant.apply([d.torque for d in self.drives])
 
+    def _watchdog_due(self) -> bool:
+        now = self.now()
+        return any(d.state is DriveState.ENABLED and d.deadline <= now for d in self.drives)
+
     def _check_watchdogs(self, now: float) -> None:
         for d in self.drives:
             if d.watchdog_expired(now):
@@ -219,8 +223,10 @@ class SimNode(BusNode):
             for d in self.drives:
                 if d.state is DriveState.ENABLED:
                     self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, self.now())
-        if self.mode is TimeMode.REALTIME:
-            self._advance_realtime()  # fires any watchdog at its own deadline
+        if self.mode is TimeMode.REALTIME and (not received or self._watchdog_due()):
+            # A watchdog fires at its own deadline. After a SYNC or torque frame the plant
+            # is already at now; integrating the few µs since is left to the next frame.
+            self._advance_realtime()
         if wall >= self._hb_wall or (
             self.mode is TimeMode.LOCKSTEP and self._sim_time >= self._hb_sim
         ):

@@ -1,8 +1,10 @@
 """The arm's rigid-body dynamics with its actuators (paper eq. 1–2).
 
 ``H(q) q̈ + C(q, q̇) q̇ + F q̇ + f_c(q̇) + g(q) = τ`` with ``τ_i = T_i sat(u_i/T_i)``,
-integrated with classic RK4 in ``substeps`` fixed steps per call; torque is
-held constant over a call (zero-order hold, as a drive's current loop would).
+integrated with classic RK4 in ``substeps`` fixed steps per call (or as many as
+the caller asks: a real-time node integrates the short spans between frames in
+one step); torque is held constant over a call (zero-order hold, as a drive's
+current loop would).
 Model: Reyes & Kelly (2001), the paper's ref. [29]; written in plain floats
 because it runs once per control period in the demo and the benchmarks.
 """
@@ -20,6 +22,7 @@ class Plant(ABC):
     """A simulated mechanism: torque in, joint positions out."""
 
     n: int
+    substeps: int = 1  # RK4 steps per control period
 
     def __init__(self, torque_bounds: Sequence[float]) -> None:
         self.torque_bounds = [float(t) for t in torque_bounds]
@@ -41,8 +44,8 @@ class Plant(ABC):
             self.tau[i] = t if ui > t else (-t if ui < -t else float(ui))
 
     @abstractmethod
-    def advance(self, dt: float) -> None:
-        """Integrate the dynamics over ``dt`` with the held torque."""
+    def advance(self, dt: float, steps: int = 0) -> None:
+        """Integrate the dynamics over ``dt`` with the held torque (``steps`` 0: ``substeps``)."""
 
     @abstractmethod
     def positions(self) -> list[float]:
@@ -116,13 +119,14 @@ class Arm2DofPlant(Plant):
         det = h11 * a22 - h12 * h12
         return ((a22 * r1 - h12 * r2) / det, (h11 * r2 - h12 * r1) / det)
 
-    def advance(self, dt: float) -> None:
+    def advance(self, dt: float, steps: int = 0) -> None:
         q1, q2 = self.q
         v1, v2 = self.dq
         t1, t2 = self.tau
-        h = dt / self.substeps
+        steps = steps or self.substeps
+        h = dt / steps
         acc = self._accel
-        for _ in range(self.substeps):
+        for _ in range(steps):
             a1, a2 = acc(q1, q2, v1, v2, t1, t2)
             b1, b2 = acc(
                 q1 + 0.5 * h * v1, q2 + 0.5 * h * v2, v1 + 0.5 * h * a1, v2 + 0.5 * h * a2, t1, t2

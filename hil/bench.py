@@ -43,26 +43,31 @@ def bare_loop(rate_hz: float, duration_s: float, rt: RealtimeConfig, spin_s: flo
     period = 1.0 / rate_hz
     n = round(duration_s * rate_hz)
     lateness = array("d", bytes(8 * n))
+    missed, wakes = [0], [0]
     warnings: list[str] = []
 
     def body() -> None:
         warnings.extend(apply_thread(rt.priority, rt.cpu, "bare loop"))
         clock = MonotonicClock(spin_s)
         t0 = clock.now()
-        slot = 0
-        for k in range(n):
+        slot = k = 0
+        while slot < n:  # the same slots as the stack's run: skipped ones are not made up
             target = t0 + slot * period
             clock.sleep_until(target)
             late = clock.now() - target
-            lateness[k] = late * 1e6
-            slot += 1 + int(late // period)  # same skip rule as the control loop
+            skipped = int(late // period)  # the control loop's skip rule and count
+            missed[0] += skipped
+            slot += skipped
+            lateness[k] = (late - skipped * period) * 1e6
+            slot += 1
+            k += 1
+        wakes[0] = k
 
     th = threading.Thread(target=body, name="bare-loop")
     with GcPause(rt.gc_freeze):
         th.start()
         th.join()
-    missed = sum(1 for v in lateness if v >= period * 1e6)
-    return {"jitter_us": percentiles(lateness, n), "missed": missed, "warnings": warnings}
+    return {"jitter_us": percentiles(lateness, wakes[0]), "missed": missed[0], "warnings": warnings}
 
 
 def cyclictest(rate_hz: float, duration_s: float, rt: RealtimeConfig) -> dict | None:
