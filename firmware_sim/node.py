@@ -63,6 +63,7 @@ class SimNode(BusNode):
         nodes = codec.cfg.node_ids
         self.drives = [Drive(n, t, watchdog_s) for n, t in zip(nodes, plant.torque_bounds)]
         self._by_node = {d.node: d for d in self.drives}
+        self._joint_of = {d.node: i for i, d in enumerate(self.drives)}
         self._state_ids = [codec.state_id(n) for n in nodes]
         self.counters = NodeCounters()
         self._last_cycle: int | None = None
@@ -177,7 +178,7 @@ class SimNode(BusNode):
             self._advance_realtime()
         d = self._by_node[node]
         if d.setpoint(self.codec.raw_to_torque(raw), cycle16, self.now()):
-            self._apply_torques()
+            self.plant.apply_joint(self._joint_of[node], d.torque)
         else:
             self.counters.rejected_setpoints += 1
 

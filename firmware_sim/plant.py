@@ -40,8 +40,12 @@ class Plant(ABC):
     def apply(self, u: Sequence[float]) -> None:
         """Set the held torque through the actuator bound ``τ_i = T_i sat(u_i/T_i)``."""
         for i, ui in enumerate(u):
-            t = self.torque_bounds[i]
-            self.tau[i] = t if ui > t else (-t if ui < -t else float(ui))
+            self.apply_joint(i, ui)
+
+    def apply_joint(self, i: int, u: float) -> None:
+        """:meth:`apply` for one joint: a drive's new set-point leaves the others' torque."""
+        t = self.torque_bounds[i]
+        self.tau[i] = t if u > t else (-t if u < -t else float(u))
 
     @abstractmethod
     def advance(self, dt: float, steps: int = 0) -> None:

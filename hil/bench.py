@@ -145,17 +145,22 @@ def bench_realtime(
     }
 
 
-def bench_lockstep(cfg: RunConfig, duration_s: float = 10.0) -> float:
+def bench_lockstep(cfg: RunConfig, duration_s: float = 10.0, repeat: int = 3) -> dict[str, float]:
+    """Real-time factor of ``repeat`` lockstep runs: the best (least disturbed) and the median."""
     cfg = cfg.with_overrides(
         run={"lockstep": True, "duration_s": duration_s},
         log={"enabled": False},
         telemetry={"enabled": False},
         bus={"channel": f"hil-bench-lockstep-{time.monotonic_ns()}"},
     )
-    t0 = time.perf_counter()
-    with open(os.devnull, "w") as quiet:
-        run(cfg, with_sim=True, quiet=True, record=False, out=quiet)
-    return duration_s / (time.perf_counter() - t0)
+    rtf = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        with open(os.devnull, "w") as quiet:
+            run(cfg, with_sim=True, quiet=True, record=False, out=quiet)
+        rtf.append(duration_s / (time.perf_counter() - t0))
+    rtf.sort()
+    return {"best": rtf[-1], "median": rtf[len(rtf) // 2]}
 
 
 def _ratio(a: float, b: float) -> float | None:
@@ -181,11 +186,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         name: bench_realtime(cfg, args.rate, args.duration, rec) for name, rec in modes.items()
     }
     main = stacks.get("on") or stacks["off"]
+    lockstep = bench_lockstep(cfg)
     result: dict[str, Any] = {
         "rate_hz": args.rate,
         "duration_s": args.duration,
         **{k: main[k] for k in ("jitter_us", "missed", "latency_us", "cpu_share")},
-        "lockstep_rtf": bench_lockstep(cfg),
+        "lockstep_rtf": lockstep["best"],
+        "lockstep_rtf_median": lockstep["median"],
         "bare_jitter_us": bare["jitter_us"],
         "bare_missed": bare["missed"],
         "recording": "on" if "on" in stacks else "off",
@@ -234,7 +241,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if r is not None:
             print(f"  p99 jitter with telemetry+log on / off: {r:.2f}x")
     print(
-        f"  lockstep: {result['lockstep_rtf']:.1f}x real time (paper's experiment, whole CAN stack)"
+        f"  lockstep: {result['lockstep_rtf']:.1f}x real time, best of 3 (median "
+        f"{result['lockstep_rtf_median']:.1f}x): the paper's experiment through the whole CAN stack"
     )
     return 0
 

@@ -269,7 +269,8 @@ class ControlLoop:
                         self.velocity[i] = (io.q[i] - self._q_last[i]) / Ts
                 self._q_last[:] = io.q
                 have_q = True
-            self._report_fault(t, slot)
+            if safety.faulted:
+                self._report_fault(t, slot)
             if io.drive_fault is not None and not safety.faulted:
                 f = io.drive_fault
                 reason = (
@@ -314,7 +315,8 @@ class ControlLoop:
                         tau[i] = 0.0
                 else:
                     safety.clamp_into(u, tau)
-                    self._report_fault(t, slot)
+                    if safety.faulted:
+                        self._report_fault(t, slot)
             else:
                 u = zero_u
                 active = safety.reaction_into(self.velocity if all_fresh else None, tau)

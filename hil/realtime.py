@@ -70,6 +70,15 @@ def apply_process(cfg: RealtimeConfig) -> list[str]:
             warnings.append(f"mlockall unavailable ({exc})")
     if cfg.switch_interval_s is not None:
         sys.setswitchinterval(cfg.switch_interval_s)
+    if cfg.cpu is not None:
+        # The calling (main) thread leaves the loop's CPU to the loop: threads it starts and
+        # processes it spawns (the telemetry recorder) inherit that, the loop pins itself back.
+        try:
+            others = os.sched_getaffinity(0) - {cfg.cpu}
+            if others:
+                os.sched_setaffinity(0, others)
+        except (OSError, AttributeError) as exc:
+            warnings.append(f"cannot keep other threads off CPU {cfg.cpu} ({exc})")
     return warnings
 
 

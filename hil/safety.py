@@ -83,6 +83,7 @@ class Safety:
         self.period_s = period_s
         self.max_step = math.radians(cfg.max_speed_deg_s) * period_s
         self.reason = FaultReason.NONE
+        self.faulted = False  # reason is not NONE; a plain attribute, read several times a cycle
         self.detail = ""
         self.clamp_events = 0
         self.stale_run = 0
@@ -92,21 +93,19 @@ class Safety:
         self._slot_prev = 0
         self._fault_cycles = 0
 
-    @property
-    def faulted(self) -> bool:
-        return self.reason is not FaultReason.NONE
-
     def trip(self, reason: FaultReason, detail: str) -> bool:
         """Latch ``reason`` unless a fault is already latched; True when newly latched."""
         if self.faulted:
             return False
         self.reason = reason
+        self.faulted = True
         self.detail = detail
         self._fault_cycles = 0
         return True
 
     def reset(self) -> None:
         self.reason = FaultReason.NONE
+        self.faulted = False
         self.detail = ""
         self.stale_run = 0
         self.overrun_run = 0

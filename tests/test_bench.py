@@ -38,6 +38,7 @@ def test_bench_json_has_the_promised_keys():
         "latency_us",
         "cpu_share",
         "lockstep_rtf",
+        "lockstep_rtf_median",
         "bare_jitter_us",
     ):
         assert key in out, key
