@@ -251,6 +251,7 @@ class ControlLoop:
             if self._reset_requested.is_set():
                 self._handle_reset(t)
             t_sync = perf()
+            t_sample = clock.now() - t0  # the drives sample on this SYNC
             io.begin_cycle(slot)
             if tm.lockstep:
                 rx_timeout = tm.lockstep_rx_timeout_s
@@ -261,7 +262,7 @@ class ControlLoop:
             if not all_fresh:
                 stats.stale_cycles += 1
             safety.check_feedback(
-                io.q, all_fresh, io.missing_joints() if not all_fresh else "", slot
+                io.q, all_fresh, io.missing_joints() if not all_fresh else "", slot, t_sample
             )
             if all_fresh:
                 if have_q:

@@ -81,7 +81,7 @@ class Safety:
         self.lo = [math.radians(a) for a, _ in cfg.soft_limits_deg]
         self.hi = [math.radians(b) for _, b in cfg.soft_limits_deg]
         self.period_s = period_s
-        self.max_step = math.radians(cfg.max_speed_deg_s) * period_s
+        self.max_speed = math.radians(cfg.max_speed_deg_s)
         self.reason = FaultReason.NONE
         self.faulted = False  # reason is not NONE; a plain attribute, read several times a cycle
         self.detail = ""
@@ -91,6 +91,7 @@ class Safety:
         self.clamped = [False] * self.n
         self._q_prev: list[float] | None = None
         self._slot_prev = 0
+        self._t_prev = 0.0
         self._fault_cycles = 0
 
     def trip(self, reason: FaultReason, detail: str) -> bool:
@@ -111,11 +112,16 @@ class Safety:
         self.overrun_run = 0
         self._q_prev = None
 
-    def check_feedback(self, q: Sequence[float], all_fresh: bool, missing: str, slot: int) -> None:
+    def check_feedback(
+        self, q: Sequence[float], all_fresh: bool, missing: str, slot: int, t_sync: float
+    ) -> None:
         """Stale data, jumps and soft limits (``missing`` names the silent joints).
 
-        ``slot`` is the cycle's time slot: a jump is judged against the time since the last
-        fresh sample, skipped slots included, not against one period.
+        A jump is judged against the time since the last fresh sample, not one period: the
+        slots since then (skipped ones included), or the time between the two SYNCs the
+        drives sampled on (``t_sync``, on the loop's clock), whichever is longer. A loop
+        stalled after choosing its slot sends that slot's SYNC late, and the arm has moved
+        on meanwhile.
         """
         if not all_fresh:
             self.stale_run += 1
@@ -126,7 +132,7 @@ class Safety:
                     f"(limit {self.cfg.stale_limit})",
                 )
             return
-        span = self.max_step * (slot - self._slot_prev)
+        span = self.max_speed * max((slot - self._slot_prev) * self.period_s, t_sync - self._t_prev)
         self.stale_run = 0
         prev = self._q_prev
         for i in range(self.n):
@@ -153,6 +159,7 @@ class Safety:
         else:
             prev[:] = q
         self._slot_prev = slot
+        self._t_prev = t_sync
 
     def check_overrun(self, overrun: bool) -> None:
         self.overrun_run = self.overrun_run + 1 if overrun else 0
