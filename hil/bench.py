@@ -71,13 +71,18 @@ def bare_loop(rate_hz: float, duration_s: float, rt: RealtimeConfig, spin_s: flo
 
 
 def cyclictest(rate_hz: float, duration_s: float, rt: RealtimeConfig) -> dict | None:
-    """``cyclictest`` from rt-tests, if installed: the kernel's own floor, in µs."""
+    """``cyclictest`` from rt-tests, if installed: the kernel's own floor, in µs.
+
+    Its histogram spans ten periods; a percentile beyond it is reported as the maximum (an
+    upper bound). ``missed`` counts wakes late by a period or more, which our loop would
+    have skipped.
+    """
     exe = shutil.which("cyclictest")
     if exe is None:
         return None
     interval = round(1e6 / rate_hz)
     loops = round(duration_s * rate_hz)
-    cmd = [exe, "-q", f"-i{interval}", f"-l{loops}", "-h400"]
+    cmd = [exe, "-q", f"-i{interval}", f"-l{loops}", f"-h{max(1000, 10 * interval)}"]
     if rt.mlockall:
         cmd.append("-m")
     if rt.priority:
@@ -88,16 +93,24 @@ def cyclictest(rate_hz: float, duration_s: float, rt: RealtimeConfig) -> dict | 
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 30).stdout
     except (OSError, subprocess.SubprocessError):
         return None
-    # With -h: "# Histogram" lines "latency count", then "# Max Latencies: 00042".
+    return parse_cyclictest(out, interval, duration_s)
+
+
+def parse_cyclictest(out: str, interval_us: int, duration_s: float) -> dict | None:
+    """Percentiles from cyclictest's ``-h`` histogram: "latency count" lines, then
+    "# Histogram Overflows: 00003" and "# Max Latencies: 00042" (one thread)."""
     counts: list[tuple[int, int]] = []
     for line in out.splitlines():
         m = re.match(r"^(\d+)\s+(\d+)", line)
         if m:
             counts.append((int(m.group(1)), int(m.group(2))))
     mx = re.search(r"# Max Latencies:\s+(\d+)", out)
+    ov = re.search(r"# Histogram Overflows:\s+(\d+)", out)
     if not counts or mx is None:
         return None
-    total = sum(c for _, c in counts)
+    overflows = int(ov.group(1)) if ov else 0
+    total = sum(c for _, c in counts) + overflows
+    worst = float(mx.group(1))
 
     def q(p: float) -> float:
         acc = 0
@@ -105,9 +118,13 @@ def cyclictest(rate_hz: float, duration_s: float, rt: RealtimeConfig) -> dict | 
             acc += c
             if acc >= p * total:
                 return float(lat)
-        return float(counts[-1][0])
+        return worst
 
-    return {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": float(mx.group(1))}
+    return {
+        "jitter_us": {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": worst},
+        "missed": sum(c for lat, c in counts if lat >= interval_us) + overflows,
+        "duration_s": duration_s,
+    }
 
 
 def bench_realtime(
@@ -202,7 +219,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     }
     ct = cyclictest(args.rate, min(args.duration, 30.0), rt) if not args.no_cyclictest else None
     if ct is not None:
-        result["cyclictest_us"] = ct
+        result["cyclictest_us"] = ct["jitter_us"]
+        result["cyclictest_missed"] = ct["missed"]
     if args.json:
         print(json.dumps(result))
         return 0
@@ -224,7 +242,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         )
 
     if ct is not None:
-        row("cyclictest (kernel floor)", ct, "-")
+        row(f"cyclictest, {ct['duration_s']:g} s (kernel floor)", ct["jitter_us"], ct["missed"])
     row("bare timing loop (floor)", bare["jitter_us"], bare["missed"])
     for name, st in stacks.items():
         row(f"full stack, telemetry+log {name}", st["jitter_us"], st["missed"])

@@ -48,3 +48,22 @@ def test_bench_json_has_the_promised_keys():
     assert out["rate_hz"] == 400 and out["duration_s"] == 0.5
     assert out["lockstep_rtf"] > 1.0  # faster than real time at all: a functional check
     assert set(out["stacks"]) == {"off", "on"}
+
+
+def test_cyclictest_histogram_counts_its_overflows():
+    # cyclictest -h prints only in-range buckets; 5 of 1000 wakes beyond the 4000 us range
+    # are "Histogram Overflows". They belong in every percentile's denominator, and the
+    # percentiles that fall among them can only be bounded by the maximum.
+    from hil.bench import parse_cyclictest
+
+    hist = {10: 900, 50: 85, 1000: 6, 3999: 4}
+    out = "# /dev/cpu_dma_latency set to 0us\n# Histogram\n"
+    out += "".join(f"{lat:06d} {hist.get(lat, 0):06d}\n" for lat in range(4000))
+    out += "# Total: 000000995\n# Max Latencies: 25174\n# Histogram Overflows: 00005\n"
+    out += "# Thread 0: 00017 00018 00019\n"
+    r = parse_cyclictest(out, 1000, 1.0)
+    assert r is not None
+    # 1000 wakes: the 500th is at 10 us, the 990th at 1000 us, the 999th beyond the range.
+    assert r["jitter_us"] == {"p50": 10.0, "p99": 1000.0, "p999": 25174.0, "max": 25174.0}
+    assert r["missed"] == 6 + 4 + 5  # late by a period (1000 us) or more
+    assert parse_cyclictest("cyclictest: command failed\n", 1000, 1.0) is None
