@@ -4,7 +4,9 @@ In one run: a bare timing loop (the machine's floor: the same sleep-then-spin on
 absolute deadlines, doing nothing), the full stack (loop + simulated drives +
 plant on the virtual bus, telemetry and recording off, then on), ``cyclictest``
 when it is installed, and the lockstep real-time factor of the paper's
-experiment. Jitter is each cycle's start against its absolute deadline.
+experiment. Jitter is each cycle's start against its absolute deadline. The floor
+and the stacks take turns in rounds of about 10 s, so that they are compared over
+the same stretch of a machine whose noise drifts.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import re
 import shutil
@@ -19,6 +22,7 @@ import subprocess
 import threading
 import time
 from array import array
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +42,46 @@ def percentiles(values: Any, n: int) -> dict[str, float]:
     return {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": float(data[-1])}
 
 
-def bare_loop(rate_hz: float, duration_s: float, rt: RealtimeConfig, spin_s: float) -> dict:
+@dataclass
+class Segment:
+    """One timed run's raw samples (µs); the rounds of a bench are merged before percentiles."""
+
+    lateness: Any
+    missed: int
+    seconds: float  # the slots' span
+    latency: Any = ()
+    compute: Any = ()
+    cpu_s: float = 0.0
+    stale: int = 0
+    dropped: int = 0
+    fault: str = ""
+
+
+def summarize(segs: list[Segment]) -> dict[str, Any]:
+    def cat(name: str) -> array:
+        out = array("d")
+        for sg in segs:
+            out.extend(getattr(sg, name))
+        return out
+
+    lat = percentiles(cat("latency"), sum(len(sg.latency) for sg in segs))
+    seconds = sum(sg.seconds for sg in segs)
+    return {
+        "cycles": sum(len(sg.lateness) for sg in segs),
+        "jitter_us": percentiles(cat("lateness"), sum(len(sg.lateness) for sg in segs)),
+        "missed": sum(sg.missed for sg in segs),
+        "stale": sum(sg.stale for sg in segs),
+        "latency_us": {"p50": lat["p50"], "p99": lat["p99"]},
+        "compute_us": percentiles(cat("compute"), sum(len(sg.compute) for sg in segs)),
+        "cpu_share": sum(sg.cpu_s for sg in segs) / max(seconds, 1e-9),
+        "dropped_records": sum(sg.dropped for sg in segs),
+        "fault": next((sg.fault for sg in segs if sg.fault), ""),
+    }
+
+
+def bare_loop(
+    rate_hz: float, duration_s: float, rt: RealtimeConfig, spin_s: float
+) -> tuple[Segment, list[str]]:
     """The floor: a thread that only wakes on absolute deadlines, with the loop's options."""
     period = 1.0 / rate_hz
     n = round(duration_s * rate_hz)
@@ -67,15 +110,15 @@ def bare_loop(rate_hz: float, duration_s: float, rt: RealtimeConfig, spin_s: flo
     with GcPause(rt.gc_freeze):
         th.start()
         th.join()
-    return {"jitter_us": percentiles(lateness, wakes[0]), "missed": missed[0], "warnings": warnings}
+    return Segment(lateness[: wakes[0]], missed[0], n * period), warnings
 
 
 def cyclictest(rate_hz: float, duration_s: float, rt: RealtimeConfig) -> dict | None:
     """``cyclictest`` from rt-tests, if installed: the kernel's own floor, in µs.
 
     Its histogram spans ten periods; a percentile beyond it is reported as the maximum (an
-    upper bound). ``missed`` counts wakes late by a period or more, which our loop would
-    have skipped.
+    upper bound). ``missed`` counts the slots those late wakes cover, as the control loop
+    counts the slots it skips.
     """
     exe = shutil.which("cyclictest")
     if exe is None:
@@ -122,14 +165,15 @@ def parse_cyclictest(out: str, interval_us: int, duration_s: float) -> dict | No
 
     return {
         "jitter_us": {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": worst},
-        "missed": sum(c for lat, c in counts if lat >= interval_us) + overflows,
+        # Slots a skipping loop would have missed; an overflow counts as the histogram's
+        # ten periods, so with overflows this is a lower bound.
+        "missed": sum(c * (lat // interval_us) for lat, c in counts) + overflows * 10,
+        "overflows": overflows,
         "duration_s": duration_s,
     }
 
 
-def bench_realtime(
-    cfg: RunConfig, rate_hz: float, duration_s: float, record: bool
-) -> dict[str, Any]:
+def bench_realtime(cfg: RunConfig, rate_hz: float, duration_s: float, record: bool) -> Segment:
     period = 1.0 / rate_hz
     cfg = cfg.with_overrides(
         run={"period_s": period, "duration_s": duration_s, "lockstep": False},
@@ -148,18 +192,17 @@ def bench_realtime(
         report = run(cfg, with_sim=True, quiet=True, record=record, on_loop=grow, out=quiet)
     s = report.stats
     n = s.cycles
-    lat = percentiles(s.latency_us, n)
-    return {
-        "cycles": n,
-        "jitter_us": percentiles(s.lateness_us, n),
-        "missed": s.missed,
-        "stale": s.stale_cycles,
-        "latency_us": {"p50": lat["p50"], "p99": lat["p99"]},
-        "compute_us": percentiles(s.compute_us, n),
-        "cpu_share": s.cpu_s / max(n * period, 1e-9),
-        "dropped_records": int(report.telemetry.get("dropped", 0)) if record else 0,
-        "fault": s.fault,
-    }
+    return Segment(
+        s.lateness_us[:n],
+        s.missed,
+        round(duration_s * rate_hz) * period,
+        latency=s.latency_us[:n],
+        compute=s.compute_us[:n],
+        cpu_s=s.cpu_s,
+        stale=s.stale_cycles,
+        dropped=int(report.telemetry.get("dropped", 0)) if record else 0,
+        fault=s.fault,
+    )
 
 
 def bench_lockstep(cfg: RunConfig, duration_s: float = 10.0, repeat: int = 3) -> dict[str, float]:
@@ -189,24 +232,36 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise ConfigError(f"--rate must be in [1, 10000] Hz, got {args.rate:g}")
     if not 0.0 < args.duration <= 3600.0:
         raise ConfigError(f"--duration must be in (0, 3600] s, got {args.duration:g}")
+    if not 0 <= args.rounds <= 1000:
+        raise ConfigError(f"--rounds must be in [0, 1000] (0: one per 10 s), got {args.rounds}")
     cfg = load_run_config(args.config)
     if args.rt:
         cfg = dataclasses.replace(cfg, realtime=rt_on(cfg.realtime))
     rt = cfg.realtime
     warnings = apply_process(rt)
-    bare = bare_loop(args.rate, args.duration, rt, cfg.run.spin_s)
-    warnings += bare.pop("warnings")
     modes = (
         {"off": False, "on": True} if args.record == "both" else {args.record: args.record == "on"}
     )
-    stacks = {
-        name: bench_realtime(cfg, args.rate, args.duration, rec) for name, rec in modes.items()
-    }
+    # Interleaved rounds: a shared machine's floor drifts over minutes, and the floor and
+    # the stacks must be measured over the same stretch of it to be compared.
+    rounds = args.rounds or max(1, math.ceil(args.duration / 10.0))
+    seg_s = args.duration / rounds
+    bare_segs: list[Segment] = []
+    stack_segs: dict[str, list[Segment]] = {name: [] for name in modes}
+    for _ in range(rounds):
+        sg, floor_warnings = bare_loop(args.rate, seg_s, rt, cfg.run.spin_s)
+        bare_segs.append(sg)
+        warnings += [x for x in floor_warnings if x not in warnings]
+        for name, rec in modes.items():
+            stack_segs[name].append(bench_realtime(cfg, args.rate, seg_s, rec))
+    bare = summarize(bare_segs)
+    stacks = {name: summarize(segs) for name, segs in stack_segs.items()}
     main = stacks.get("on") or stacks["off"]
     lockstep = bench_lockstep(cfg)
     result: dict[str, Any] = {
         "rate_hz": args.rate,
         "duration_s": args.duration,
+        "rounds": rounds,
         **{k: main[k] for k in ("jitter_us", "missed", "latency_us", "cpu_share")},
         "lockstep_rtf": lockstep["best"],
         "lockstep_rtf_median": lockstep["median"],
@@ -225,8 +280,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(result))
         return 0
     print(
-        f"{args.rate:g} Hz for {args.duration:g} s on {os.cpu_count()} CPUs"
-        f"{' with --rt' if args.rt else ''}; jitter = cycle start minus its deadline, in us"
+        f"{args.rate:g} Hz for {args.duration:g} s each ({rounds} interleaved rounds) on "
+        f"{os.cpu_count()} CPUs{' with --rt' if args.rt else ''}; jitter = cycle start minus "
+        "its deadline, in us"
     )
     for w in warnings:
         print(f"  warning: {w}")
@@ -242,7 +298,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         )
 
     if ct is not None:
-        row(f"cyclictest, {ct['duration_s']:g} s (kernel floor)", ct["jitter_us"], ct["missed"])
+        ct_missed = f"{'>=' if ct['overflows'] else ''}{ct['missed']}"
+        row(f"cyclictest, {ct['duration_s']:g} s (kernel floor)", ct["jitter_us"], ct_missed)
     row("bare timing loop (floor)", bare["jitter_us"], bare["missed"])
     for name, st in stacks.items():
         row(f"full stack, telemetry+log {name}", st["jitter_us"], st["missed"])
@@ -279,4 +336,10 @@ def add_bench_parser(sub: Any) -> None:
     )
     p.add_argument("--rt", action="store_true", help="real-time options on (see [realtime])")
     p.add_argument("--no-cyclictest", action="store_true")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=0,
+        help="interleave floor and stacks in this many rounds (default: one per 10 s)",
+    )
     p.set_defaults(func=cmd_bench)

@@ -20,6 +20,8 @@ def test_bench_json_has_the_promised_keys():
             "400",
             "--duration",
             "0.5",
+            "--rounds",
+            "2",
             "--json",
             "--no-cyclictest",
         ],
@@ -45,7 +47,9 @@ def test_bench_json_has_the_promised_keys():
     for key in ("p50", "p99", "p999", "max"):
         assert out["jitter_us"][key] >= 0 and out["bare_jitter_us"][key] >= 0
     assert set(out["latency_us"]) == {"p50", "p99"}
-    assert out["rate_hz"] == 400 and out["duration_s"] == 0.5
+    assert out["rate_hz"] == 400 and out["duration_s"] == 0.5 and out["rounds"] == 2
+    for st in out["stacks"].values():  # two rounds of 0.25 s: every slot is run or missed
+        assert st["cycles"] <= 200 <= st["cycles"] + st["missed"]
     assert out["lockstep_rtf"] > 1.0  # faster than real time at all: a functional check
     assert set(out["stacks"]) == {"off", "on"}
 
@@ -65,5 +69,7 @@ def test_cyclictest_histogram_counts_its_overflows():
     assert r is not None
     # 1000 wakes: the 500th is at 10 us, the 990th at 1000 us, the 999th beyond the range.
     assert r["jitter_us"] == {"p50": 10.0, "p99": 1000.0, "p999": 25174.0, "max": 25174.0}
-    assert r["missed"] == 6 + 4 + 5  # late by a period (1000 us) or more
+    # Slots covered by late wakes: 1000 us and 3999 us cover 1 and 3 periods; each overflow,
+    # beyond the ten-period range, at least 10.
+    assert r["missed"] == 6 * 1 + 4 * 3 + 5 * 10 and r["overflows"] == 5
     assert parse_cyclictest("cyclictest: command failed\n", 1000, 1.0) is None
