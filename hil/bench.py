@@ -49,6 +49,8 @@ class Segment:
     lateness: Any
     missed: int
     seconds: float  # the slots' span
+    late_wakes: int = 0
+    overruns: int = 0
     latency: Any = ()
     compute: Any = ()
     cpu_s: float = 0.0
@@ -70,6 +72,8 @@ def summarize(segs: list[Segment]) -> dict[str, Any]:
         "cycles": sum(len(sg.lateness) for sg in segs),
         "jitter_us": percentiles(cat("lateness"), sum(len(sg.lateness) for sg in segs)),
         "missed": sum(sg.missed for sg in segs),
+        "late_wakes": sum(sg.late_wakes for sg in segs),
+        "overruns": sum(sg.overruns for sg in segs),
         "stale": sum(sg.stale for sg in segs),
         "latency_us": {"p50": lat["p50"], "p99": lat["p99"]},
         "compute_us": percentiles(cat("compute"), sum(len(sg.compute) for sg in segs)),
@@ -86,7 +90,7 @@ def bare_loop(
     period = 1.0 / rate_hz
     n = round(duration_s * rate_hz)
     lateness = array("d", bytes(8 * n))
-    missed, wakes = [0], [0]
+    missed, wakes, late_wakes = [0], [0], [0]
     warnings: list[str] = []
 
     def body() -> None:
@@ -100,6 +104,7 @@ def bare_loop(
             late = clock.now() - target
             skipped = int(late // period)  # the control loop's skip rule and count
             missed[0] += skipped
+            late_wakes[0] += skipped > 0
             slot += skipped
             lateness[k] = (late - skipped * period) * 1e6
             slot += 1
@@ -110,15 +115,15 @@ def bare_loop(
     with GcPause(rt.gc_freeze):
         th.start()
         th.join()
-    return Segment(lateness[: wakes[0]], missed[0], n * period), warnings
+    return Segment(lateness[: wakes[0]], missed[0], n * period, late_wakes[0]), warnings
 
 
 def cyclictest(rate_hz: float, duration_s: float, rt: RealtimeConfig) -> dict | None:
     """``cyclictest`` from rt-tests, if installed: the kernel's own floor, in µs.
 
     Its histogram spans ten periods; a percentile beyond it is reported as the maximum (an
-    upper bound). ``missed`` counts the slots those late wakes cover, as the control loop
-    counts the slots it skips.
+    upper bound). ``late_wakes`` counts wakes a period or more late, ``missed`` the slots
+    they cover, as the control loop counts the slots it skips.
     """
     exe = shutil.which("cyclictest")
     if exe is None:
@@ -169,6 +174,7 @@ def parse_cyclictest(out: str, interval_us: int, duration_s: float) -> dict | No
         # ten periods, so with overflows this is a lower bound.
         "missed": sum(c * (lat // interval_us) for lat, c in counts) + overflows * 10,
         "overflows": overflows,
+        "late_wakes": sum(c for lat, c in counts if lat >= interval_us) + overflows,
         "duration_s": duration_s,
     }
 
@@ -196,6 +202,8 @@ def bench_realtime(cfg: RunConfig, rate_hz: float, duration_s: float, record: bo
         s.lateness_us[:n],
         s.missed,
         round(duration_s * rate_hz) * period,
+        s.late_wakes,
+        s.overruns,
         latency=s.latency_us[:n],
         compute=s.compute_us[:n],
         cpu_s=s.cpu_s,
@@ -267,6 +275,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "lockstep_rtf_median": lockstep["median"],
         "bare_jitter_us": bare["jitter_us"],
         "bare_missed": bare["missed"],
+        "bare_late_wakes": bare["late_wakes"],
         "recording": "on" if "on" in stacks else "off",
         "stacks": stacks,
         "rt": args.rt,
@@ -276,6 +285,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if ct is not None:
         result["cyclictest_us"] = ct["jitter_us"]
         result["cyclictest_missed"] = ct["missed"]
+        result["cyclictest_late_wakes"] = ct["late_wakes"]
     if args.json:
         print(json.dumps(result))
         return 0
@@ -286,23 +296,33 @@ def cmd_bench(args: argparse.Namespace) -> int:
     )
     for w in warnings:
         print(f"  warning: {w}")
-    head = f"  {'':34} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'missed':>7}  p99/bare"
+    head = (
+        f"  {'':34} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'missed':>7} {'stalls':>6}"
+        f" {'overrun':>7}  p99/bare"
+    )
     print(head)
     bp99 = bare["jitter_us"]["p99"]
 
-    def row(label: str, j: dict[str, float], missed: Any) -> None:
+    def row(label: str, j: dict[str, float], missed: Any, stalls: Any, over: Any) -> None:
         r = _ratio(j["p99"], bp99)
         print(
             f"  {label:34} {j['p50']:8.1f} {j['p99']:8.1f} {j['p999']:8.1f} {j['max']:8.1f} "
-            f"{missed!s:>7}  {'' if r is None else f'{r:6.2f}x'}"
+            f"{missed!s:>7} {stalls!s:>6} {over!s:>7}  {'' if r is None else f'{r:6.2f}x'}"
         )
 
     if ct is not None:
         ct_missed = f"{'>=' if ct['overflows'] else ''}{ct['missed']}"
-        row(f"cyclictest, {ct['duration_s']:g} s (kernel floor)", ct["jitter_us"], ct_missed)
-    row("bare timing loop (floor)", bare["jitter_us"], bare["missed"])
+        label = f"cyclictest, {ct['duration_s']:g} s (kernel floor)"
+        row(label, ct["jitter_us"], ct_missed, ct["late_wakes"], "-")
+    row("bare timing loop (floor)", bare["jitter_us"], bare["missed"], bare["late_wakes"], "-")
     for name, st in stacks.items():
-        row(f"full stack, telemetry+log {name}", st["jitter_us"], st["missed"])
+        row(
+            f"full stack, telemetry+log {name}",
+            st["jitter_us"],
+            st["missed"],
+            st["late_wakes"],
+            st["overruns"],
+        )
     for name, st in stacks.items():
         lt = st["latency_us"]
         print(

@@ -47,6 +47,8 @@ class LoopStats:
 
     cycles: int = 0
     missed: int = 0  # slots skipped plus cycles that ended after their slot
+    late_wakes: int = 0  # wake-ups a period or more late (each skips one or more slots)
+    overruns: int = 0  # cycles that ended after their slot
     stale_cycles: int = 0
     clamp_events: int = 0
     max_abs_u: list[float] = field(default_factory=list)
@@ -239,6 +241,7 @@ class ControlLoop:
             missed_now = 0
             if late >= Ts:  # this slot's start was missed: skip to the current one
                 skipped = int(late // Ts)
+                stats.late_wakes += 1
                 slot += skipped
                 missed_now = skipped
                 stats.missed += skipped
@@ -338,6 +341,7 @@ class ControlLoop:
             t_done = perf()
             if not tm.lockstep and clock.now() > target + Ts:
                 stats.missed += 1
+                stats.overruns += 1
                 missed_now += 1
             h = stats.cycles % hist
             lat_us = late * 1e6

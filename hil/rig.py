@@ -315,8 +315,8 @@ def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
     lines = [
         f"cycles {s.cycles} ({s.cycles * cfg.run.period_s:.2f} s at {1 / cfg.run.period_s:g} Hz"
         f", wall {report.wall_s:.2f} s)",
-        f"missed deadlines {s.missed}, stale cycles {s.stale_cycles}, clamp events "
-        f"{s.clamp_events}",
+        f"missed deadlines {s.missed} ({s.late_wakes} late wake-ups, {s.overruns} overruns),"
+        f" stale cycles {s.stale_cycles}, clamp events {s.clamp_events}",
         "max |u| [N m] " + ", ".join(f"{v:.2f}" for v in s.max_abs_u) + f" (bounds T {bound});"
         " min margin " + ", ".join(f"{v:.2f}" for v in s.min_margin),
     ]

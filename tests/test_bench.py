@@ -50,6 +50,7 @@ def test_bench_json_has_the_promised_keys():
     assert out["rate_hz"] == 400 and out["duration_s"] == 0.5 and out["rounds"] == 2
     for st in out["stacks"].values():  # two rounds of 0.25 s: every slot is run or missed
         assert st["cycles"] <= 200 <= st["cycles"] + st["missed"]
+        assert st["missed"] >= st["late_wakes"] + st["overruns"]  # a late wake skips >= 1 slot
     assert out["lockstep_rtf"] > 1.0  # faster than real time at all: a functional check
     assert set(out["stacks"]) == {"off", "on"}
 
@@ -72,4 +73,5 @@ def test_cyclictest_histogram_counts_its_overflows():
     # Slots covered by late wakes: 1000 us and 3999 us cover 1 and 3 periods; each overflow,
     # beyond the ten-period range, at least 10.
     assert r["missed"] == 6 * 1 + 4 * 3 + 5 * 10 and r["overflows"] == 5
+    assert r["late_wakes"] == 6 + 4 + 5
     assert parse_cyclictest("cyclictest: command failed\n", 1000, 1.0) is None

@@ -347,7 +347,9 @@ def test_lockstep_two_processes_reproduce_the_paper_experiment(paper_run):
     cfg, log, run = paper_run["cfg"], paper_run["log"], paper_run["run"]
     steps = round(PAPER_S / cfg.run.period_s)
     assert f"cycles {steps} " in run.stdout()
-    assert "missed deadlines 0, stale cycles 0, clamp events 0" in run.stdout()
+    assert "missed deadlines 0 (0 late wake-ups, 0 overruns), stale cycles 0, clamp events 0" in (
+        run.stdout()
+    )
     assert log.complete
     assert not fault_events(log)
     assert_matches_reference(log, cfg)
