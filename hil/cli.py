@@ -31,12 +31,20 @@ def _out_dir(path: Path) -> Path:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    """An experiment config (``[experiment]``) or a run config, validated whole."""
+    from .config import read_toml
+    from .runconfig import load_run_config
     from .tuning import check
 
-    exp = load_experiment(args.config)
-    for gains in exp.controllers.values():
-        report = check(exp.robot, gains)
-        print("\n".join(report.lines()))
+    if "experiment" in read_toml(args.config):
+        exp = load_experiment(args.config)
+        pairs = [(exp.robot, gains) for gains in exp.controllers.values()]
+    else:
+        cfg = load_run_config(args.config)
+        pairs = [(cfg.robot, cfg.gains)]
+    for robot, gains in pairs:
+        print("\n".join(check(robot, gains).lines()))
+    print(f"{args.config}: ok")
     return 0
 
 
@@ -235,7 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=f"hil {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("check", help="check a config against the paper's tuning conditions")
+    p = sub.add_parser(
+        "check",
+        help="validate a config; check its controllers against the paper's tuning conditions",
+    )
     p.add_argument("config", type=Path, help="experiment config (TOML)")
     p.set_defaults(func=cmd_check)
 

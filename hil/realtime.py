@@ -30,6 +30,9 @@ class RealtimeConfig:
     mlockall: bool = False  # lock all pages: no page fault in the loop
     gc_freeze: bool = True  # freeze start-up objects and disable the GC during the run
     switch_interval_s: float | None = None  # sys.setswitchinterval: shorter GIL hand-offs
+    # Hold /dev/cpu_dma_latency at this many µs (as cyclictest does): idle CPUs stay out of
+    # deep sleep, or poll, so the loop wakes on warm caches. None: leave it to the OS.
+    cpu_dma_latency_us: int | None = None
 
     def __post_init__(self) -> None:
         require(0 <= self.priority <= 99, "realtime.priority must be 0 (off) or 1..99")
@@ -41,10 +44,15 @@ class RealtimeConfig:
             self.switch_interval_s is None or 1e-6 <= self.switch_interval_s <= 0.1,
             "realtime.switch_interval_s must be in [1e-6, 0.1] s",
         )
+        require(
+            self.cpu_dma_latency_us is None or 0 <= self.cpu_dma_latency_us <= 10_000,
+            "realtime.cpu_dma_latency_us must be in [0, 10000] us",
+        )
 
 
 def rt_on(cfg: RealtimeConfig) -> RealtimeConfig:
-    """What ``--rt`` asks for: FIFO 80 (drive node 70), the last CPU for the loop, mlockall."""
+    """What ``--rt`` asks for: FIFO 80 (drive node 70), the last CPU for the loop, mlockall,
+    CPU latency 0 (idle CPUs poll)."""
     ncpu = os.cpu_count() or 1
     return RealtimeConfig(
         priority=cfg.priority or 80,
@@ -54,7 +62,28 @@ def rt_on(cfg: RealtimeConfig) -> RealtimeConfig:
         mlockall=True,
         gc_freeze=True,
         switch_interval_s=cfg.switch_interval_s or 0.0005,
+        cpu_dma_latency_us=0 if cfg.cpu_dma_latency_us is None else cfg.cpu_dma_latency_us,
     )
+
+
+_CPU_LATENCY = "/dev/cpu_dma_latency"
+_latency_fd: dict[int, int] = {}  # the open request, per value; the kernel drops it at exit
+
+
+def _hold_cpu_latency(us: int) -> str | None:
+    """Keep a PM QoS CPU latency request open for the rest of the process."""
+    if us in _latency_fd:
+        return None
+    try:
+        fd = os.open(_CPU_LATENCY, os.O_WRONLY)
+        os.write(fd, us.to_bytes(4, sys.byteorder, signed=True))
+    except OSError as exc:
+        return f"cannot hold {_CPU_LATENCY} at {us} us ({exc.strerror}); CPUs may sleep deeply"
+    for old in _latency_fd.values():
+        os.close(old)
+    _latency_fd.clear()
+    _latency_fd[us] = fd
+    return None
 
 
 def apply_process(cfg: RealtimeConfig) -> list[str]:
@@ -70,6 +99,10 @@ def apply_process(cfg: RealtimeConfig) -> list[str]:
             warnings.append(f"mlockall unavailable ({exc})")
     if cfg.switch_interval_s is not None:
         sys.setswitchinterval(cfg.switch_interval_s)
+    if cfg.cpu_dma_latency_us is not None:
+        w = _hold_cpu_latency(cfg.cpu_dma_latency_us)
+        if w:
+            warnings.append(w)
     if cfg.cpu is not None:
         # The calling (main) thread leaves the loop's CPU to the loop: threads it starts and
         # processes it spawns (the telemetry recorder) inherit that, the loop pins itself back.

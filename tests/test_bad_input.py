@@ -134,6 +134,25 @@ def test_fault_injection_is_refused_against_drives(tmp_path, capsys):
     assert frames == []
 
 
+@pytest.mark.parametrize(
+    ("replace", "expected"),
+    [
+        ({}, None),
+        ({"[sim]": "[realtime]\npriority = 120\n\n[sim]"}, "realtime.priority"),
+        ({"[sim]": "[realtime]\ncpu_dma_latency_us = -1\n\n[sim]"}, "cpu_dma_latency_us"),
+        ({"stale_limit = 5": "stale_limit = 0"}, "safety.stale_limit"),
+    ],
+)
+def test_check_validates_a_run_config_whole(tmp_path, capsys, replace, expected):
+    cfg, _ = write_config(tmp_path, replace)
+    code = main(["check", str(cfg)])
+    if expected is None:
+        assert code == 0
+        assert capsys.readouterr().out.strip().endswith(f"{cfg}: ok")
+    else:
+        one_line_error(capsys, code, 2, expected)
+
+
 BAD_TOML = "[run\nrobot = 1\n"
 OTHER_COMMANDS = {
     "check": (["check", "{bad}"], 2, "malformed TOML"),

@@ -56,6 +56,31 @@ def test_the_loops_cpu_is_left_to_the_loop():
     assert out["cpu"] not in out["child"]
 
 
+@pytest.mark.skipif(
+    not os.access("/dev/cpu_dma_latency", os.R_OK | os.W_OK), reason="needs /dev/cpu_dma_latency"
+)
+def test_cpu_latency_request_is_held_while_the_process_lives():
+    # The kernel's PM QoS value is the smallest open request: ours, 7 µs, while we hold it.
+    out = _run(
+        """
+        import json, os, sys
+        from hil.realtime import RealtimeConfig, apply_process
+        def now():
+            fd = os.open("/dev/cpu_dma_latency", os.O_RDONLY)
+            try:
+                return int.from_bytes(os.read(fd, 4), sys.byteorder, signed=True)
+            finally:
+                os.close(fd)
+        before = now()
+        w = apply_process(RealtimeConfig(cpu_dma_latency_us=7))
+        w += apply_process(RealtimeConfig(cpu_dma_latency_us=7))  # idempotent: one request
+        print(json.dumps({"before": before, "held": now(), "warnings": w}))
+        """
+    )
+    assert out["warnings"] == []
+    assert out["held"] == min(7, out["before"])
+
+
 def test_refused_options_degrade_to_warnings():
     # Without the privilege (RLIMIT_RTPRIO 0, RLIMIT_MEMLOCK tiny, for a non-root user) or
     # for a CPU that does not exist, each option says what it could not get and the run goes on.
@@ -67,7 +92,7 @@ def test_refused_options_degrade_to_warnings():
         resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
         if os.geteuid() == 0:
             os.setuid(65534)  # nobody: SCHED_FIFO and mlockall need a privilege nobody lacks
-        w = apply_process(RealtimeConfig(mlockall=True))
+        w = apply_process(RealtimeConfig(mlockall=True, cpu_dma_latency_us=0))
         w += apply_thread(80, 4095, "loop thread")
         print(json.dumps(w))
         """
@@ -76,12 +101,15 @@ def test_refused_options_degrade_to_warnings():
     assert "mlockall refused" in text
     assert "cannot pin to CPU 4095" in text
     assert "SCHED_FIFO 80 refused" in text
+    assert "cannot hold /dev/cpu_dma_latency at 0 us" in text
 
 
 def test_rt_on_keeps_explicit_choices_and_fills_the_rest():
     rt = rt_on(RealtimeConfig(priority=60, cpu=0))
     assert (rt.priority, rt.cpu, rt.mlockall, rt.gc_freeze) == (60, 0, True, True)
     assert rt.sim_priority == 70 and rt.switch_interval_s == 0.0005
+    assert rt.cpu_dma_latency_us == 0
+    assert rt_on(RealtimeConfig(cpu_dma_latency_us=20)).cpu_dma_latency_us == 20
 
 
 @pytest.mark.parametrize(
