@@ -121,16 +121,17 @@ def bare_loop(
 def cyclictest(rate_hz: float, duration_s: float, rt: RealtimeConfig) -> dict | None:
     """``cyclictest`` from rt-tests, if installed: the kernel's own floor, in µs.
 
-    Its histogram spans ten periods; a percentile beyond it is reported as the maximum (an
-    upper bound). ``late_wakes`` counts wakes a period or more late, ``missed`` the slots
-    they cover, as the control loop counts the slots it skips.
+    Its histogram spans ten periods (at most 0.1 s); a percentile beyond it is reported as
+    the maximum (an upper bound). ``late_wakes`` counts wakes a period or more late,
+    ``missed`` the slots they cover, as the control loop counts the slots it skips.
     """
     exe = shutil.which("cyclictest")
     if exe is None:
         return None
     interval = round(1e6 / rate_hz)
     loops = round(duration_s * rate_hz)
-    cmd = [exe, "-q", f"-i{interval}", f"-l{loops}", f"-h{max(1000, 10 * interval)}"]
+    hist_us = min(max(1000, 10 * interval), 100_000)  # one output line per µs
+    cmd = [exe, "-q", f"-i{interval}", f"-l{loops}", f"-h{hist_us}"]
     if rt.mlockall:
         cmd.append("-m")
     if rt.priority:
@@ -141,10 +142,10 @@ def cyclictest(rate_hz: float, duration_s: float, rt: RealtimeConfig) -> dict | 
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 30).stdout
     except (OSError, subprocess.SubprocessError):
         return None
-    return parse_cyclictest(out, interval, duration_s)
+    return parse_cyclictest(out, interval, hist_us, duration_s)
 
 
-def parse_cyclictest(out: str, interval_us: int, duration_s: float) -> dict | None:
+def parse_cyclictest(out: str, interval_us: int, hist_us: int, duration_s: float) -> dict | None:
     """Percentiles from cyclictest's ``-h`` histogram: "latency count" lines, then
     "# Histogram Overflows: 00003" and "# Max Latencies: 00042" (one thread)."""
     counts: list[tuple[int, int]] = []
@@ -170,9 +171,10 @@ def parse_cyclictest(out: str, interval_us: int, duration_s: float) -> dict | No
 
     return {
         "jitter_us": {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": worst},
-        # Slots a skipping loop would have missed; an overflow counts as the histogram's
-        # ten periods, so with overflows this is a lower bound.
-        "missed": sum(c * (lat // interval_us) for lat, c in counts) + overflows * 10,
+        # Slots a skipping loop would have missed; an overflow, late by the histogram's span
+        # or more, counts as that span, so with overflows this is a lower bound.
+        "missed": sum(c * (lat // interval_us) for lat, c in counts)
+        + overflows * max(1, hist_us // interval_us),
         "overflows": overflows,
         "late_wakes": sum(c for lat, c in counts if lat >= interval_us) + overflows,
         "duration_s": duration_s,

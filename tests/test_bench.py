@@ -66,12 +66,12 @@ def test_cyclictest_histogram_counts_its_overflows():
     out += "".join(f"{lat:06d} {hist.get(lat, 0):06d}\n" for lat in range(4000))
     out += "# Total: 000000995\n# Max Latencies: 25174\n# Histogram Overflows: 00005\n"
     out += "# Thread 0: 00017 00018 00019\n"
-    r = parse_cyclictest(out, 1000, 1.0)
+    r = parse_cyclictest(out, 1000, 4000, 1.0)
     assert r is not None
     # 1000 wakes: the 500th is at 10 us, the 990th at 1000 us, the 999th beyond the range.
     assert r["jitter_us"] == {"p50": 10.0, "p99": 1000.0, "p999": 25174.0, "max": 25174.0}
     # Slots covered by late wakes: 1000 us and 3999 us cover 1 and 3 periods; each overflow,
-    # beyond the ten-period range, at least 10.
-    assert r["missed"] == 6 * 1 + 4 * 3 + 5 * 10 and r["overflows"] == 5
+    # late by the 4000 us range or more, at least 4.
+    assert r["missed"] == 6 * 1 + 4 * 3 + 5 * 4 and r["overflows"] == 5
     assert r["late_wakes"] == 6 + 4 + 5
-    assert parse_cyclictest("cyclictest: command failed\n", 1000, 1.0) is None
+    assert parse_cyclictest("cyclictest: command failed\n", 1000, 4000, 1.0) is None
