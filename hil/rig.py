@@ -79,25 +79,50 @@ class RunReport:
         return bool(self.stats.fault)
 
 
+#: The status line's lateness p99 covers the last second, at most this many cycles: the
+#: sort runs in the main thread holding the GIL, so it must stay short (2048: ~0.2 ms).
+STATUS_WINDOW = 2048
+
+
 class StatusPrinter:
     """The live status line and the event lines, printed from the main thread only."""
 
-    def __init__(self, loop: ControlLoop, out: TextIO, period_s: float, quiet: bool) -> None:
+    def __init__(self, loop: ControlLoop, out: TextIO, quiet: bool) -> None:
         self.loop = loop
         self.out = out
-        self.period_s = period_s
         self.quiet = quiet
         self.tty = out.isatty()
-        self._seen = 0
+        self._last_event: tuple[float, str, str, str] | None = None
         self._last_line = 0.0
+        self._window = min(STATUS_WINDOW, loop.history, max(1, round(1.0 / loop.timing.period_s)))
 
     def _events(self) -> None:
-        evs = list(self.loop.events)
-        for t, level, code, text in evs[self._seen :] if len(evs) >= self._seen else evs:
+        """Print the events queued since the last call (the loop's deque keeps the last 1024)."""
+        evs = list(self.loop.events)  # a snapshot; the loop thread appends meanwhile
+        start = 0
+        if self._last_event is not None:
+            for i in range(len(evs) - 1, -1, -1):
+                if evs[i] is self._last_event:
+                    start = i + 1
+                    break
+            else:
+                self.out.write("(earlier events dropped: more than the event buffer holds)\n")
+        for t, level, code, text in evs[start:]:
             if self.tty:
                 self.out.write("\r\x1b[2K")
             self.out.write(f"[{t:8.3f} s] {level.upper():7} {code}: {text}\n")
-        self._seen = len(evs)
+        if evs:
+            self._last_event = evs[-1]
+
+    def _late_p99(self) -> float:
+        lp = self.loop
+        n = min(lp.stats.cycles, self._window)
+        if not n:
+            return 0.0
+        ring, end = lp.stats.lateness_us, lp.stats.cycles % lp.history
+        recent = ring[end - n : end] if end >= n else ring[end - n :] + ring[:end]
+        lat = sorted(recent)
+        return lat[min(n - 1, int(0.99 * n))]
 
     def line(self) -> str:
         lp = self.loop
@@ -106,9 +131,7 @@ class StatusPrinter:
         err = " ".join(f"{math.degrees(e):+7.2f}" for e in c.q_err)
         tau = " ".join(f"{v:+7.2f}" for v in lp.tau)
         th = " ".join(f"{v:7.3f}" for v in c.theta_hat)
-        k = min(s.cycles, lp.history)
-        lat = sorted(s.lateness_us[:k]) if k else [0.0]
-        p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))]
+        p99 = self._late_p99()
         return (
             f"t={s.t:7.2f} s  err[deg]={err}  tau[Nm]={tau}  theta_hat={th}  "
             f"missed={s.missed} stale={s.stale_cycles} clamps={s.clamp_events} "
@@ -266,7 +289,7 @@ def run(
         if on_loop is not None:
             on_loop(loop)
         faults.on_loop(loop, telemetry)
-        printer = StatusPrinter(loop, out, cfg.run.status_period_s, quiet)
+        printer = StatusPrinter(loop, out, quiet)
         result: dict[str, BaseException] = {}
 
         rt = cfg.realtime
