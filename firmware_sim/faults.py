@@ -59,7 +59,6 @@ class SimFaults:
         self.dead = False
         self._booting_until = -1
         self._fired: set[str] = set()
-        self._node: SimNode | None = None
 
     def _once(self, code: str, cycle: int, text: str) -> bool:
         if code in self._fired:
@@ -70,7 +69,6 @@ class SimFaults:
         return True
 
     def install(self, node: SimNode) -> None:
-        self._node = node
         handle = node.handle
         hook = node.state_hook
         sync_id = node.codec.cfg.sync_id

@@ -157,8 +157,3 @@ class Arm2DofPlant(Plant):
             return list(self.q)
         step = 2.0 * math.pi / self.counts
         return [round(v / step) * step for v in self.q]
-
-    def position_counts(self, counts_per_rev: int) -> list[int]:
-        """Encoder counts of an absolute encoder with ``counts_per_rev`` (used by the drives)."""
-        scale = counts_per_rev / (2.0 * math.pi)
-        return [round(v * scale) for v in self.q]
