@@ -28,18 +28,10 @@ from typing import Any
 
 from .clock import MonotonicClock
 from .errors import ConfigError
+from .loop import percentiles
 from .realtime import GcPause, RealtimeConfig, apply_process, apply_thread, rt_on
 from .rig import run
 from .runconfig import RunConfig, load_run_config
-
-
-def percentiles(values: Any, n: int) -> dict[str, float]:
-    data = sorted(abs(v) for v in values[:n]) or [0.0]
-
-    def q(p: float) -> float:
-        return float(data[min(len(data) - 1, int(p * len(data)))])
-
-    return {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": float(data[-1])}
 
 
 @dataclass

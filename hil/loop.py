@@ -64,6 +64,16 @@ class LoopStats:
     compute_us: Any = None
 
 
+def percentiles(values: Any, n: int) -> dict[str, float]:
+    """Nearest-rank percentiles of the first ``n`` samples of one of :class:`LoopStats`' rings."""
+    data = sorted(abs(v) for v in values[:n]) or [0.0]
+
+    def q(p: float) -> float:
+        return float(data[min(len(data) - 1, int(p * len(data)))])
+
+    return {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": float(data[-1])}
+
+
 class ControlLoop:
     def __init__(
         self,

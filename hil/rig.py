@@ -29,7 +29,7 @@ from .drives.base import JointIO
 from .drives.default import HilProtocolIO
 from .errors import ConfigError, FaultError, StartupError
 from .faults import FaultInjector
-from .loop import ControlLoop, LoopStats, LoopTiming
+from .loop import ControlLoop, LoopStats, LoopTiming, percentiles
 from .model import make_model
 from .realtime import GcPause, apply_process, apply_thread
 from .record import LoopState
@@ -117,12 +117,9 @@ class StatusPrinter:
     def _late_p99(self) -> float:
         lp = self.loop
         n = min(lp.stats.cycles, self._window)
-        if not n:
-            return 0.0
         ring, end = lp.stats.lateness_us, lp.stats.cycles % lp.history
         recent = ring[end - n : end] if end >= n else ring[end - n :] + ring[:end]
-        lat = sorted(recent)
-        return lat[min(n - 1, int(0.99 * n))]
+        return percentiles(recent, n)["p99"]
 
     def line(self) -> str:
         lp = self.loop
