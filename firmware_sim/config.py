@@ -65,6 +65,11 @@ class SimConfig:
 
     time_mode: Literal["realtime", "lockstep"] = "realtime"
     q0_deg: Vec = ()  # empty: every joint at 0
+    dq0_deg_s: Vec = ()  # the start velocity; empty: at rest
+    # Periods between the SYNC a set-point answers and the one from which the default
+    # protocol's drives apply it: 0 on receipt (the zero-order hold from the sample), 1
+    # from the next SYNC (a one-period actuation delay, as `hil certify` draws it).
+    actuation_delay_periods: int = 0
     watchdog_timeout_s: float = 0.02
     heartbeat_period_s: float = 0.1
     silence_timeout_s: float = 1.0
@@ -77,6 +82,10 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         require(self.watchdog_timeout_s > 0, "watchdog_timeout_s must be positive")
+        require(
+            self.actuation_delay_periods in (0, 1),
+            "actuation_delay_periods must be 0 (on receipt) or 1 (from the next SYNC)",
+        )
         require(self.heartbeat_period_s > 0, "heartbeat_period_s must be positive")
         require(self.silence_timeout_s > 0, "silence_timeout_s must be positive")
 

@@ -70,6 +70,7 @@ class SimNode(BusNode):
         heartbeat_period_s: float = 0.1,
         silence_timeout_s: float = 1.0,
         encoder_counts_per_rev: int = 0,
+        actuation_delay: int = 0,
     ) -> None:
         super().__init__(bus, plant, period_s, mode, silence_timeout_s)
         self.codec = codec
@@ -90,6 +91,13 @@ class SimNode(BusNode):
         self.state_hook: Callable[[int, int, int], int | None] | None = None
         #: Fault injection: an object whose ``admit(msg)`` says whether a frame is handled.
         self.gate: Any = None
+        #: Lockstep: sample ``k`` (the k-th SYNC) taken ``late(k)`` s late; the plant runs
+        #: that long on the previous torque first (:mod:`hil.sample_faults`).
+        self.late: Callable[[int], float] | None = None
+        self._late_prev = 0.0
+        self._first_cycle = 0
+        #: A one-period actuation delay: set-points wait here for the next SYNC.
+        self._pending: list[float] | None = [0.0] * len(nodes) if actuation_delay else None
 
     # ---------------------------------------------------------------- time
     def _advance_realtime(self) -> None:
@@ -137,7 +145,10 @@ class SimNode(BusNode):
         self._hb_sim = self._sim_time + self.heartbeat_period_s
 
     def _apply_torques(self) -> None:
-        self.plant.apply([d.torque for d in self.drives])
+        torque = [d.torque for d in self.drives]
+        self.plant.apply(torque)
+        if self._pending is not None:  # a drive that stops does so now, not a period late
+            self._pending[:] = torque
 
     def _watchdog_due(self) -> bool:
         now = self.now()
@@ -166,9 +177,16 @@ class SimNode(BusNode):
                 if periods > MAX_LOCKSTEP_PERIODS:
                     self.counters.time_jumps += 1
                 elif periods:
-                    self.plant.advance(periods * self.period_s, periods * self.plant.substeps)
-                    self._sim_time += periods * self.period_s
+                    self._advance_lockstep(periods, cycle)
+            else:
+                self._first_cycle = cycle
+                if self.late is not None:
+                    self._late_prev = self.late(0)
+                    if self._late_prev > 0.0:
+                        self.plant.advance(self._late_prev)
             self._last_cycle = cycle
+            if self._pending is not None:
+                self.plant.apply(self._pending)
         else:
             self._advance_realtime()
         now = self.now()
@@ -190,6 +208,17 @@ class SimNode(BusNode):
                 self._state_ids[i], codec.encode_state_fast(counts, c16, d.state, flags), slot=i
             )
 
+    def _advance_lockstep(self, periods: int, cycle: int) -> None:
+        Ts = self.period_s
+        if self.late is None or periods != 1:
+            self.plant.advance(periods * Ts, periods * self.plant.substeps)
+        else:  # the rest of the last period, then this sample's lateness (each its substeps)
+            self.plant.advance(Ts - self._late_prev)
+            self._late_prev = self.late((cycle - self._first_cycle) & 0xFFFFFFFF)
+            if self._late_prev > 0.0:
+                self.plant.advance(self._late_prev)
+        self._sim_time += periods * Ts
+
     def _on_torque(self, node: int, data: bytes | bytearray) -> None:
         raw, cycle16 = self.codec.decode_torque_fast(data)
         if self.mode is TimeMode.REALTIME:
@@ -198,7 +227,10 @@ class SimNode(BusNode):
         now = self.now()
         result = d.setpoint(self.codec.raw_to_torque(raw), cycle16, now)
         if result is Setpoint.APPLIED:
-            self.plant.apply_joint(self._joint_of[node], d.torque)
+            if self._pending is not None and self.mode is TimeMode.LOCKSTEP:
+                self._pending[self._joint_of[node]] = d.torque
+            else:
+                self.plant.apply_joint(self._joint_of[node], d.torque)
         elif result is Setpoint.DUPLICATE:
             self.counters.duplicate_setpoints += 1
         elif result is Setpoint.CONFLICT:
@@ -305,4 +337,5 @@ def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) ->
         heartbeat_period_s=cfg.sim.heartbeat_period_s,
         silence_timeout_s=cfg.sim.silence_timeout_s,
         encoder_counts_per_rev=plant_cfg.encoder_counts_per_rev,
+        actuation_delay=getattr(cfg.sim, "actuation_delay_periods", 0),
     )

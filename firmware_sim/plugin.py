@@ -9,6 +9,7 @@ once per period), the others act on their own joints of it (:class:`JointView`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -84,6 +85,8 @@ class _Plugin:
         sim = load_section(SimConfig, table, source, "sim")
         if sim.q0_deg and len(sim.q0_deg) != robot.n:
             raise ConfigError(f"{source}: sim.q0_deg must have {robot.n} entries")
+        if sim.dq0_deg_s and len(sim.dq0_deg_s) != robot.n:
+            raise ConfigError(f"{source}: sim.dq0_deg_s must have {robot.n} entries")
         return sim
 
     def plant_config(self, robot: RobotConfig, table: dict[str, Any], source: str) -> Any:
@@ -115,7 +118,8 @@ class _Plugin:
     ) -> list[BusNode]:
         """One node per drive group of ``cfg``, each on its own bus handle."""
         plant = self.make_plant(cfg.robot)
-        plant.reset(cfg.q0)
+        dq0 = [math.radians(v) for v in getattr(cfg.sim, "dq0_deg_s", ())] or None
+        plant.reset(cfg.q0, dq0)
         if lockstep is None:
             lockstep = cfg.sim.time_mode == "lockstep"
         contexts = cfg.contexts()
@@ -123,9 +127,7 @@ class _Plugin:
         tr = cfg.transmissions()
         whole = len(contexts) == 1 and cfg.transmission.identity
         for k, ((profile, ctx), bus) in enumerate(zip(contexts, buses)):
-            view: Any = (
-                plant if whole else JointView(plant, ctx.joints, k == 0 or not lockstep, tr)
-            )
+            view: Any = plant if whole else JointView(plant, ctx.joints, k == 0 or not lockstep, tr)
             node: BusNode = profile.sim_factory()(ctx, bus, view, lockstep)
             if nodes:
                 node.share_time(nodes[0])

@@ -43,6 +43,7 @@ from .config import MAX_DURATION_S, load_section, require, tomllib
 from .errors import ConfigError, ProtocolError
 from .protocols.default import Codec, FrameKind
 from .rogue import Attack, RogueNode, attacks_of
+from .sample_faults import SampleFaults
 
 if TYPE_CHECKING:
     from .controllers.base import Controller
@@ -113,6 +114,11 @@ class FaultConfig:
     telemetry_stall_at_cycle: int = -1
     telemetry_stall_s: float = 1.0
     log_full_at_cycle: int = -1
+    # late and missed samples, drawn per cycle from (seed, sample_stream) as `hil certify`
+    # draws its run sample_stream's (hil.sample_faults)
+    sample_jitter_s: float = 0.0  # the drives sample up to this late (lockstep only)
+    missed_sample_p: float = 0.0  # the controller skips a sample: u and its states held
+    sample_stream: int = 0
     # a second node on the bus (hil.rogue); drive_joint names the target drive
     impersonate_at_cycle: int = -1  # forged STATE frames of that drive
     impersonate_rate_deg_s: float = 200.0  # their position offset grows this fast
@@ -162,6 +168,9 @@ class FaultConfig:
             (self.tx_fail_count > 0) == (self.tx_fail_at_cycle != -1),
             "send failures need both tx_fail_at_cycle and tx_fail_count > 0",
         )
+        require(self.sample_jitter_s >= 0, "sample_jitter_s must be >= 0")
+        require(0 <= self.missed_sample_p < 1, "missed_sample_p must be in [0, 1)")
+        require(self.sample_stream >= 0, "sample_stream must be >= 0")
         require(self.drive_joint >= 1, "drive_joint is 1-based (1 = the first joint)")
         require(self.drive_reboot_cycles >= 0, "drive_reboot_cycles must be >= 0")
         require(0.0 <= self.loop_stall_s <= 5.0, "loop_stall_s must be in [0, 5] s")
@@ -199,6 +208,11 @@ class FaultConfig:
 
     @property
     def sim_faults(self) -> bool:
+        return self.sample_jitter_s > 0 or self.drive_faults
+
+    @property
+    def drive_faults(self) -> bool:
+        """Whether the simulated drives fault, reboot or die (:mod:`firmware_sim.faults`)."""
         return any(
             c != -1
             for c in (
@@ -210,7 +224,7 @@ class FaultConfig:
 
     @property
     def loop_faults(self) -> bool:
-        return any(
+        return self.missed_sample_p > 0 or any(
             c != -1
             for c in (
                 self.loop_stall_at_cycle,
@@ -627,11 +641,18 @@ class FaultyIO(_Proxy):
 
 
 class FaultyController(_Proxy):
-    """A ``Controller`` whose step stalls or is poisoned at the configured cycle."""
+    """A ``Controller`` whose step stalls or is poisoned at the configured cycle, or is
+    skipped on a missed sample (its last ``u`` held, its states where they are)."""
+
+    def __init__(self, inner: Any, injector: FaultInjector) -> None:
+        super().__init__(inner, injector)
+        self._u: list[float] = [0.0] * inner.n
 
     def step(self, q: Sequence[float]) -> list[float]:
         inj, f = self._inj, self._inj.cfg
         slot = inj.slot
+        if inj.samples.missed(slot):
+            return self._u
         if (
             f.loop_stall_at_cycle != -1
             and slot >= f.loop_stall_at_cycle
@@ -645,6 +666,7 @@ class FaultyController(_Proxy):
             and inj._once("poison", slot, f"controller {f.poison}[0] set to {f.poison_value}")
         ):
             getattr(self._inner, f.poison)[0] = float(f.poison_value)
+        self._u = u
         return u
 
 
@@ -673,6 +695,7 @@ class FaultInjector:
         self._fired: set[str] = set()
         self._telemetry: Any = None
         self.slot = 0  # the cycle the loop is in (FaultyIO sets it, FaultyController reads it)
+        self.samples = SampleFaults(f.seed, f.sample_stream, f.sample_jitter_s, f.missed_sample_p)
         if not f.active:
             return
         where = f"{cfg.path}: faults"
@@ -692,6 +715,11 @@ class FaultInjector:
             raise ConfigError(
                 f"{where}: delay_s and babble on the host side send from a thread of their "
                 "own; drives served inline need run.inline_sim = false"
+            )
+        if f.sample_jitter_s and not (cfg.run.lockstep and f.sample_jitter_s < cfg.run.period_s):
+            raise ConfigError(
+                f"{where}.sample_jitter_s: late samples are simulated in lockstep only "
+                f"(run.lockstep = true), and below the period {cfg.run.period_s:g} s"
             )
         if f.log_full_at_cycle != -1 and not cfg.log.enabled:
             raise ConfigError(f"{where}.log_full_at_cycle needs a log (log.enabled = true)")
@@ -736,6 +764,15 @@ class FaultInjector:
 
     def on_sim(self, node: Any) -> None:
         if not self.cfg.sim_faults:
+            return
+        if self.cfg.sample_jitter_s > 0:
+            if not hasattr(node, "late"):
+                raise ConfigError(
+                    f"faults.sample_jitter_s: the simulated drives ({type(node).__name__}) "
+                    "take no late samples"
+                )
+            node.late = self.samples.late
+        if not self.cfg.drive_faults:
             return
         install = getattr(node, "install_faults", None)  # the simulator plugs its faults in
         if install is None:

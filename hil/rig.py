@@ -25,6 +25,7 @@ from . import __version__
 from .bus import open_bus
 from .clock import Clock, ManualClock, MonotonicClock
 from .controllers import make_controller
+from .controllers.base import PaperController
 from .drives.base import JointIO
 from .drives.composite import CompositeIO
 from .errors import ConfigError, FaultError, StartupError
@@ -222,6 +223,12 @@ def run(
     lockstep = cfg.run.lockstep
     model = make_model(cfg.robot)
     controller = make_controller(model, cfg.gains, cfg.run.period_s, cfg.q_d)
+    if cfg.run.q_c0 or cfg.run.phi_c0:
+        if not isinstance(controller, PaperController):
+            raise ConfigError(
+                f"{cfg.path}: run.q_c0/phi_c0: controller {controller.name!r} has no q_c, phi_c"
+            )
+        controller.reset(cfg.run.q_c0 or None, cfg.run.phi_c0 or None)
     safety = Safety(cfg.safety, cfg.run.period_s)
     clock: Clock = ManualClock() if lockstep else MonotonicClock(cfg.run.spin_s)
     timing = LoopTiming(
@@ -268,9 +275,7 @@ def run(
         # integrates over wall-clock time with each torque held from its arrival.
         inline = with_sim and cfg.run.inline_sim
         bus_cfgs = [
-            dataclasses.replace(cfg.bus_of(g), interface="hil_inproc")
-            if inline
-            else cfg.bus_of(g)
+            dataclasses.replace(cfg.bus_of(g), interface="hil_inproc") if inline else cfg.bus_of(g)
             for g in cfg.groups
         ]
         host_buses = [faults.wrap("host", open_bus(b)) for b in bus_cfgs]

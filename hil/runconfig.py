@@ -75,6 +75,10 @@ class RunSection:
     exit_on_fault: bool = True
     dry_run: bool = False
     status_period_s: float = 0.2
+    # The controller's auxiliary states at the start (empty: zero, as the paper starts
+    # them); `hil certify` draws them, and its worst cases replay them.
+    q_c0: Vec = ()
+    phi_c0: Vec = ()
 
     def __post_init__(self) -> None:
         require(1e-4 <= self.period_s <= 0.1, "period_s must be in [0.0001, 0.1] s")
@@ -287,6 +291,9 @@ def load_run_config(path: Path) -> RunConfig:
     n = robot.n
     if len(run.q_d_deg) != n:
         raise ConfigError(f"{path}: run.q_d_deg must have {n} entries")
+    for name, vec, size in (("q_c0", run.q_c0, n), ("phi_c0", run.phi_c0, robot.p)):
+        if vec and len(vec) != size:
+            raise ConfigError(f"{path}: run.{name} must have {size} entries (or none: zero)")
     groups = _groups(run, n, path)
     used = {drive_profiles.get(g.profile, f"{path}: run.profile").section: g for g in groups}
     sections: dict[str, Any] = {}

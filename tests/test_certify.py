@@ -133,7 +133,7 @@ def test_spsdc_ga_keeps_its_certified_bound_and_l00_overshoots_t2(tmp_path, caps
     assert u2_hand > 19 and l00["runs_beyond_T_per_joint"][1] > 0
     assert (tmp_path / "o" / "report.png").stat().st_size > 10_000
     assert "worst margin so far" not in capsys.readouterr().err  # the line says it shorter
-    assert s["worst_cases"][0]["draw"]["replayable"] is False
+    assert s["worst_cases"][0]["draw"]["replayable"] is True  # delay, jitter, missed: all
 
 
 def test_progress_line_on_stderr(tmp_path, capsys):
@@ -152,17 +152,38 @@ REPLAYABLE = (
 )
 
 
-def test_a_worst_case_replays_exactly_over_can_in_lockstep(tmp_path):
-    p = write(tmp_path, REPLAYABLE)
+#: Everything a draw can vary besides the plant: start velocity and auxiliary states,
+#: late and missed samples, the one-period delay.
+TIMING = (
+    "dq0_max_deg_s = 60.0\nq_c0 = [-1.0, 1.0]\nphi_c0 = [-10.0, 10.0]\njitter_s = 0.0005\n"
+    'missed_sample_p = 0.05\ndelay = "on"\n'
+)
+
+
+@pytest.mark.parametrize("extra", ["", TIMING], ids=["start-at-rest", "every-draw"])
+def test_a_worst_case_replays_exactly_over_can_in_lockstep(tmp_path, extra):
+    """`hil demo` of the written worst case (CAN frames, the simulated drives, the host's
+    loop) gives the campaign's margin for that draw. The arithmetic is the same operations
+    in the same order on the same doubles (the wire's steps are exact multiples), so the
+    two agree to rounding: 1e-9 N m is ~1e6 ulps of a 10 N m margin."""
+    p = write(tmp_path, REPLAYABLE + extra)
     rep = certify(p, Options(runs=30, duration_s=1.0, out=tmp_path / "o", workers=0, quiet=True))
     case = rep["controllers"]["spsdc-ga"]["worst_cases"][0]
     assert case["draw"]["replayable"]
     cfg = load_run_config(tmp_path / "o" / "worst" / f"spsdc-ga-run{case['run']}" / "run.toml")
     assert cfg.sim.q0_deg == tuple(case["draw"]["q0_deg"])
+    if extra:
+        d = case["draw"]
+        assert cfg.sim.dq0_deg_s == tuple(d["dq0_deg_s"]) and any(d["dq0_deg_s"])
+        assert cfg.run.phi_c0 == tuple(d["phi_c0"]) and cfg.sim.actuation_delay_periods == 1
+        assert d["missed_samples"] > 0 and d["max_jitter_s"] > 0
+        assert cfg.faults.missed_sample_p == 0.05 and cfg.faults.sample_stream == case["run"]
     report, rec = run_recorded(cfg)
     assert report.stats.cycles == 400 and report.stats.stale_cycles == 0
     margin = np.min(np.array(cfg.robot.torque_bounds) - np.abs(rec["u"]), axis=0)
     assert margin == pytest.approx(case["margin_per_joint_Nm"], abs=1e-9)
+    worst = rep["controllers"]["spsdc-ga"]["worst_margin_Nm"]
+    assert np.min(margin) == pytest.approx(worst, abs=1e-9)
 
 
 @pytest.mark.slow

@@ -106,9 +106,12 @@ def _toml_value(v: Any) -> str:
 def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
     """The draw as a run config (robot, controller and sim files beside it) for `hil demo`.
 
-    It carries the plant's parameters and friction, the start pose and the wire's
-    quantization; a draw with a start velocity, initial auxiliary states, jitter, missed
-    samples or a one-period delay has no run-config form and is marked not replayable.
+    It carries the plant's parameters and friction, the start state (``[sim] q0_deg``,
+    ``dq0_deg_s``, ``[run] q_c0``, ``phi_c0``), the wire's quantization, the one-period
+    delay (``sim.actuation_delay_periods``) and the late and missed samples (``[faults]``:
+    the same :class:`hil.sample_faults.SampleFaults` stream as the campaign's). A draw
+    with exact positions or torques (encoder or torque step 0) has no wire form and is
+    marked not replayable.
     """
     exp = job.exp
     names = list(exp.controllers)
@@ -125,6 +128,8 @@ def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
             "period_s": exp.period_s,
             "duration_s": job.duration_s,
             "lockstep": True,
+            "q_c0": list(d.q_c0),
+            "phi_c0": list(d.phi_c0),
         },
         "bus": {"interface": "virtual", "channel": f"hil-certify-{d.run}"},
         "protocol": {
@@ -138,8 +143,21 @@ def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
             "stale_limit": 5,
             "max_speed_deg_s": 3600.0,
         },
-        "sim": {"time_mode": "lockstep", "q0_deg": list(d.q0_deg)},
+        "sim": {
+            "time_mode": "lockstep",
+            "q0_deg": list(d.q0_deg),
+            "dq0_deg_s": list(d.dq0_deg_s),
+            "actuation_delay_periods": int(d.delay),
+        },
         "telemetry": {"enabled": False},
+        "faults": {
+            "seed": job.seed,
+            "sample_stream": d.run,
+            "sample_jitter_s": job.spec.jitter_s,
+            "missed_sample_p": job.spec.missed_sample_p,
+        }
+        if d.jitter is not None or d.missed is not None
+        else None,
         "log": {"enabled": False},
     }
     try:
@@ -159,14 +177,7 @@ def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
 
 
 def _unreplayable(d: Draw) -> str:
-    parts = [
-        ("start velocity", any(d.dq0_deg_s)),
-        ("initial q_c/phi_c", any(d.q_c0) or any(d.phi_c0)),
-        ("exact encoder or torque", not (d.encoder_counts and d.torque_lsb)),
-        ("one-period delay", d.delay),
-        ("jitter", d.jitter is not None),
-        ("missed samples", d.missed is not None),
-    ]
+    parts = [("exact encoder", not d.encoder_counts), ("exact torque", not d.torque_lsb)]
     return ", ".join(name for name, on in parts if on)
 
 

@@ -1,9 +1,10 @@
 """The ``[certify]`` table and the draws it states, one seeded stream per run.
 
 Run ``r`` of a campaign draws from ``SeedSequence(seed).spawn(...)[r]`` (the child with
-spawn key ``(r,)``), always the same values in the same order: a run is the same
-whichever chunk, worker or chunk size computes it, and a worst case can be drawn again
-alone.
+spawn key ``(r,)``), always the same values in the same order, and its late and missed
+samples from :class:`hil.sample_faults.SampleFaults` of ``(seed, r)``: a run is the same
+whichever chunk, worker or chunk size computes it, a worst case can be drawn again
+alone, and its replay over CAN draws the same samples late and missed.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 
 from ..config import Experiment, Mat, Vec, load_experiment, read_toml, require
 from ..errors import ConfigError
+from ..sample_faults import SampleFaults
 
 Range = tuple[float, ...]
 
@@ -157,17 +159,9 @@ class Draw:
 
     @property
     def replayable(self) -> bool:
-        """What a run config on the default protocol can express exactly."""
-        return (
-            self.encoder_counts > 0
-            and self.torque_lsb > 0
-            and not self.delay
-            and not any(self.dq0_deg_s)
-            and not any(self.q_c0)
-            and not any(self.phi_c0)
-            and self.jitter is None
-            and self.missed is None
-        )
+        """What a run config on the default protocol can express exactly: all but exact
+        positions or torques (the wire has a step)."""
+        return self.encoder_counts > 0 and self.torque_lsb > 0
 
     def summary(self) -> dict[str, object]:
         """The draw for the report (the per-period faults by count and extent)."""
@@ -225,8 +219,8 @@ def draw(exp: Experiment, spec: CertifySection, seed: int, run: int, steps: int)
     lsb = float(spec.torque_lsb_Nm[int(rng.integers(len(spec.torque_lsb_Nm)))])
     late = bool(rng.random() < 0.5)
     delay = spec.delay == "on" or (spec.delay == "both" and late)
-    jitter = rng.uniform(0.0, spec.jitter_s, steps) if spec.jitter_s > 0 else None
-    missed = rng.random(steps) < spec.missed_sample_p if spec.missed_sample_p > 0 else None
+    timing = SampleFaults(seed, run, spec.jitter_s, spec.missed_sample_p)
+    jitter, missed = timing.jitter_series(steps), timing.missed_series(steps)
     return Draw(run, plant, q0, dq0, q_c0, phi_c0, counts, lsb, delay, jitter, missed)
 
 
