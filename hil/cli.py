@@ -87,6 +87,10 @@ def cmd_check(args: argparse.Namespace) -> int:
         from .budget import bus_loads
 
         cfg = load_run_config(args.config)
+        if "certify" in data:  # the ranges of a `hil certify` campaign on this rig
+            from .certify import load_certify
+
+            load_certify(args.config)
         runs = [(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d)]
         loads, notes = bus_loads(cfg)
         for line in [ld.line() for ld in loads] + [f"bus budget: {n}" for n in notes]:
@@ -461,7 +465,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "certify", help="a Monte Carlo campaign of the closed loop over stated uncertainty"
     )
-    p.add_argument("config", type=Path, help="an experiment config with a [certify] table")
+    p.add_argument(
+        "config",
+        type=Path,
+        help="an experiment config with a [certify] table, or a run config (with or without)",
+    )
     p.add_argument("--runs", type=_count(1), required=True, help="runs per controller")
     p.add_argument(
         "--duration", type=seconds(MAX_EXPERIMENT_S), default=None, help="seconds per run"
@@ -475,7 +483,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="tcp://HOST:PORT",
         help="an existing Dask scheduler (default: a local cluster, or in process for one chunk)",
     )
-    p.add_argument("--chunk", type=_count(1), default=1000, help="runs per batch (one task)")
+    p.add_argument(
+        "--chunk",
+        type=_count(1),
+        default=None,
+        help="runs per task (default: 1000 batched, a few per core run by run)",
+    )
     p.add_argument(
         "--workers", type=_count(0), default=None, help="local cluster processes (0: in process)"
     )

@@ -265,7 +265,8 @@ def load_run_config(path: Path) -> RunConfig:
         for name in named:
             if isinstance(name, str):
                 drive_profiles.get(name, f"{path}: run.profile")
-    allowed = {"run", "sim", *_SECTIONS, *installed}
+    # [certify]: the ranges of a `hil certify` campaign on this rig (hil.certify reads it)
+    allowed = {"run", "sim", "certify", *_SECTIONS, *installed}
     extra = sorted(set(data) - allowed)
     if extra:
         raise ConfigError(

@@ -73,7 +73,8 @@ def run_recorded(cfg: RunConfig, **kw: Any) -> tuple[Any, dict[str, np.ndarray]]
     from hil.rig import run
 
     cycles = round(cfg.run.duration_s / cfg.run.period_s)
-    ring = RecordRing(RecordLayout(2, 2, adaptive_state(2, 2)), capacity=cycles + 16)
+    n, p = cfg.robot.n, cfg.robot.p
+    ring = RecordRing(RecordLayout(n, p, adaptive_state(n, p)), capacity=cycles + 16)
     try:
         rep = run(cfg, with_sim=True, quiet=True, record=False, ring=ring, **kw)
         return rep, rows(ring)

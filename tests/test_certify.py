@@ -215,3 +215,62 @@ def test_results_do_not_depend_on_chunking_or_workers(tmp_path):
         execute(jobs(exp, spec, "spsdc-ga", 30, 10, 8, 0.25), None, 0, lambda r, n: None)
     )
     assert not np.array_equal(a.min_margin, other.min_margin)
+
+
+def run_config_with(tmp_path, name, table):
+    """A shipped run config, its files by absolute path, with a ``[certify]`` table."""
+    text = (CONFIG / name).read_text()
+    for key in ("robot", "controller"):
+        ref = next(ln for ln in text.splitlines() if ln.startswith(f"{key} = "))
+        text = text.replace(ref, f'{key} = "{CONFIG / ref.split(chr(34))[1]}"')
+    p = tmp_path / name
+    p.write_text(text + "\n[certify]\n" + table)
+    return p
+
+
+def test_an_n_dof_run_config_runs_one_by_one_and_its_worst_case_replays(tmp_path):
+    """The 3-DOF URDF arm has no batched form: its runs go through the scalar closed loop
+    (Pinocchio's ABA), and the worst case, every timing fault on, replays over CAN with
+    the campaign's margin (same arithmetic as the 2-DOF case: 1e-9 N m)."""
+    table = (
+        "q0_deg = [[-30.0, 30.0], [-30.0, 30.0], [-30.0, 30.0]]\n" + TIMING + "worst_cases = 1\n"
+    )
+    p = run_config_with(tmp_path, "arm3dof.toml", table)
+    rep = certify(p, Options(runs=3, duration_s=0.5, out=tmp_path / "o", quiet=True))
+    s = rep["controllers"]["spsdc-ga"]
+    assert (
+        s["engine"] == "scalar" and s["workers"] == 0 and len(s["worst_margin_per_joint_Nm"]) == 3
+    )
+    case = s["worst_cases"][0]
+    folder = tmp_path / "o" / "worst" / f"spsdc-ga-run{case['run']}"
+    assert (folder / "arm3dof.urdf").is_file()
+    cfg = load_run_config(folder / "run.toml")
+    assert cfg.robot.model == "urdf" and cfg.sim.actuation_delay_periods == 1
+    report, rec = run_recorded(cfg)
+    assert report.stats.cycles == 200 and report.stats.stale_cycles == 0
+    margin = np.min(np.array(cfg.robot.torque_bounds) - np.abs(rec["u"]), axis=0)
+    assert margin == pytest.approx(case["margin_per_joint_Nm"], abs=1e-9)
+
+
+def test_the_scalar_path_gives_the_batch_s_figures(tmp_path):
+    """Run by run (the fallback for what has no batched form) and batched, the same 2-DOF
+    draws give the same per-run figures: two implementations, one closed loop."""
+    from hil.certify.campaign import draws_of, scalar_runs, simulate
+
+    exp, spec = load_certify(write(tmp_path, REPLAYABLE + TIMING))
+    job = jobs(exp, spec, "spsdc-ga", 6, 6, 3, 0.5)[0]
+    draws = draws_of(job, range(6))
+    a, b = simulate(job, draws), scalar_runs(job, draws)
+    assert np.allclose(a.min_margin, b.min_margin, rtol=0, atol=1e-9)
+    assert np.allclose(a.final_error, b.final_error, rtol=0, atol=1e-9)
+    for f in ("min_margin_step", "last_outside", "finite"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+
+
+def test_what_a_run_config_campaign_cannot_do_is_one_line(tmp_path, capsys):
+    p = run_config_with(tmp_path, "arm3dof.toml", "mass_scale = [0.9, 1.1]\n")
+    one_line_error(capsys, ["certify", str(p), "--runs", "2"], 2, "certify.mass_scale", "2-DOF")
+    one_line_error(capsys, ["check", str(p)], 2, "certify.mass_scale")
+    one_line_error(
+        capsys, ["certify", str(CONFIG / "robots" / "ur5e.toml"), "--runs", "2"], 2, "[run]"
+    )

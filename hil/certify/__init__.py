@@ -20,7 +20,7 @@ from typing import Any
 
 from ..errors import ConfigError, TuningError
 from ..tuning import check
-from .campaign import ChunkResult, ProgressLine, compiled, execute, jobs
+from .campaign import ChunkResult, ProgressLine, batchable, compiled, execute, jobs
 from .report import plot, summarize, worst_cases, write_json
 from .spec import CertifySection, load_certify
 
@@ -34,20 +34,39 @@ class Options:
     seed: int = 0
     out: Path = Path("out/certify")
     scheduler: str | None = None
-    chunk: int = 1000
-    workers: int | None = None  # None: in process up to one chunk, else a local cluster
+    chunk: int | None = None  # None: 1000 runs batched, else about four per core per task
+    workers: int | None = None  # None: in process up to two chunks, else a local cluster
     no_check: bool = False
     quiet: bool = False
     controllers: tuple[str, ...] = ()  # overrides certify.controllers
 
 
-def default_workers(runs: int, chunk: int) -> int:
+def default_chunk(runs: int, batched: bool) -> int:
+    """1000 runs per batch; runs one by one (no batched form) in tasks of about a quarter
+    of a core's share, so that every core has work to the end."""
+    if batched:
+        return 1000
+    return max(1, min(50, math.ceil(runs / (4 * (os.cpu_count() or 1)))))
+
+
+#: Below this many simulated seconds a campaign run by run stays in process: a local
+#: cluster's start-up (Pinocchio imported in each worker) takes ~15 s on a loaded 2 cores.
+SCALAR_CLUSTER_S = 300.0
+
+
+def default_workers(runs: int, chunk: int, batched: bool = True, duration_s: float = 0.0) -> int:
     """In process without Dask, up to two chunks (measured on 2 cores: 400 runs x 2 s in
     chunks of 200, 26 s in process, 33 s on a local cluster of two, its start-up included)
     or with the compiled engine (its samples already run on every core), else a local
     cluster of one single-threaded process per core (10,000 runs: 1.7x one process's rate).
+    Runs one by one (no batched form) go on the local cluster from two chunks and
+    :data:`SCALAR_CLUSTER_S` simulated seconds on.
     """
-    if runs <= 2 * chunk or compiled() or importlib.util.find_spec("distributed") is None:
+    if importlib.util.find_spec("distributed") is None:
+        return 0
+    if batched and (runs <= 2 * chunk or compiled()):
+        return 0
+    if not batched and (runs <= chunk or runs * duration_s < SCALAR_CLUSTER_S):
         return 0
     return max(1, min(os.cpu_count() or 1, math.ceil(runs / chunk)))
 
@@ -77,7 +96,13 @@ def certify(config: Path, opts: Options) -> dict[str, Any]:
             certs[name] = "ok"
             ib = tuning.input_bound
             bounds[name] = list(ib) if ib is not None else None
-    workers = opts.workers if opts.workers is not None else default_workers(opts.runs, opts.chunk)
+    batched = all(batchable(exp, name) for name in names)
+    chunk = opts.chunk or default_chunk(opts.runs, batched)
+    workers = (
+        opts.workers
+        if opts.workers is not None
+        else default_workers(opts.runs, chunk, batched, duration)
+    )
     out = opts.out
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -88,7 +113,7 @@ def certify(config: Path, opts: Options) -> dict[str, Any]:
     report: dict[str, Any] = {"config": str(config), "controllers": {}}
     traces: dict[str, list[Any]] = {}
     for name in names:
-        todo = jobs(exp, spec, name, opts.runs, opts.chunk, opts.seed, duration)
+        todo = jobs(exp, spec, name, opts.runs, chunk, opts.seed, duration)
         line = ProgressLine(name, opts.runs) if not opts.quiet else (lambda res, n: None)
         t0 = time.perf_counter()
         res = ChunkResult.concat(execute(todo, opts.scheduler, workers, line))
@@ -99,7 +124,9 @@ def certify(config: Path, opts: Options) -> dict[str, Any]:
         rep["wall_s"] = wall
         rep["real_time_factor"] = opts.runs * duration / wall
         rep["workers"] = workers if opts.scheduler is None else opts.scheduler
-        rep["engine"] = "numba" if compiled() else "numpy"
+        rep["engine"] = (
+            ("numba" if compiled() else "numpy") if batchable(exp, name) else "scalar"
+        )
         rep["worst_cases"], traces[name] = worst_cases(todo[0], res, out)
         report["controllers"][name] = rep
     write_json(report, out / "report.json")

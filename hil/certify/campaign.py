@@ -21,7 +21,9 @@ import numpy as np
 from .. import batch
 from ..config import Experiment, RobotConfig
 from ..controllers import make_controller
+from ..controllers.base import PaperController
 from ..errors import HilError
+from ..experiment import closed_loop, quantizer
 from ..model import make_model
 from ..plugins import load_simulator
 from .spec import CertifySection, Draw, draw, steps_of, theta_of
@@ -71,9 +73,20 @@ class ChunkResult:
         )
 
 
+def batchable(exp: Experiment, controller: str) -> bool:
+    """Whether the batched engines run it: the 2-DOF arm (eq. 14) and a paper controller.
+    Anything else (a URDF arm, a plug-in controller) runs sample by sample."""
+    ctrl = make_controller(
+        make_model(exp.robot), exp.controllers[controller], exp.period_s, exp.q_d
+    )
+    return exp.robot.model == "arm2dof" and type(ctrl) in batch.BATCHED
+
+
 def simulate(job: Job, draws: Sequence[Draw], record: bool = False) -> batch.BatchResult:
     """The draws as one batch, on the job's controller."""
     exp = job.exp
+    if not batchable(exp, job.controller):
+        return scalar_runs(job, draws, record)
     sim = load_simulator()
     plants = [sim.make_plant(_robot_with(exp, d.plant)) for d in draws]
     arm = batch.ArmBatch.of(plants, exp.robot.torque_bounds)
@@ -99,6 +112,57 @@ def simulate(job: Job, draws: Sequence[Draw], record: bool = False) -> batch.Bat
 
         return batch_numba.closed_loop(bc, arm, inputs, steps, band)
     return batch.closed_loop(bc, arm, inputs, steps, band, record)
+
+
+def scalar_runs(job: Job, draws: Sequence[Draw], record: bool = False) -> batch.BatchResult:
+    """:func:`simulate` one draw at a time on the scalar closed loop (the batch's
+    reference, :func:`hil.experiment.closed_loop`), for what has no batched form."""
+    exp = job.exp
+    sim = load_simulator()
+    model = make_model(exp.robot)
+    steps = steps_of(job.duration_s, exp.period_s)
+    T = np.array(exp.robot.torque_bounds)
+    q_d = np.array(exp.q_d)
+    band = math.radians(exp.settle_band_deg)
+    cols: dict[str, list[Any]] = {k: [] for k in ("m", "ms", "last", "err", "fin", "q", "u", "t")}
+    plant, made_for = None, None
+    for d in draws:
+        if d.plant is not made_for:
+            plant, made_for = sim.make_plant(_robot_with(exp, d.plant)), d.plant
+        ctrl = make_controller(model, exp.controllers[job.controller], exp.period_s, exp.q_d)
+        if isinstance(ctrl, PaperController):
+            ctrl.reset(d.q_c0, d.phi_c0)
+        tr = closed_loop(
+            ctrl,
+            plant,  # type: ignore[arg-type]
+            [math.radians(v) for v in d.q0_deg],
+            steps,
+            exp.robot.torque_bounds,
+            quantizer(2 * math.pi / d.encoder_counts) if d.encoder_counts else None,
+            quantizer(d.torque_lsb, toward_zero=True) if d.torque_lsb else None,
+            [math.radians(v) for v in d.dq0_deg_s],
+            int(d.delay),
+            None if d.jitter is None else d.jitter.tolist(),
+            None if d.missed is None else d.missed.tolist(),
+        )
+        margin = T - np.abs(tr.u)
+        out = np.flatnonzero(np.any(np.abs(tr.q - q_d) > band, axis=1))
+        cols["m"].append(margin.min(axis=0))
+        cols["ms"].append(margin.argmin(axis=0))
+        cols["last"].append(int(out[-1]) if out.size else -1)
+        cols["err"].append(tr.q[-1] - q_d)
+        cols["fin"].append(bool(np.isfinite(tr.q).all() and np.isfinite(tr.u).all()))
+        if record:
+            for k, v in (("q", tr.q), ("u", tr.u), ("t", tr.tau)):
+                cols[k].append(v)
+    return batch.BatchResult(
+        np.array(cols["m"]).T,
+        np.array(cols["ms"], dtype=np.int64).T,
+        np.array(cols["last"], dtype=np.int64),
+        np.array(cols["err"]).T,
+        np.array(cols["fin"], dtype=bool),
+        *(np.stack(cols[k], axis=-1) if record else None for k in ("q", "u", "t")),
+    )
 
 
 def compiled() -> bool:
@@ -140,7 +204,7 @@ def run_chunk(job: Job) -> ChunkResult:
         np.where(settled, res.last_outside + 1, -1),
         res.final_error,
         res.finite,
-        np.array([theta_of(d.plant) for d in draws]).T,
+        np.array([theta_of(job.exp, d.plant) for d in draws]).T,
     )
 
 

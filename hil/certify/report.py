@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -119,7 +120,12 @@ def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
     robot = dict(read_toml(src_robot)["robot"])
     plant = {k: v for k, v in dataclasses.asdict(d.plant).items() if v is not None}  # type: ignore[call-overload]
     robot["plant"] = plant
-    q_d_deg = read_toml(exp.path)["experiment"]["q_d_deg"]
+    params = dict(robot.get("params", {}))
+    urdf = src_robot.parent / params["urdf"] if isinstance(params.get("urdf"), str) else None
+    if urdf is not None:  # copied beside the drawn robot.toml, as the controller file is
+        robot["params"] = {**params, "urdf": urdf.name}
+    src = read_toml(exp.path)
+    q_d_deg = src["experiment" if "experiment" in src else "run"]["q_d_deg"]
     run = {
         "run": {
             "robot": "robot.toml",
@@ -165,6 +171,8 @@ def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
         head = "# drawn by hil certify: the campaign's arm for this run\n"
         (folder / "robot.toml").write_text(head + toml_text({"robot": robot}))
         (folder / "controller.toml").write_text(src_ctrl.read_text())
+        if urdf is not None:
+            shutil.copyfile(urdf, folder / urdf.name)
         header = (
             f"# hil certify worst case: {job.controller}, run {d.run} of seed {job.seed}"
             f"{'' if d.replayable else ' (NOT replayable exactly: ' + _unreplayable(d) + ')'}\n"

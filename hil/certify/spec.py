@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -94,19 +96,26 @@ class CertifySection:
 
 
 def load_certify(path: object) -> tuple[Experiment, CertifySection]:
-    """An experiment config with a ``[certify]`` table, validated whole."""
-    from pathlib import Path
-
+    """An experiment config with a ``[certify]`` table, or a run config with or without
+    one (its controller, target, start pose and duration, 10 s when it has none; its
+    wire's encoder and torque steps unless the table draws them), validated whole."""
     from ..config import load_section
 
     p = Path(str(path))
     data = read_toml(p)
-    if "experiment" not in data:
-        raise ConfigError(f"{p}: hil certify needs an experiment config ([experiment] table)")
-    if "certify" not in data:
-        raise ConfigError(f"{p}: missing table [certify] (the ranges a campaign draws from)")
-    exp = load_experiment(p, allow=frozenset({"certify"}))
-    spec = load_section(CertifySection, data["certify"], p, "certify")
+    table = data.get("certify")
+    if "experiment" in data:
+        if table is None:
+            raise ConfigError(f"{p}: missing table [certify] (the ranges a campaign draws from)")
+        exp = load_experiment(p, allow=frozenset({"certify"}))
+    elif "run" in data:
+        exp, table = _of_run(p, table)
+    else:
+        raise ConfigError(
+            f"{p}: hil certify needs an experiment config ([experiment] table) or a run "
+            "config ([run] table)"
+        )
+    spec = load_section(CertifySection, table, p, "certify")
     try:
         validate(exp, spec)
     except ConfigError as exc:
@@ -114,11 +123,51 @@ def load_certify(path: object) -> tuple[Experiment, CertifySection]:
     return exp, spec
 
 
+def _of_run(p: Path, table: dict[str, object] | None) -> tuple[Experiment, dict[str, object]]:
+    from ..runconfig import load_run_config
+
+    cfg = load_run_config(p)
+    table = dict(table or {})
+    wire = cfg.sections.get("protocol")
+    if wire is not None:  # the default protocol's steps, as its worst cases replay them
+        table.setdefault("encoder_counts", [wire.counts_per_rev])
+        table.setdefault("torque_lsb_Nm", [wire.torque_lsb])
+    exp = Experiment(
+        path=p,
+        robot=cfg.robot,
+        controllers={cfg.gains.kind: cfg.gains},
+        q_d=cfg.q_d,
+        q0=cfg.q0,
+        duration_s=cfg.run.duration_s or 10.0,
+        period_s=cfg.run.period_s,
+        settle_band_deg=1.0,
+        files=cfg.files,
+    )
+    return exp, table
+
+
+#: The ``[certify]`` keys that scale the 2-DOF arm's ``[robot.plant]`` (and their "off").
+PLANT_SCALES = {
+    "mass_scale": (1.0, 1.0),
+    "length_scale": (1.0, 1.0),
+    "inertia_scale": (1.0, 1.0),
+    "viscous_scale": (1.0, 1.0),
+    "coulomb_scale": (0.0, 0.0),
+    "stiction_ratio": (1.0, 1.0),
+}
+
+
 def validate(exp: Experiment, spec: CertifySection) -> None:
     """What the table alone cannot check: against the robot, its plant and the period."""
     robot = exp.robot
     require(robot.plant is not None, "the robot has no [robot.plant]: nothing to simulate")
-    require(robot.n == 2, "hil certify simulates the 2-DOF arm (robot.model = 'arm2dof')")
+    if robot.model != "arm2dof":
+        for key, off in PLANT_SCALES.items():
+            require(
+                getattr(spec, key) == off,
+                f"certify.{key}: hil certify scales the 2-DOF arm's [robot.plant] only; a "
+                f"{robot.model!r} robot's plant is its own (leave {key} out)",
+            )
     unknown = [c for c in spec.controllers if c not in exp.controllers]
     require(
         not unknown,
@@ -186,16 +235,11 @@ class Draw:
         }
 
 
-def draw(exp: Experiment, spec: CertifySection, seed: int, run: int, steps: int) -> Draw:
-    """Run ``run``'s draw: the same values for the same ``(seed, run)`` wherever it runs."""
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(run,)))
-
-    def u(r: Range) -> float:
-        return float(rng.uniform(r[0], r[1]))
-
+def _plant(exp: Experiment, spec: CertifySection, u: Callable[[Range], float]) -> object:
+    """The 2-DOF arm's ``[robot.plant]`` scaled, each parameter drawn on its own."""
     base = exp.robot.plant
     coulomb = tuple(c * u(spec.coulomb_scale) for c in base.coulomb)
-    plant = dataclasses.replace(
+    return dataclasses.replace(
         base,
         m1=base.m1 * u(spec.mass_scale),
         m2=base.m2 * u(spec.mass_scale),
@@ -209,6 +253,20 @@ def draw(exp: Experiment, spec: CertifySection, seed: int, run: int, steps: int)
         static_friction=tuple(c * u(spec.stiction_ratio) for c in coulomb),
         coulomb_enabled=spec.coulomb_scale[1] > 0,
         encoder_counts_per_rev=0,  # the loop quantizes, as the wire does
+    )
+
+
+def draw(exp: Experiment, spec: CertifySection, seed: int, run: int, steps: int) -> Draw:
+    """Run ``run``'s draw: the same values for the same ``(seed, run)`` wherever it runs."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(run,)))
+
+    def u(r: Range) -> float:
+        return float(rng.uniform(r[0], r[1]))
+
+    plant = (
+        _plant(exp, spec, u)
+        if exp.robot.model == "arm2dof"
+        else dataclasses.replace(exp.robot.plant, encoder_counts_per_rev=0)
     )
     q0 = tuple(u(r) for r in q0_ranges(exp, spec))
     lim = spec.dq0_max_deg_s
@@ -224,8 +282,11 @@ def draw(exp: Experiment, spec: CertifySection, seed: int, run: int, steps: int)
     return Draw(run, plant, q0, dq0, q_c0, phi_c0, counts, lsb, delay, jitter, missed)
 
 
-def theta_of(plant: object) -> tuple[float, float]:
-    """The drawn arm's true θ (eq. 14: ``θ1 = (m1 lc1 + m2 l1) g``, ``θ2 = m2 lc2 g``)."""
+def theta_of(exp: Experiment, plant: object) -> tuple[float, ...]:
+    """The drawn arm's true θ: the 2-DOF arm's by eq. 14 (``θ1 = (m1 lc1 + m2 l1) g``,
+    ``θ2 = m2 lc2 g``), another robot's its own (its plant is not drawn)."""
+    if exp.robot.model != "arm2dof":
+        return tuple(exp.robot.theta)
     p = plant
     return (
         (p.m1 * p.lc1 + p.m2 * p.l1) * p.g,  # type: ignore[attr-defined]
