@@ -230,13 +230,17 @@ class ArmBatch:
         f = h12 / h11
         x2 = (e2 - f * e1) / (a22 - f * h12)
         x1 = (e1 - h12 * x2) / h11
-        det = h11 * a22 - h12 * h12
         on = mode.on
-        b1 = np.where(on, x1, (a22 * r1 - h12 * r2) / det)
-        b2 = np.where(on, x2, (h11 * r2 - h12 * r1) / det)
+        if on.all():  # (the common case spared the plain solve and the selects)
+            b1, b2 = x1, x2
+        else:
+            det = h11 * a22 - h12 * h12
+            b1 = np.where(on, x1, (a22 * r1 - h12 * r2) / det)
+            b2 = np.where(on, x2, (h11 * r2 - h12 * r1) / det)
         s1, s2 = mode.stuck
-        b1 = np.where(s1, 0.0, np.where(s2, e1 / h11, b1))
-        b2 = np.where(s2, 0.0, np.where(s1, e2 / a22, b2))
+        if s1.any() or s2.any():
+            b1 = np.where(s1, 0.0, np.where(s2, e1 / h11, b1))
+            b2 = np.where(s2, 0.0, np.where(s1, e2 / a22, b2))
         return b1, b2
 
     def rk4(self, x: tuple[Arr, ...], tau: Arr, h: Arr, mode: Mode | None) -> tuple[Arr, ...]:
@@ -316,7 +320,8 @@ class ArmBatch:
                 for o, r in zip(out, rest):
                     o[i] = r
                 return out
-            h = np.where(active, np.minimum(h_max, left), 0.0)
+            every = n == active.size
+            h = np.minimum(h_max, left) if every else np.where(active, np.minimum(h_max, left), 0.0)
             mode = self.mode(x, tau)
             s1, s2 = mode.stuck
             x0 = (x[0], x[1], np.where(s1, 0.0, x[2]), np.where(s2, 0.0, x[3]))
@@ -332,8 +337,11 @@ class ArmBatch:
                 end = tuple(e.copy() for e in end)
                 for e, a in zip(end, again):
                     e[short] = a
-            x = tuple(np.where(active, a, b) for a, b in zip(end, x))
-            left = np.where(active, left - h, left)
+            if every:
+                x, left = end, left - h
+            else:
+                x = tuple(np.where(active, a, b) for a, b in zip(end, x))
+                left = np.where(active, left - h, left)
 
     def take(self, i: NDArray[np.intp]) -> ArmBatch:
         """The samples ``i`` as a batch of their own."""
