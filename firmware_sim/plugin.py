@@ -117,6 +117,13 @@ class _Plugin:
         self, cfg: RunConfig, buses: Sequence[can.BusABC], lockstep: bool | None = None
     ) -> list[BusNode]:
         """One node per drive group of ``cfg``, each on its own bus handle."""
+        if getattr(cfg.sim, "actuation_delay_periods", 0) and any(
+            g.profile != "hil" for g in cfg.groups
+        ):
+            raise ConfigError(
+                f"{cfg.path}: sim.actuation_delay_periods delays the default protocol's "
+                "drives only (run.profile = 'hil')"
+            )
         plant = self.make_plant(cfg.robot)
         dq0 = [math.radians(v) for v in getattr(cfg.sim, "dq0_deg_s", ())] or None
         plant.reset(cfg.q0, dq0)

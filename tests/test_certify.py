@@ -274,3 +274,12 @@ def test_what_a_run_config_campaign_cannot_do_is_one_line(tmp_path, capsys):
     one_line_error(
         capsys, ["certify", str(CONFIG / "robots" / "ur5e.toml"), "--runs", "2"], 2, "[run]"
     )
+
+
+def test_the_actuation_delay_of_other_drive_profiles_is_refused(tmp_path, capsys):
+    """The one-period delay is the default protocol's simulated drives': a MIT rig's twin
+    would ignore it, so the run is refused before anything moves."""
+    p = run_config_with(tmp_path, "sim_mit.toml", "")
+    p.write_text(p.read_text().replace("[sim]\n", "[sim]\nactuation_delay_periods = 1\n", 1))
+    argv = ["demo", "--config", str(p), "--lockstep", "--duration", "0.1", "--no-telemetry"]
+    one_line_error(capsys, argv, 2, "sim.actuation_delay_periods", "'hil'")
