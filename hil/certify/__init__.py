@@ -124,9 +124,7 @@ def certify(config: Path, opts: Options) -> dict[str, Any]:
         rep["wall_s"] = wall
         rep["real_time_factor"] = opts.runs * duration / wall
         rep["workers"] = workers if opts.scheduler is None else opts.scheduler
-        rep["engine"] = (
-            ("numba" if compiled() else "numpy") if batchable(exp, name) else "scalar"
-        )
+        rep["engine"] = ("numba" if compiled() else "numpy") if batchable(exp, name) else "scalar"
         rep["worst_cases"], traces[name] = worst_cases(todo[0], res, out)
         report["controllers"][name] = rep
     write_json(report, out / "report.json")
