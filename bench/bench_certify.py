@@ -30,11 +30,8 @@ import time
 from pathlib import Path
 
 from hil.certify import default_workers
-from hil.certify.campaign import ChunkResult, Job, compiled, draws_of, execute, jobs
-from hil.certify.spec import CertifySection, load_certify, steps_of
-from hil.controllers import make_controller
-from hil.experiment import closed_loop, quantizer
-from hil.model import make_model
+from hil.certify.campaign import ChunkResult, Job, compiled, draws_of, execute, jobs, scalar_run
+from hil.certify.spec import CertifySection, load_certify
 from hil.plugins import load_simulator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -43,27 +40,9 @@ ROOT = Path(__file__).resolve().parent.parent
 def scalar_rtf(job: Job) -> float:
     """The scalar closed loop on the job's first draw: simulated s per wall s."""
     d = draws_of(job, [0])[0]
-    exp = job.exp
-    ctrl = make_controller(
-        make_model(exp.robot), exp.controllers[job.controller], exp.period_s, exp.q_d
-    )
-    ctrl.reset(d.q_c0, d.phi_c0)  # type: ignore[attr-defined]
-    plant = load_simulator().make_plant(dataclasses.replace(exp.robot, plant=d.plant))
-    steps = steps_of(job.duration_s, exp.period_s)
+    plant = load_simulator().make_plant(dataclasses.replace(job.exp.robot, plant=d.plant))
     t0 = time.perf_counter()
-    closed_loop(
-        ctrl,
-        plant,
-        [math.radians(v) for v in d.q0_deg],
-        steps,
-        exp.robot.torque_bounds,
-        quantizer(2 * math.pi / d.encoder_counts) if d.encoder_counts else None,
-        quantizer(d.torque_lsb, toward_zero=True) if d.torque_lsb else None,
-        [math.radians(v) for v in d.dq0_deg_s],
-        int(d.delay),
-        None if d.jitter is None else list(d.jitter),
-        None if d.missed is None else list(d.missed),
-    )
+    scalar_run(job, d, plant)
     return job.duration_s / (time.perf_counter() - t0)
 
 

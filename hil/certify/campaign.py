@@ -25,7 +25,8 @@ from ..controllers.base import PaperController
 from ..errors import HilError
 from ..experiment import closed_loop, quantizer
 from ..model import make_model
-from ..plugins import load_simulator
+from ..plugins import PlantLike, load_simulator
+from ..trajectory import Trajectory
 from .spec import CertifySection, Draw, draw, steps_of, theta_of
 
 
@@ -114,37 +115,46 @@ def simulate(job: Job, draws: Sequence[Draw], record: bool = False) -> batch.Bat
     return batch.closed_loop(bc, arm, inputs, steps, band, record)
 
 
+def scalar_run(job: Job, d: Draw, plant: PlantLike | None = None) -> Trajectory:
+    """One draw on the scalar closed loop (the batch's reference,
+    :func:`hil.experiment.closed_loop`); ``plant``: one made for ``d.plant`` already."""
+    exp = job.exp
+    if plant is None:
+        plant = load_simulator().make_plant(_robot_with(exp, d.plant))
+    ctrl = make_controller(
+        make_model(exp.robot), exp.controllers[job.controller], exp.period_s, exp.q_d
+    )
+    if isinstance(ctrl, PaperController):
+        ctrl.reset(d.q_c0, d.phi_c0)
+    return closed_loop(
+        ctrl,
+        plant,
+        [math.radians(v) for v in d.q0_deg],
+        steps_of(job.duration_s, exp.period_s),
+        exp.robot.torque_bounds,
+        quantizer(2 * math.pi / d.encoder_counts) if d.encoder_counts else None,
+        quantizer(d.torque_lsb, toward_zero=True) if d.torque_lsb else None,
+        [math.radians(v) for v in d.dq0_deg_s],
+        int(d.delay),
+        None if d.jitter is None else d.jitter.tolist(),
+        None if d.missed is None else d.missed.tolist(),
+    )
+
+
 def scalar_runs(job: Job, draws: Sequence[Draw], record: bool = False) -> batch.BatchResult:
-    """:func:`simulate` one draw at a time on the scalar closed loop (the batch's
-    reference, :func:`hil.experiment.closed_loop`), for what has no batched form."""
+    """:func:`simulate` one draw at a time on :func:`scalar_run`, for what has no batched
+    form (a URDF arm, a plug-in controller)."""
     exp = job.exp
     sim = load_simulator()
-    model = make_model(exp.robot)
-    steps = steps_of(job.duration_s, exp.period_s)
     T = np.array(exp.robot.torque_bounds)
     q_d = np.array(exp.q_d)
     band = math.radians(exp.settle_band_deg)
     cols: dict[str, list[Any]] = {k: [] for k in ("m", "ms", "last", "err", "fin", "q", "u", "t")}
     plant, made_for = None, None
     for d in draws:
-        if d.plant is not made_for:
+        if d.plant is not made_for:  # a URDF arm's plant is not drawn: made once
             plant, made_for = sim.make_plant(_robot_with(exp, d.plant)), d.plant
-        ctrl = make_controller(model, exp.controllers[job.controller], exp.period_s, exp.q_d)
-        if isinstance(ctrl, PaperController):
-            ctrl.reset(d.q_c0, d.phi_c0)
-        tr = closed_loop(
-            ctrl,
-            plant,  # type: ignore[arg-type]
-            [math.radians(v) for v in d.q0_deg],
-            steps,
-            exp.robot.torque_bounds,
-            quantizer(2 * math.pi / d.encoder_counts) if d.encoder_counts else None,
-            quantizer(d.torque_lsb, toward_zero=True) if d.torque_lsb else None,
-            [math.radians(v) for v in d.dq0_deg_s],
-            int(d.delay),
-            None if d.jitter is None else d.jitter.tolist(),
-            None if d.missed is None else d.missed.tolist(),
-        )
+        tr = scalar_run(job, d, plant)
         margin = T - np.abs(tr.u)
         out = np.flatnonzero(np.any(np.abs(tr.q - q_d) > band, axis=1))
         cols["m"].append(margin.min(axis=0))
