@@ -242,8 +242,11 @@ def plot(
             f"{name}: {rep['runs']} runs, worst {rep['worst_margin_Nm']:.3f} N m, "
             f"{rep['non_converged']} not converged"
         )
-        for i in (0, 1):
-            a = ax[2 + i]
+        # the two joints of least margin (an n-DOF arm's others have room to spare)
+        per_joint = rep["worst_margin_per_joint_Nm"]
+        least = sorted(range(len(per_joint)), key=per_joint.__getitem__)[:2]
+        for col, i in enumerate(sorted(least)):
+            a = ax[2 + col]
             for run, u in traces.get(name, []):
                 a.plot(np.arange(len(u)) * period_s, u[:, i], lw=0.8, label=f"run {run}")
             for s in (1, -1):
