@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-BLOCK = 1024
+BLOCK = 4096  # a 10 s run at 2.5 ms in one block per kind: two generators per run
 _JITTER, _MISSED = 1, 2
 
 
