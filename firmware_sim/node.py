@@ -185,10 +185,10 @@ class SimNode(BusNode):
                     if self._late_prev > 0.0:
                         self.plant.advance(self._late_prev)
             self._last_cycle = cycle
-            if self._pending is not None:
-                self.plant.apply(self._pending)
         else:
             self._advance_realtime()
+        if self._pending is not None:  # the set-points of the cycle that just ended
+            self.plant.apply(self._pending)
         now = self.now()
         self._check_watchdogs(now)
         q = self.plant.q
@@ -227,7 +227,7 @@ class SimNode(BusNode):
         now = self.now()
         result = d.setpoint(self.codec.raw_to_torque(raw), cycle16, now)
         if result is Setpoint.APPLIED:
-            if self._pending is not None and self.mode is TimeMode.LOCKSTEP:
+            if self._pending is not None:
                 self._pending[self._joint_of[node]] = d.torque
             else:
                 self.plant.apply_joint(self._joint_of[node], d.torque)

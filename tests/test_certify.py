@@ -283,3 +283,20 @@ def test_the_actuation_delay_of_other_drive_profiles_is_refused(tmp_path, capsys
     p.write_text(p.read_text().replace("[sim]\n", "[sim]\nactuation_delay_periods = 1\n", 1))
     argv = ["demo", "--config", str(p), "--lockstep", "--duration", "0.1", "--no-telemetry"]
     one_line_error(capsys, argv, 2, "sim.actuation_delay_periods", "'hil'")
+
+
+@pytest.mark.parametrize(
+    ("sim", "faults", "needles"),
+    [
+        ("actuation_delay_periods = 2\n", "", ("actuation_delay_periods", "0 (on receipt)")),
+        ("dq0_deg_s = [1.0]\n", "", ("sim.dq0_deg_s", "2 entries")),
+        ("", "sample_jitter_s = 0.003\n", ("sample_jitter_s", "below the period")),
+        ("", "missed_sample_p = 1.0\n", ("missed_sample_p", "[0, 1)")),
+    ],
+)
+def test_bad_replay_keys_are_one_line_exit_2(tmp_path, capsys, sim, faults, needles):
+    p = run_config_with(tmp_path, "demo.toml", "")
+    text = p.read_text().replace("[sim]\n", "[sim]\n" + sim, 1)
+    p.write_text(text + ("\n[faults]\n" + faults if faults else ""))
+    argv = ["demo", "--config", str(p), "--lockstep", "--duration", "0.1", "--no-telemetry"]
+    one_line_error(capsys, argv, 2, *needles)
