@@ -300,3 +300,17 @@ def test_bad_replay_keys_are_one_line_exit_2(tmp_path, capsys, sim, faults, need
     p.write_text(text + ("\n[faults]\n" + faults if faults else ""))
     argv = ["demo", "--config", str(p), "--lockstep", "--duration", "0.1", "--no-telemetry"]
     one_line_error(capsys, argv, 2, *needles)
+
+
+def test_a_run_config_campaign_takes_the_rig_s_wire_and_delay():
+    """Without a [certify] table a run config's campaign draws start poses over the joint
+    ranges on the rig as configured: its wire's steps, and CiA 402 drives' next-SYNC
+    actuation as the one-period delay."""
+    from hil.config import read_toml
+
+    exp, spec = load_certify(CONFIG / "demo.toml")
+    wire = read_toml(CONFIG / "demo.toml")["protocol"]
+    assert spec.encoder_counts == (wire["counts_per_rev"],)
+    assert spec.torque_lsb_Nm == (wire["torque_lsb"],) and spec.delay == "off"
+    assert list(exp.controllers) == [read_toml(CONFIG / "spsdc_ga.toml")["controller"]["kind"]]
+    assert load_certify(CONFIG / "sim_cia402.toml")[1].delay == "on"

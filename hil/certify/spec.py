@@ -97,8 +97,9 @@ class CertifySection:
 
 def load_certify(path: object) -> tuple[Experiment, CertifySection]:
     """An experiment config with a ``[certify]`` table, or a run config with or without
-    one (its controller, target, start pose and duration, 10 s when it has none; its
-    wire's encoder and torque steps unless the table draws them), validated whole."""
+    one (its controller, target, start pose and duration, 10 s when it has none; unless
+    the table says otherwise, its wire's encoder and torque steps, and the one-period
+    delay of drives that act from the next SYNC), validated whole."""
     from ..config import load_section
 
     p = Path(str(path))
@@ -132,6 +133,11 @@ def _of_run(p: Path, table: dict[str, object] | None) -> tuple[Experiment, dict[
     if wire is not None:  # the default protocol's steps, as its worst cases replay them
         table.setdefault("encoder_counts", [wire.counts_per_rev])
         table.setdefault("torque_lsb_Nm", [wire.torque_lsb])
+    if getattr(cfg.sim, "actuation_delay_periods", 0) or (
+        any(g.profile == "cia402" for g in cfg.groups)
+        and getattr(cfg.sim, "rpdo_actuation", "") == "next_sync"
+    ):  # the rig's drives act a period late (CiA 301's synchronous RPDO): so do its runs
+        table.setdefault("delay", "on")
     exp = Experiment(
         path=p,
         robot=cfg.robot,
