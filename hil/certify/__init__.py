@@ -3,7 +3,8 @@
 The paper proves ``|u_i| < T_i`` and regulation for every parameter within its bounds
 and every start; a campaign shows what the user's rig does with what the proof leaves
 out (friction with stiction, quantization, late, missed or delayed samples), run by
-run, in the batched loop of :mod:`hil.batch`. The certificates of `hil check` are
+run, in the batched loop of :mod:`hil.batch` (or, for what it has no form of, a URDF arm
+or a plug-in controller, run by run on the scalar loop). The certificates of `hil check` are
 checked first: a refused controller is not run unless ``no_check`` (``--no-check``),
 and its report then says ``"certificate": "refused: ..."``.
 """
