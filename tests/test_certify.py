@@ -314,3 +314,18 @@ def test_a_run_config_campaign_takes_the_rig_s_wire_and_delay():
     assert spec.torque_lsb_Nm == (wire["torque_lsb"],) and spec.delay == "off"
     assert list(exp.controllers) == [read_toml(CONFIG / "spsdc_ga.toml")["controller"]["kind"]]
     assert load_certify(CONFIG / "sim_cia402.toml")[1].delay == "on"
+
+
+def test_run_by_run_results_do_not_depend_on_chunking(tmp_path):
+    """The n-DOF path keeps the per-run seeds: tasks of one run or of all give the same."""
+    p = run_config_with(tmp_path, "arm3dof.toml", "dq0_max_deg_s = 30.0\njitter_s = 0.0005\n")
+    exp, spec = load_certify(p)
+
+    def campaign(chunk):
+        todo = jobs(exp, spec, "spsdc-ga", 4, chunk, 11, 0.25)
+        return ChunkResult.concat(execute(todo, None, 0, lambda r, n: None))
+
+    a, b = campaign(1), campaign(4)
+    for f in ("min_margin", "min_margin_step", "settle_step", "final_error", "theta"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    assert a.min_margin.shape == (3, 4)
