@@ -343,6 +343,11 @@ class ControlLoop:
                     )
                     if tm.exit_on_fault:
                         io.send_torques(tau, slot)
+                        # The zero torques sent after DISABLE are this cycle's: logged too.
+                        self._record(
+                            t, slot, stamp, u, late * 1e6, (perf() - t_rx) * 1e6,
+                            (t_rx - t_sync) * 1e6, missed_now, 0 if all_fresh else 1,
+                        )  # fmt: skip
                         stats.t = t  # the stop event comes after this cycle's, not before
                         break
             if not tm.dry_run:

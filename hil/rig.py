@@ -23,6 +23,7 @@ from typing import Any, TextIO
 
 from . import __version__
 from .bus import open_bus
+from .canlog import CaptureBus, capture_on
 from .clock import Clock, ManualClock, MonotonicClock
 from .controllers import make_controller
 from .drives.base import JointIO
@@ -235,6 +236,11 @@ def run(
         record_wait_s=cfg.log.lockstep_wait_s,
     )
     faults = FaultInjector(cfg, with_sim)  # refuses what cannot be injected, first
+    inline = with_sim and cfg.run.inline_sim
+    capture = capture_on(
+        cfg.log.can_frames,
+        ["hil_inproc" if inline else cfg.bus_of(g).interface for g in cfg.groups],
+    )
     telemetry = None
     if record and (cfg.log.enabled or cfg.telemetry.enabled):
         from .record import RecordLayout
@@ -254,6 +260,7 @@ def run(
             run_meta(cfg, start_ns, inline=with_sim and cfg.run.inline_sim),
             attachments,
             capacity=cfg.log.ring_rows,
+            can_capacity=cfg.log.can_ring if capture and cfg.log.enabled else 0,
         )
         warnings += telemetry.start(timeout=cfg.telemetry.start_timeout_s)
     buses: list[Any] = []
@@ -266,14 +273,20 @@ def run(
         # In-process drives are served inline, in the loop's thread, on hil_inproc: no
         # thread hand-off, no GIL contention. Real time stays real time: the plant still
         # integrates over wall-clock time with each torque held from its arrival.
-        inline = with_sim and cfg.run.inline_sim
         bus_cfgs = [
             dataclasses.replace(cfg.bus_of(g), interface="hil_inproc")
             if inline
             else cfg.bus_of(g)
             for g in cfg.groups
         ]
-        host_buses = [faults.wrap("host", open_bus(b)) for b in bus_cfgs]
+        frames = telemetry.can_ring if telemetry is not None else None
+        host_buses = [
+            faults.wrap(
+                "host",
+                open_bus(b) if frames is None else CaptureBus(open_bus(b), frames, i),
+            )
+            for i, b in enumerate(bus_cfgs)
+        ]
         buses += host_buses
         if with_sim:
             from .plugins import load_simulator
@@ -407,6 +420,11 @@ def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
         lines.append(f"log {report.log_path}{more}")
     if report.telemetry.get("dropped"):
         lines.append(f"dropped records {report.telemetry['dropped']} (log has gaps)")
+    if report.telemetry.get("can_dropped"):
+        lines.append(
+            f"dropped CAN frames {report.telemetry['can_dropped']} (/can has gaps; "
+            "raise log.can_ring)"
+        )
     if report.telemetry.get("telemetry_down"):
         lines.append(
             f"TELEMETRY DOWN: {report.telemetry['telemetry_down']}: nothing was published on "

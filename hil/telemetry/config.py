@@ -75,6 +75,11 @@ class LogConfig:
     ring: what a real-time run can buffer while the recorder is slow (8192 rows = 20 s at
     400 Hz); a lockstep loop waits for a free row instead, at most ``lockstep_wait_s``
     without the recorder reading one.
+
+    ``can_frames`` records every frame the host sends and receives in ``/can``
+    (:mod:`hil.canlog`): "auto" for real buses only (not ``virtual``/``hil_inproc``),
+    "on", "off"; ``can_ring`` frames are buffered for the recorder (a full ring drops and
+    counts, never waits).
     """
 
     enabled: bool = True
@@ -87,6 +92,8 @@ class LogConfig:
     split_duration_s: float = 0.0
     ring_rows: int = 8192
     lockstep_wait_s: float = 10.0
+    can_frames: Literal["auto", "on", "off"] = "auto"
+    can_ring: int = 65536
 
     def __post_init__(self) -> None:
         require(0 < self.flush_period_s <= 1, "flush_period_s must be in (0, 1] s")
@@ -103,6 +110,7 @@ class LogConfig:
         )
         require(16 <= self.ring_rows <= 1 << 20, f"ring_rows must be in [16, {1 << 20}]")
         require(0 < self.lockstep_wait_s <= 600, "lockstep_wait_s must be in (0, 600] s")
+        require(256 <= self.can_ring <= 1 << 22, f"can_ring must be in [256, {1 << 22}] frames")
         require(bool(self.dir), "dir must not be empty (use '.' for the working folder)")
         require(self.path is None or bool(self.path), "path must not be empty")
 

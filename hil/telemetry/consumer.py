@@ -29,11 +29,13 @@ from pathlib import Path
 from typing import IO, Any
 
 from .. import __version__
+from ..canlog import Frame, FrameRing, frame_dict
 from ..errors import HilError, LogError
 from ..record import RecordLayout, RecordRing
 from . import foxglove, identity
 from .config import LogConfig, TelemetryConfig, read_secret
 from .messages import (
+    CAN,
     EVENTS,
     FAULT_LEVELS,
     LIBRARY,
@@ -52,6 +54,8 @@ POLL_S = 0.005
 TIMING_WINDOW = 1000  # cycles the status percentiles are taken over
 MAX_FAULTS = 100  # the status keeps the latest ones
 TOML = "application/toml"
+#: Metadata record of a log with ``/can``: ``dropped``, frames the full ring refused.
+CAN_META = "can"
 
 
 def _git_revision() -> str | None:
@@ -126,8 +130,12 @@ class Consumer:
         run_meta: Mapping[str, Any],
         attachments: Mapping[str, bytes],
         path: str | None,
+        can: bool = False,
     ) -> None:
+        """``can``: a ``/can`` channel for the host's raw frames (:meth:`handle_frame`)."""
         self.layout = layout
+        self.can = can
+        self.can_dropped = 0  # frames the full ring refused so far (a part's metadata says)
         self.log_cfg = log_cfg
         self.tel_cfg = tel_cfg
         self.run_meta = run_meta
@@ -140,7 +148,7 @@ class Consumer:
         self._stamp_s, self._stamp_ns = layout.offsets["stamp_s"][0], layout.offsets["stamp_ns"][0]
         self.start_ns = int(run_meta["start_time_ns"])
         self.rows = 0
-        self.messages = dict.fromkeys(TOPICS, 0)
+        self.messages = dict.fromkeys((*TOPICS, CAN) if can else TOPICS, 0)
         self.published = 0
         self.warnings: list[str] = []
         self.run_id = identity.new_run_id()
@@ -207,6 +215,12 @@ class Consumer:
                 sid = writer.register_schema(name=name, encoding="jsonschema", data=data)
                 self._channels[topic] = writer.register_channel(
                     topic=topic, message_encoding="json", schema_id=sid
+                )
+            if self.can:  # last: the ids of the channels above do not depend on it
+                name, data = schema(CAN)
+                sid = writer.register_schema(name=name, encoding="jsonschema", data=data)
+                self._channels[CAN] = writer.register_channel(
+                    topic=CAN, message_encoding="json", schema_id=sid
                 )
             meta = run_metadata(self.run_meta, self.tel_cfg, self.layout)
             writer.add_metadata("run", meta | {"run_id": self.run_id})
@@ -339,6 +353,12 @@ class Consumer:
             with self._lock:
                 self._faults.append(msg)
 
+    def handle_frame(self, frame: Frame) -> None:
+        """One captured frame into ``/can``, its log time its host time stamp."""
+        if self._writer is not None:
+            msg = frame_dict(frame, self.start_ns)
+            self._record(CAN, round(frame[0] * 1e9), dumps(msg), self.messages[CAN])
+
     def _put(self, topic: str, data: bytes) -> None:
         if self._signer is None:
             self._pubs[topic].put(data)
@@ -417,6 +437,8 @@ class Consumer:
         complete = False
         if self._writer is not None and self._file is not None:
             try:
+                if self.can:
+                    self._writer.add_metadata(CAN_META, {"dropped": str(self.can_dropped)})
                 self._writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
@@ -467,46 +489,62 @@ def main(
     parent_pid: int,
     events: Any,
     conn: Any,
+    can_ring: tuple[str, int] | None = None,
 ) -> None:
-    """Entry point of the spawned process; reports ``ready``/``error``, then ``stats``."""
+    """Entry point of the spawned process; reports ``ready``/``error``, then ``stats``.
+
+    ``can_ring``: name and capacity of the :class:`~hil.canlog.FrameRing` to drain.
+    """
     terminated = threading.Event()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, lambda *_: terminated.set())
     ring = RecordRing(layout, capacity, name=ring_name)
-    consumer = Consumer(layout, log_cfg, tel_cfg, run_meta, attachments, path)
+    frames = None if can_ring is None else FrameRing(can_ring[1], name=can_ring[0])
+    consumer = Consumer(layout, log_cfg, tel_cfg, run_meta, attachments, path, frames is not None)
     try:
         warnings = consumer.open()
     except LogError as exc:
         consumer.close()
         ring.close()
+        if frames is not None:
+            frames.close()
         _send(conn, ("error", str(exc)))
         conn.close()
         return
     _send(conn, ("ready", warnings, consumer.telemetry_down, consumer.run_id))
     try:
-        _poll(ring, consumer, events, parent_pid, terminated)
+        _poll(ring, frames, consumer, events, parent_pid, terminated)
     finally:
         stats = consumer.close()
         ring.close()
+        if frames is not None:
+            frames.close()
         _send(conn, ("stats", stats))
         conn.close()
 
 
 def _poll(
     ring: RecordRing,
+    frames: FrameRing | None,
     consumer: Consumer,
     events: Any,
     parent_pid: int,
     terminated: threading.Event,
 ) -> None:
-    while True:
+    def drain() -> None:
         for row in ring.drain():
             consumer.handle_row(row, ring.dropped)
+        if frames is not None:
+            for frame in frames.drain():
+                consumer.handle_frame(frame)
+            consumer.can_dropped = frames.dropped
+
+    while True:
+        drain()
         told = _take_events(events, consumer)
         if told or terminated.is_set() or os.getppid() != parent_pid:
             # The producer is closed or gone: what is in the ring now is all there will be.
-            for row in ring.drain():
-                consumer.handle_row(row, ring.dropped)
+            drain()
             return
         consumer.maybe_flush()
         time.sleep(POLL_S)

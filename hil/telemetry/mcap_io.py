@@ -20,6 +20,7 @@ import numpy as np
 from ..errors import LogError
 from ..trajectory import Trajectory
 from .messages import (
+    CAN,
     CONTROL,
     ESTIMATOR,
     FIELDS,
@@ -158,7 +159,7 @@ def read_logs(paths: Sequence[Path | str]) -> LogData:
         logs[0].path,
         metadata=logs[0].metadata,
         attachments=logs[0].attachments,
-        topics={t: [m for log in logs for m in log.topics.get(t, [])] for t in TOPICS},
+        topics={t: [m for log in logs for m in log.topics.get(t, [])] for t in (*TOPICS, CAN)},
         complete=all(log.complete for log in logs),
         parts=logs,
     )
@@ -238,7 +239,7 @@ def read_log(path: Path | str) -> LogData:
     """
     from mcap.records import Attachment, Channel, Message, Metadata
 
-    log = LogData(Path(path), topics={t: [] for t in TOPICS})
+    log = LogData(Path(path), topics={t: [] for t in (*TOPICS, CAN)})
     sc = scan(log.path)
     topic_of: dict[int, str] = {}
     for rec in sc.records():

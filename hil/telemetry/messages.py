@@ -17,6 +17,8 @@ JOINT_STATE, CONTROL, ESTIMATOR, TIMING, EVENTS = (
 )  # fmt: skip
 ROW_TOPICS = (JOINT_STATE, CONTROL, ESTIMATOR, TIMING)
 TOPICS = (*ROW_TOPICS, EVENTS)
+#: Raw CAN frames (:mod:`hil.canlog`): recorded when ``[log] can_frames`` says so, not on Zenoh.
+CAN = "/can"
 # Zenoh key suffix under ``hil/<rig>/`` of each topic.
 LIVE_KEYS = {
     JOINT_STATE: "state",
@@ -35,6 +37,7 @@ PART, RECOVERY = "part", "recovery"
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
 _STR = {"type": "string"}
+_BOOL = {"type": "boolean"}
 _NUMS = {"type": "array", "items": _NUM}
 # Field names and JSON types of each topic, in message order.
 FIELDS: dict[str, dict[str, dict[str, Any]]] = {
@@ -67,6 +70,20 @@ FIELDS: dict[str, dict[str, dict[str, Any]]] = {
         "state": _STR,
     },
     EVENTS: {"t": _NUM, "level": _STR, "code": _STR, "text": _STR},
+    CAN: {
+        "t": _NUM,
+        "bus": _INT,
+        "dir": _STR,
+        "id": _INT,
+        "extended": _BOOL,
+        "remote": _BOOL,
+        "error": _BOOL,
+        "fd": _BOOL,
+        "brs": _BOOL,
+        "esi": _BOOL,
+        "dlc": _INT,
+        "data": _STR,
+    },
 }
 _SCHEMA_NAMES = {
     JOINT_STATE: "hil.JointState",
@@ -74,6 +91,7 @@ _SCHEMA_NAMES = {
     ESTIMATOR: "hil.Estimator",
     TIMING: "hil.Timing",
     EVENTS: "hil.Event",
+    CAN: "hil.CanFrame",
 }
 _UNITS = "angles in rad, torques in N m, times in s (fields ending _us: microseconds)"
 #: What instant each per-cycle topic's values are of (cycle k starts at t = k T_s).
@@ -84,6 +102,8 @@ _INSTANTS = {
     "q_c_k, vartheta_k for SP-SDc-ga), not x_(k+1)",
     TIMING: "cycle k's wake-up, receive wait and compute time",
     EVENTS: "when the loop noticed it, on the cycle clock",
+    CAN: "one frame the host sent (dir tx, when its send returned) or received (dir rx, its "
+    "reception on the host clock); bus: the run's bus index; data: hex",
 }
 
 
@@ -151,17 +171,18 @@ def check_message(topic: str, msg: Any) -> str | None:
     return None
 
 
-_NUMBER, _BOOL = frozenset({int, float, type(None)}), frozenset({bool})
+_NUMBER, _BOOLS = frozenset({int, float, type(None)}), frozenset({bool})
 _PREDICATES: dict[str, tuple[Any, str]] = {
     "number": (lambda v: type(v) in _NUMBER, "a number"),
     "integer": (lambda v: type(v) is int, "an integer"),
     "string": (lambda v: type(v) is str, "a string"),
+    "boolean": (lambda v: type(v) is bool, "a boolean"),
     "array number": (
         lambda v: type(v) is list and all(map(_NUMBER.__contains__, map(type, v))),
         "an array of numbers",
     ),
     "array boolean": (
-        lambda v: type(v) is list and all(map(_BOOL.__contains__, map(type, v))),
+        lambda v: type(v) is list and all(map(_BOOLS.__contains__, map(type, v))),
         "an array of booleans",
     ),
 }

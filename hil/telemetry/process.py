@@ -21,6 +21,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from ..canlog import FrameRing
 from ..errors import ConfigError, LogError
 from ..record import RecordLayout, RecordRing
 from . import consumer, naming
@@ -73,7 +74,9 @@ class TelemetryProcess:
         run_meta: dict[str, Any],
         attachments: dict[str, bytes],
         capacity: int = 8192,
+        can_capacity: int = 0,
     ) -> None:
+        """``can_capacity``: frames the ``/can`` ring holds (0: no raw CAN capture)."""
         missing = [k for k in RUN_META_KEYS if k not in run_meta]
         if missing:
             raise ConfigError(f"telemetry: run_meta lacks {', '.join(missing)}")
@@ -87,6 +90,9 @@ class TelemetryProcess:
         self.run_meta = run_meta
         self.attachments = attachments
         self.capacity = capacity
+        self.can_capacity = can_capacity
+        #: Where :class:`hil.canlog.CaptureBus` puts the host's frames (None: not captured).
+        self.can_ring: FrameRing | None = None
         self.path: Path | None = default_path(log_cfg, run_meta) if log_cfg.enabled else None
         self.warnings: list[str] = []
         self.telemetry_down: str | None = None  # e.g. "endpoint tcp/127.0.0.1:7447 taken"
@@ -106,6 +112,9 @@ class TelemetryProcess:
         ctx = multiprocessing.get_context("spawn")
         self.ring = RecordRing(self.layout, self.capacity)
         self.ring.reader_alive = self.alive  # a lockstep loop waits for this consumer
+        if self.can_capacity:
+            self.can_ring = FrameRing(self.can_capacity)
+        can_ring = None if self.can_ring is None else (self.can_ring.name, self.can_capacity)
         self._events = ctx.Queue()
         self._conn, child_conn = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(
@@ -123,6 +132,7 @@ class TelemetryProcess:
                 self._events,
                 child_conn,
             ),
+            kwargs={"can_ring": can_ring},
             name="hil-telemetry",
             daemon=True,  # never outlives the loop; SIGTERM makes it finalize the file
         )
@@ -205,6 +215,7 @@ class TelemetryProcess:
                 "complete": False,
             }
         stats["dropped"] = self.ring.dropped
+        stats["can_dropped"] = 0 if self.can_ring is None else self.can_ring.dropped
         atexit.unregister(self.stop)
         self._shutdown()
         self._stats = stats
@@ -232,3 +243,5 @@ class TelemetryProcess:
         self._events.close()
         self._conn.close()
         self.ring.close()
+        if self.can_ring is not None:
+            self.can_ring.close()
