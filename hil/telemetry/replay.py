@@ -243,6 +243,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     ``<stem>.recovered.mcap``, or ``-2``, ``-3``... when that exists."""
     if not args.publish and (args.rate != 1.0 or args.start is not None or args.end is not None):
         raise ConfigError("--rate, --start and --end apply to --publish only")
+    if args.to_bus is None and args.interface is not None:
+        raise ConfigError("--interface applies to --to-bus only")
     if args.start is not None and args.end is not None and args.start > args.end:
         raise ConfigError(f"--start {args.start:g} is after --end {args.end:g}: nothing to publish")
     paths: list[Path] = args.file
@@ -255,6 +257,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
             fixed.append(dst)
         paths = fixed
     log = read_logs(paths)
+    if args.export is not None or args.to_bus is not None:
+        from . import canreplay
+
+        canreplay.frames(log)  # no /can: one line, before anything else is printed
     for line in _notes(log):
         print(line, file=sys.stderr)
     print(summary(log))
@@ -271,6 +277,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
             f"max |u - logged u| = {r.max_abs_du:.3g} N m"
             + (f" ({r.stopped})" if r.stopped else "")
         )
+    if args.export is not None:
+        count = canreplay.export(log, args.export)
+        print(f"wrote {count} CAN frames to {args.export}")
+    if args.to_bus is not None:
+        count = canreplay.to_bus(log, args.to_bus, args.interface or "socketcan")
+        print(f"sent {count} CAN frames to {args.to_bus}")
     if args.publish:
         tel = TelemetryConfig(
             listen=tuple(args.listen or (() if args.connect else (DEFAULT_ENDPOINT,))),
@@ -330,6 +342,23 @@ def add_replay_parser(subparsers: Any) -> None:
     p.add_argument("--csv", type=Path, metavar="DIR", help="write one CSV per topic")
     p.add_argument("--rerun", action="store_true", help="re-run the controller on the logged q")
     p.add_argument(
+        "--export",
+        type=_export_path,
+        metavar="FILE",
+        help="write the log's /can frames as .asc, .blf or .log (candump), by python-can",
+    )
+    p.add_argument(
+        "--to-bus",
+        metavar="CHANNEL",
+        help="play the log's /can frames onto a CAN bus with their timing (as can.player)",
+    )
+    p.add_argument(
+        "--interface",
+        default=None,
+        help="python-can interface of --to-bus (default: socketcan)",
+    )
+
+    p.add_argument(
         "--recover",
         action="store_true",
         help="first rewrite a truncated or damaged log as FILE.recovered (never overwritten)",
@@ -346,6 +375,12 @@ def add_replay_parser(subparsers: Any) -> None:
     )
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="e.g. a router")
     p.set_defaults(func=cmd_replay)
+
+
+def _export_path(text: str) -> Path:
+    from .canreplay import export_path
+
+    return export_path(text)
 
 
 def add_monitor_parser(subparsers: Any) -> None:
