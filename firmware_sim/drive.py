@@ -1,5 +1,8 @@
 """One simulated direct-drive drive: state machine, watchdog, torque limit.
 
+The state machine is the protocol's table (:mod:`hil.protocols.drive_states`), which
+``docs/protocol.md`` shows.
+
 Like a real drive it trusts nothing: torque is applied only while ENABLED,
 only from a frame that answers the latest SYNC, and only until its watchdog
 (fed by nothing but such fresh set-points) expires; then torque is zero and
@@ -15,41 +18,10 @@ from __future__ import annotations
 import enum
 import math
 
-from hil.protocols.default import ACK_CYCLE_MASK, Command, DriveState, FaultCode, SetpointAck
+from hil.protocols.default import ACK_CYCLE_MASK, DriveState, FaultCode, SetpointAck
+from hil.protocols.drive_states import COMMAND_EVENTS, ENABLE_GRACE_S, TRANSITIONS, Event
 
-
-class Event(enum.Enum):
-    BOOTED = "booted"
-    ENABLE = "enable"
-    DISABLE = "disable"
-    RESET = "reset"
-    WATCHDOG = "watchdog"
-    FAULT = "fault"
-
-
-#: (state, event) -> next state; a pair not listed is refused and changes nothing.
-TRANSITIONS: dict[tuple[DriveState, Event], DriveState] = {
-    (DriveState.BOOT, Event.BOOTED): DriveState.DISABLED,
-    (DriveState.DISABLED, Event.ENABLE): DriveState.ENABLED,
-    (DriveState.ENABLED, Event.ENABLE): DriveState.ENABLED,
-    (DriveState.ENABLED, Event.DISABLE): DriveState.DISABLED,
-    (DriveState.DISABLED, Event.DISABLE): DriveState.DISABLED,
-    (DriveState.ENABLED, Event.WATCHDOG): DriveState.TIMEOUT,
-    (DriveState.BOOT, Event.FAULT): DriveState.FAULT,
-    (DriveState.DISABLED, Event.FAULT): DriveState.FAULT,
-    (DriveState.ENABLED, Event.FAULT): DriveState.FAULT,
-    (DriveState.TIMEOUT, Event.FAULT): DriveState.FAULT,
-    (DriveState.FAULT, Event.RESET): DriveState.DISABLED,
-    (DriveState.TIMEOUT, Event.RESET): DriveState.DISABLED,
-    (DriveState.DISABLED, Event.RESET): DriveState.DISABLED,
-}
-
-COMMAND_EVENTS = {Command.ENABLE: Event.ENABLE, Command.DISABLE: Event.DISABLE,
-                  Command.RESET: Event.RESET}  # fmt: skip
-
-#: After ENABLE the first set-point may take this long (the host is still starting its loop);
-#: torque is zero until then, so the grace costs nothing in safety.
-ENABLE_GRACE_S = 0.25
+__all__ = ["COMMAND_EVENTS", "ENABLE_GRACE_S", "TRANSITIONS", "Drive", "Event", "Setpoint"]
 
 
 class Setpoint(enum.Enum):
