@@ -67,6 +67,17 @@ def positive(text: str) -> float:
     return v
 
 
+def port_number(text: str) -> int:
+    """A TCP port, 0 (any free one) to 65535."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0..65535, got {text}")
+    return v
+
+
 def plot_path(text: str) -> Path:
     """A plot file whose extension names a format matplotlib writes."""
     p = Path(text)

@@ -394,6 +394,7 @@ class Consumer:
                 "rig": self.tel_cfg.rig,
                 "node": self.tel_cfg.node,
                 "controller": str(self.run_meta["controller"]),
+                "joints": self.foxglove.joints,  # the config's names, for a live JointStates
                 "torque_bounds": [float(v) for v in self.run_meta["torque_bounds"]],
                 "state": self._state,
                 "faults": list(self._faults),

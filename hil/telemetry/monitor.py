@@ -86,6 +86,10 @@ class MonitorView:
         msg = _json(payload)
         if msg is None:
             return
+        self.keep(key, msg)
+
+    def keep(self, key: str, msg: dict[str, Any]) -> None:
+        """A sample that passed the checks (a bridge forwards it as well)."""
         with self.lock:
             self.latest[key] = msg
             if key == "events":

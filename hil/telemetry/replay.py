@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..cliargs import finite, plot_path, positive, rig_name, seconds
+from ..cliargs import finite, plot_path, port_number, positive, rig_name, seconds
 from ..config import (
     MAX_DURATION_S,
     check_dimensions,
@@ -407,6 +407,19 @@ def add_monitor_parser(subparsers: Any) -> None:
     )
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
     p.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="serve the telemetry to Foxglove (WebSocket, foxglove-sdk) instead of the "
+        "terminal view, until Ctrl-C",
+    )
+    p.add_argument(
+        "--port",
+        type=port_number,
+        default=8765,
+        metavar="P",
+        help="--foxglove: the port on 127.0.0.1 (default: 8765; 0: any free one, printed)",
+    )
+    p.add_argument(
         "--timeout",
         type=seconds(MAX_DURATION_S),
         default=5.0,
@@ -424,4 +437,12 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     tel = TelemetryConfig() if args.config is None else load_telemetry(args.config)
     connect = args.connect or tel.connect or monitor_endpoints(tel.listen) or (DEFAULT_ENDPOINT,)
     rig = args.rig or tel.rig
+    if args.foxglove:
+        if args.once:
+            raise ConfigError("--once and --foxglove do not go together")
+        from .foxglove_live import serve
+
+        return serve(rig, connect, args.port, tel)
+    if args.port != 8765:
+        raise ConfigError("--port applies to --foxglove only")
     return run_monitor(rig, connect, once=args.once, timeout=args.timeout, tel=tel)

@@ -1,0 +1,128 @@
+"""`hil monitor --foxglove`: a Foxglove WebSocket client receives the rig's telemetry.
+
+The rig (`hil demo`, real time, Zenoh on a loopback port, scouting off) and the bridge
+are separate processes, as a user runs them; the client here speaks the Foxglove
+WebSocket protocol itself (JSON control messages, binary message data).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from tel_helpers import endpoint, free_port
+
+pytest.importorskip("foxglove")
+websockets = pytest.importorskip("websockets.sync.client")
+
+ROOT = Path(__file__).resolve().parents[2]
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]  # the SDK's, then the older name
+
+
+def _rig_config(tmp_path: Path, port: int, rig: str) -> Path:
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "init", str(tmp_path / "cfg")],
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    cfg = tmp_path / "cfg" / "demo.toml"
+    text = cfg.read_text().replace('"tcp/127.0.0.1:7447"', f'"{endpoint(port)}"')
+    cfg.write_text(text.replace('rig = "sim2dof"', f'rig = "{rig}"'))
+    assert endpoint(port) in cfg.read_text() and f'rig = "{rig}"' in cfg.read_text()
+    return cfg
+
+
+def _collect(ws: Any, wanted: set[str], deadline: float) -> dict[str, list[dict[str, Any]]]:
+    """Subscribe to every advertised channel; gather messages until each wanted topic has
+    a few, or the deadline."""
+    topics: dict[int, str] = {}
+    got: dict[str, list[dict[str, Any]]] = {}
+    subscribed: dict[int, str] = {}
+    while time.monotonic() < deadline:
+        try:
+            m = ws.recv(timeout=0.5)
+        except TimeoutError:
+            continue
+        if isinstance(m, str):
+            msg = json.loads(m)
+            if msg["op"] == "advertise":
+                new = [c for c in msg["channels"] if c["id"] not in topics]
+                for c in new:
+                    topics[c["id"]] = c["topic"]
+                    assert c["encoding"] == "json"
+                subs = [{"id": len(subscribed) + k, "channelId": c["id"]} for k, c in enumerate(new)]
+                for s in subs:
+                    subscribed[s["id"]] = topics[s["channelId"]]
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            continue
+        assert m[0] == 0x01  # message data: subscription id u32, log time u64, payload
+        sub, _ = struct.unpack_from("<IQ", m, 1)
+        got.setdefault(subscribed[sub], []).append(json.loads(m[13:]))
+        if all(len(got.get(t, [])) >= 5 for t in wanted):
+            break
+    return got
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_a_foxglove_client_receives_the_rigs_channels(tmp_path: Path) -> None:
+    port, rig = free_port(), "foxlive"
+    cfg = _rig_config(tmp_path, port, rig)
+    bridge = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "monitor", "--foxglove", "--port", "0",
+         "--connect", endpoint(port), "--rig", rig],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    demo = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "demo", "--config", str(cfg), "--duration", "15",
+         "--out", str(tmp_path / "run.mcap")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    try:
+        assert bridge.stdout is not None
+        line = bridge.stdout.readline()
+        found = re.search(r"Foxglove WebSocket on ws://127\.0\.0\.1:(\d+)", line)
+        assert found, (line, bridge.stderr.read() if bridge.poll() is not None else "")
+        ws_port = int(found.group(1))
+        wanted = {"/joint_state", "/control", "/timing", "/foxglove/joint_states"}
+        with websockets.connect(f"ws://127.0.0.1:{ws_port}", subprotocols=SUBPROTOCOLS) as ws:
+            assert ws.subprotocol in SUBPROTOCOLS
+            got = _collect(ws, wanted, time.monotonic() + 40)
+    finally:
+        demo.send_signal(signal.SIGINT)
+        bridge.send_signal(signal.SIGINT)
+        demo_rc = demo.wait(30)
+        bridge_rc = bridge.wait(30)
+    assert wanted <= set(got), sorted(got)
+    assert bridge_rc == 0 and demo_rc in (0, 130)
+    # Plausible content: the configured joints (robot_arm2dof.toml), positions heading for
+    # q_d = 45 deg, efforts within the torque bounds T = (150, 15) N m of that robot.
+    for js in got["/foxglove/joint_states"]:
+        assert [j["name"] for j in js["joints"]] == ["shoulder", "elbow"]
+        assert set(js["timestamp"]) == {"sec", "nsec"}
+        for j, bound in zip(js["joints"], (150.0, 15.0)):
+            assert abs(j["effort"]) <= bound and -math.pi < j["position"] < math.pi
+    for s in got["/joint_state"]:
+        assert s["q_d"] == pytest.approx([math.radians(45.0)] * 2)
+    cycles = [m["cycle"] for m in got["/control"]]
+    assert cycles == sorted(cycles) and len(set(cycles)) == len(cycles)
+    assert {m["state"] for m in got["/timing"]} <= {"RUNNING", "STARTING"}
+
+
+def test_foxglove_options_are_checked() -> None:
+    for args, text in (
+        (["--foxglove", "--once"], "--once and --foxglove do not go together"),
+        (["--port", "9000"], "--port applies to --foxglove only"),
+        (["--foxglove", "--port", "70000"], "a port is 0..65535"),
+    ):
+        r = subprocess.run([sys.executable, "-m", "hil.cli", "monitor", *args],
+                           capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert r.returncode == 2 and text in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
