@@ -57,7 +57,8 @@ def _collect(ws: Any, wanted: set[str], deadline: float) -> dict[str, list[dict[
                 for c in new:
                     topics[c["id"]] = c["topic"]
                     assert c["encoding"] == "json"
-                subs = [{"id": len(subscribed) + k, "channelId": c["id"]} for k, c in enumerate(new)]
+                base = len(subscribed)
+                subs = [{"id": base + k, "channelId": c["id"]} for k, c in enumerate(new)]
                 for s in subs:
                     subscribed[s["id"]] = topics[s["channelId"]]
                 ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
