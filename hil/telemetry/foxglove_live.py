@@ -3,10 +3,11 @@
 A Foxglove WebSocket server (the ``foxglove-sdk`` package; its subprotocol is
 ``foxglove.sdk.v1`` from SDK 0.30 on, ``foxglove.websocket.v1`` before) on 127.0.0.1
 carries the log's channels: the contract topics (``/joint_state``, ``/control``,
-``/estimator``, ``/timing``, ``/events``, their JSON payloads as published) and the Foxglove views of them (``/foxglove/joint_states`` as
-``foxglove.JointStates`` with the rig's joint names, ``/foxglove/log`` as ``foxglove.Log``),
-so ``config/foxglove_layout.json`` opens on the live rig as on a log. Samples pass the
-same identity checks as in `hil monitor` (:class:`~hil.telemetry.monitor.MonitorView`).
+``/estimator``, ``/timing``, ``/events``, their JSON payloads as published) and their
+Foxglove views (``/foxglove/joint_states`` as ``foxglove.JointStates`` with the rig's
+joint names, ``/foxglove/log`` as ``foxglove.Log``), so ``config/foxglove_layout.json``
+opens on the live rig as on a log. Samples pass the same identity checks as in
+`hil monitor` (:class:`~hil.telemetry.monitor.MonitorView`).
 """
 
 from __future__ import annotations
@@ -133,4 +134,3 @@ def serve(
         server.stop()
         if session is not None:
             session.close()
-
