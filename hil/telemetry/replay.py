@@ -26,7 +26,7 @@ from ..errors import ConfigError, LogError
 from ..trajectory import format_table, summarize
 from .config import KEY_SEGMENT, TelemetryConfig
 from .mcap_io import LogData, read_logs, recover, to_trajectory
-from .messages import CONTROL, FIELDS, JOINT_STATE, TIMING, TOPICS, dumps
+from .messages import CONTROL, EVENTS, FIELDS, JOINT_STATE, TIMING, TOPICS, dumps
 from .naming import free_name
 
 DEFAULT_ENDPOINT = TelemetryConfig().listen[0]
@@ -39,10 +39,12 @@ def summary(log: LogData, settle_band_deg: float = 1.0) -> str:
 
 
 def plot(log: LogData, png: Path) -> None:
-    from ..plots import plot_paper
+    from ..plots import outcome, plot_run
 
     traj = to_trajectory(log)
-    plot_paper({traj.controller: traj}, png)
+    events = sorted(log.messages(EVENTS), key=lambda e: e["t"])
+    title = f"{log.path.name} — {traj.controller} — {outcome(events)}"
+    plot_run(traj, png, events, log.messages(TIMING), title)
 
 
 def write_csv(log: LogData, out_dir: Path) -> list[Path]:
