@@ -93,10 +93,6 @@ class FrameRing:
     def dropped(self) -> int:
         return int(self._hdr[2])
 
-    @property
-    def written(self) -> int:
-        return int(self._hdr[0])
-
     def drain(self) -> Iterator[Frame]:
         """Each unread frame as (stamp, id, flags, dlc, length, bus, data), then freed."""
         r, w = self._hdr[1], self._hdr[0]

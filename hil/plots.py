@@ -71,6 +71,13 @@ def plot_paper(
         ax.grid(True, linewidth=0.3)
     axes[0, 0].legend(loc="upper right", fontsize="small")
     fig.tight_layout()
+    save(fig, out)
+
+
+def save(fig: Any, out: Path) -> None:
+    """Write ``fig`` to ``out`` (LogError naming the file on failure) and release it."""
+    import matplotlib.pyplot as plt
+
     try:
         fig.savefig(out, dpi=110)
     except OSError as exc:
@@ -187,12 +194,4 @@ def plot_run(
     timing: Sequence[Mapping[str, Any]] = (),
     title: str = "",
 ) -> None:
-    import matplotlib.pyplot as plt
-
-    fig = figure_run(tr, events, timing, title)
-    try:
-        fig.savefig(out, dpi=110)
-    except OSError as exc:
-        raise LogError(f"{out}: cannot write the plot: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
+    save(figure_run(tr, events, timing, title), out)
