@@ -31,10 +31,12 @@ def demo_config(tmp_path: Path, can_frames: str = "on") -> Path:
     return cfg
 
 
-def run_demo(cfg: Path, out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+def run_demo(
+    cfg: Path, out: Path, *extra: str, lockstep: bool = True
+) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "hil.cli", "demo", "--config", str(cfg), "--lockstep",
-         "--no-telemetry", "--out", str(out), *extra],
+        [sys.executable, "-m", "hil.cli", "demo", "--config", str(cfg),
+         *(["--lockstep"] if lockstep else []), "--no-telemetry", "--out", str(out), *extra],
         capture_output=True, text=True, timeout=180, cwd=ROOT,
     )  # fmt: skip
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import subprocess
 import sys
 import threading
@@ -23,7 +22,7 @@ def can_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A short real-time demo (the cycle's gaps are real) with /can recorded."""
     tmp = tmp_path_factory.mktemp("canlog")
     out = tmp / "run.mcap"
-    r = run_demo(demo_config(tmp), out, "--duration", "0.4")
+    r = run_demo(demo_config(tmp), out, "--duration", "0.4", lockstep=False)
     assert r.returncode == 0, r.stderr
     return out
 
@@ -80,14 +79,16 @@ def test_to_bus_plays_the_frames_in_order_with_their_gaps(can_log: Path) -> None
     assert sent == len(got) == len(logged)
     for m, (_, b) in zip(logged, got):
         assert (b.arbitration_id, bytes(b.data)) == (m["id"], bytes.fromhex(m["data"]))
+    # Timing kept, loosely: no frame goes out before its recorded offset from the first
+    # (the gaps are not squashed), and most are within a generous margin of it (a loaded
+    # machine sleeps late now and then; can.MessageSync does not let that accumulate).
+    late = [
+        (b[0] - got[0][0]) - (m["t"] - logged[0]["t"]) for m, b in zip(logged, got)
+    ]  # fmt: skip
+    assert min(late) > -2e-3
+    assert sorted(late)[len(late) // 2] < 0.05
     span_logged = logged[-1]["t"] - logged[0]["t"]
-    span_got = got[-1][0] - got[0][0]
-    assert 0.8 * span_logged <= span_got <= 1.5 * span_logged + 0.5
-    # The recorded silences (a cycle's frames, then nothing until the next SYNC) survive:
-    # each logged gap of 2 ms or more is a received gap of at least 1 ms.
-    for (a, b), (x, y) in zip(itertools.pairwise(logged), itertools.pairwise(got)):
-        if b["t"] - a["t"] >= 2e-3:
-            assert y[0] - x[0] >= 1e-3
+    assert span_logged > 0.3  # a 0.4 s run: the check above is about real gaps
 
 
 def test_a_log_without_can_is_refused_in_one_line(tmp_path: Path) -> None:
