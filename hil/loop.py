@@ -343,11 +343,16 @@ class ControlLoop:
                     )
                     if tm.exit_on_fault:
                         io.send_torques(tau, slot)
-                        # The zero torques sent after DISABLE are this cycle's: logged too.
+                        # The zero torques sent after DISABLE are this cycle's: timed and
+                        # logged as every cycle is.
+                        h, t_done = stats.cycles % hist, perf()
+                        lat[h], latency[h] = late * 1e6, (t_done - t_sync) * 1e6
+                        comp[h] = (t_done - t_rx) * 1e6
                         self._record(
-                            t, slot, stamp, u, late * 1e6, (perf() - t_rx) * 1e6,
-                            (t_rx - t_sync) * 1e6, missed_now, 0 if all_fresh else 1,
+                            t, slot, stamp, u, lat[h], comp[h], (t_rx - t_sync) * 1e6,
+                            missed_now, 0 if all_fresh else 1,
                         )  # fmt: skip
+                        stats.cycles += 1
                         stats.t = t  # the stop event comes after this cycle's, not before
                         break
             if not tm.dry_run:

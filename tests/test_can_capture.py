@@ -100,7 +100,7 @@ def test_the_zero_torques_sent_after_disable_are_in_the_log(tmp_path: Path) -> N
     out = tmp_path / "run.mcap"
     r = run_demo(cfg, out, "--duration", "3", "--inject", "node_dies=1.5s")
     assert r.returncode == 4, r.stderr
-    log = read_log(out)
+    log = read_log(out, can=True)
     disabled = [e for e in log.messages("/events") if e["code"] == "drives_disabled"]
     assert len(disabled) == 1
     last = log.messages("/control")[-1]
@@ -123,7 +123,7 @@ def test_in_process_demo_records_no_can_by_default(tmp_path: Path) -> None:
     out = tmp_path / "run.mcap"
     r = run_demo(demo_config(tmp_path, "auto"), out, "--duration", "0.2")
     assert r.returncode == 0, r.stderr
-    log = read_log(out)
+    log = read_log(out, can=True)
     assert log.messages("/can") == [] and "can" not in log.metadata
 
 
@@ -136,3 +136,16 @@ def test_a_hostile_can_message_is_refused(tmp_path: Path, field: str) -> None:
     bad = dict(good, **{field: 3})
     assert check_message("/can", bad) == f"{field!r} is not a string"
     assert json.dumps(good)
+
+
+def test_replay_warns_of_frames_the_ring_dropped() -> None:
+    from hil.telemetry.mcap_io import LogData
+    from hil.telemetry.replay import _notes
+
+    log = LogData(Path("run.mcap"), metadata={"can": {"dropped": "3"}}, complete=True)
+    assert _notes(log) == [
+        "warning: run.mcap: /can lacks 3 frames the full capture ring dropped (log.can_ring)"
+    ]
+    assert (
+        _notes(LogData(Path("run.mcap"), metadata={"can": {"dropped": "0"}}, complete=True)) == []
+    )

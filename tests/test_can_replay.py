@@ -39,7 +39,7 @@ def test_an_export_reads_back_frame_for_frame(can_log: Path, tmp_path: Path, suf
     out = tmp_path / f"frames{suffix}"
     r = hil("replay", str(can_log), "--export", str(out))
     assert r.returncode == 0, r.stderr
-    logged = sorted(read_log(can_log).messages("/can"), key=lambda m: m["t"])
+    logged = sorted(read_log(can_log, can=True).messages("/can"), key=lambda m: m["t"])
     assert len(logged) > 100 and {m["dir"] for m in logged} == {"rx", "tx"}
     assert f"wrote {len(logged)} CAN frames" in r.stdout
     back = list(READERS[suffix](str(out)))
@@ -55,7 +55,7 @@ def test_an_export_reads_back_frame_for_frame(can_log: Path, tmp_path: Path, suf
 
 
 def test_to_bus_plays_the_frames_in_order_with_their_gaps(can_log: Path) -> None:
-    logged = sorted(read_log(can_log).messages("/can"), key=lambda m: m["t"])
+    logged = sorted(read_log(can_log, can=True).messages("/can"), key=lambda m: m["t"])
     got: list[tuple[float, can.Message]] = []
     rx = can.Bus(interface="virtual", channel="replay-to-bus")
     done = threading.Event()
@@ -71,7 +71,7 @@ def test_to_bus_plays_the_frames_in_order_with_their_gaps(can_log: Path) -> None
     t = threading.Thread(target=listen)
     t.start()
     try:
-        sent = to_bus(read_log(can_log), "replay-to-bus", "virtual")
+        sent = to_bus(read_log(can_log, can=True), "replay-to-bus", "virtual")
     finally:
         done.set()
         t.join(10)

@@ -36,6 +36,7 @@ from . import foxglove, identity
 from .config import LogConfig, TelemetryConfig, read_secret
 from .messages import (
     CAN,
+    CAN_META,
     EVENTS,
     FAULT_LEVELS,
     LIBRARY,
@@ -54,8 +55,6 @@ POLL_S = 0.005
 TIMING_WINDOW = 1000  # cycles the status percentiles are taken over
 MAX_FAULTS = 100  # the status keeps the latest ones
 TOML = "application/toml"
-#: Metadata record of a log with ``/can``: ``dropped``, frames the full ring refused.
-CAN_META = "can"
 
 
 def _git_revision() -> str | None:

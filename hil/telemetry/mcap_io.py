@@ -133,12 +133,13 @@ class LogData:
         return self.topics.get(topic, [])
 
 
-def read_logs(paths: Sequence[Path | str]) -> LogData:
+def read_logs(paths: Sequence[Path | str], can: bool = False) -> LogData:
     """One log, or the parts of one split run as one (in part order, whatever the order given).
 
     A part of the run that is not given is a :attr:`LogData.part_gaps` entry, not an error.
+    ``can``: also decode the ``/can`` frames (:func:`read_log`).
     """
-    logs = [read_log(p) for p in paths]
+    logs = [read_log(p, can) for p in paths]
     if len(logs) == 1:
         log = logs[0]
         if log.part_index:
@@ -231,11 +232,13 @@ def _decode(path: Path, topic: str, data: bytes, k: int) -> dict[str, Any]:
     return out
 
 
-def read_log(path: Path | str) -> LogData:
+def read_log(path: Path | str, can: bool = False) -> LogData:
     """Metadata, attachments and all messages of a log: complete, truncated or damaged.
 
     A chunk that does not decode is skipped and listed in :attr:`LogData.losses`; a
-    message whose content is not what its topic promises raises :class:`LogError`.
+    message whose content is not what its topic promises raises :class:`LogError`. The
+    ``/can`` frames (several per cycle, a real bus's hour is millions) are decoded only
+    with ``can``.
     """
     from mcap.records import Attachment, Channel, Message, Metadata
 
@@ -250,7 +253,7 @@ def read_log(path: Path | str) -> LogData:
                 if known is None:
                     continue
                 topic = topic_of[rec.channel_id] = known[0].topic
-            if topic in FIELDS:
+            if topic in FIELDS and (can or topic != CAN):
                 msgs = log.topics[topic]
                 msgs.append(_decode(log.path, topic, rec.data, len(msgs)))
         elif isinstance(rec, Channel):

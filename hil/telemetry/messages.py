@@ -33,6 +33,8 @@ LIBRARY = "hil-spsdc"
 #: Metadata records besides ``run`` and ``config``: each part of a split log (``index``
 #: 0, 1, ... and the ``first`` part's name), and what `hil replay --recover` lost.
 PART, RECOVERY = "part", "recovery"
+#: Metadata record of a log with ``/can``: ``dropped``, frames the full capture ring refused.
+CAN_META = "can"
 
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}

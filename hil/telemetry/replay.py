@@ -26,7 +26,7 @@ from ..errors import ConfigError, LogError
 from ..trajectory import format_table, summarize
 from .config import KEY_SEGMENT, TelemetryConfig
 from .mcap_io import LogData, read_logs, recover, to_trajectory
-from .messages import CONTROL, EVENTS, FIELDS, JOINT_STATE, TIMING, TOPICS, dumps
+from .messages import CAN_META, CONTROL, EVENTS, FIELDS, JOINT_STATE, TIMING, TOPICS, dumps
 from .naming import free_name
 
 DEFAULT_ENDPOINT = TelemetryConfig().listen[0]
@@ -258,7 +258,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             print(f"recovered {count} messages into {dst}")
             fixed.append(dst)
         paths = fixed
-    log = read_logs(paths)
+    log = read_logs(paths, can=args.export is not None or args.to_bus is not None)
     if args.export is not None or args.to_bus is not None:
         from . import canreplay
 
@@ -322,6 +322,13 @@ def _notes(log: LogData) -> list[str]:
                 + (f"; lost there: {'; '.join(lost)}" if lost else "; nothing was lost")
             )
     lines += [f"note: {log.path}: {why}" for _, why in log.part_gaps]
+    for f in log.files():
+        dropped = f.metadata.get(CAN_META, {}).get("dropped", "0")
+        if dropped != "0":
+            lines.append(
+                f"warning: {f.path}: /can lacks {dropped} frames the full capture ring "
+                "dropped (log.can_ring)"
+            )
     if not log.parts and log.part_index is not None:
         lines.append(
             f"note: {log.path} is part {log.part_index} of a split run; give all its parts "

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import signal
 import struct
@@ -127,3 +128,20 @@ def test_foxglove_options_are_checked() -> None:
                            capture_output=True, text=True, timeout=60)  # fmt: skip
         assert r.returncode == 2 and text in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_without_foxglove_sdk_it_is_one_line(tmp_path: Path) -> None:
+    """foxglove-sdk is an extra (`pip install '.[foxglove]'`): hidden here behind a
+    package of that name that cannot be imported."""
+    shadow = tmp_path / "shadow" / "foxglove"
+    shadow.mkdir(parents=True)
+    (shadow / "__init__.py").write_text("raise ImportError('not installed')\n")
+    r = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "monitor", "--foxglove", "--port", "0"],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(shadow.parent)},
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "hil monitor: error: --foxglove needs the foxglove-sdk package: pip install foxglove-sdk"
+    ]
