@@ -257,7 +257,7 @@ def run(
             RecordLayout(model.n, model.p, controller.state_layout()),
             cfg.log,
             cfg.telemetry,
-            run_meta(cfg, start_ns, inline=with_sim and cfg.run.inline_sim),
+            run_meta(cfg, start_ns, inline=inline),
             attachments,
             capacity=cfg.log.ring_rows,
             can_capacity=cfg.log.can_ring if capture and cfg.log.enabled else 0,
