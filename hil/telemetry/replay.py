@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..cliargs import finite, plot_path, positive, rig_name, seconds
+from ..cliargs import finite, plot_path, port_number, positive, rig_name, seconds
 from ..config import (
     MAX_DURATION_S,
     check_dimensions,
@@ -26,7 +26,7 @@ from ..errors import ConfigError, LogError
 from ..trajectory import format_table, summarize
 from .config import KEY_SEGMENT, TelemetryConfig
 from .mcap_io import LogData, read_logs, recover, to_trajectory
-from .messages import CONTROL, FIELDS, JOINT_STATE, TIMING, TOPICS, dumps
+from .messages import CAN_META, CONTROL, EVENTS, FIELDS, JOINT_STATE, TIMING, TOPICS, dumps
 from .naming import free_name
 
 DEFAULT_ENDPOINT = TelemetryConfig().listen[0]
@@ -39,10 +39,12 @@ def summary(log: LogData, settle_band_deg: float = 1.0) -> str:
 
 
 def plot(log: LogData, png: Path) -> None:
-    from ..plots import plot_paper
+    from ..plots import outcome, plot_run
 
     traj = to_trajectory(log)
-    plot_paper({traj.controller: traj}, png)
+    events = sorted(log.messages(EVENTS), key=lambda e: e["t"])
+    title = f"{log.path.name} — {traj.controller} — {outcome(events)}"
+    plot_run(traj, png, events, log.messages(TIMING), title)
 
 
 def write_csv(log: LogData, out_dir: Path) -> list[Path]:
@@ -243,6 +245,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     ``<stem>.recovered.mcap``, or ``-2``, ``-3``... when that exists."""
     if not args.publish and (args.rate != 1.0 or args.start is not None or args.end is not None):
         raise ConfigError("--rate, --start and --end apply to --publish only")
+    if args.to_bus is None and args.interface is not None:
+        raise ConfigError("--interface applies to --to-bus only")
     if args.start is not None and args.end is not None and args.start > args.end:
         raise ConfigError(f"--start {args.start:g} is after --end {args.end:g}: nothing to publish")
     paths: list[Path] = args.file
@@ -254,7 +258,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
             print(f"recovered {count} messages into {dst}")
             fixed.append(dst)
         paths = fixed
-    log = read_logs(paths)
+    log = read_logs(paths, can=args.export is not None or args.to_bus is not None)
+    if args.export is not None or args.to_bus is not None:
+        from . import canreplay
+
+        canreplay.frames(log)  # no /can: one line, before anything else is printed
     for line in _notes(log):
         print(line, file=sys.stderr)
     print(summary(log))
@@ -271,6 +279,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
             f"max |u - logged u| = {r.max_abs_du:.3g} N m"
             + (f" ({r.stopped})" if r.stopped else "")
         )
+    if args.export is not None:
+        count = canreplay.export(log, args.export)
+        print(f"wrote {count} CAN frames to {args.export}")
+    if args.to_bus is not None:
+        count = canreplay.to_bus(log, args.to_bus, args.interface or "socketcan")
+        print(f"sent {count} CAN frames to {args.to_bus}")
     if args.publish:
         tel = TelemetryConfig(
             listen=tuple(args.listen or (() if args.connect else (DEFAULT_ENDPOINT,))),
@@ -308,6 +322,13 @@ def _notes(log: LogData) -> list[str]:
                 + (f"; lost there: {'; '.join(lost)}" if lost else "; nothing was lost")
             )
     lines += [f"note: {log.path}: {why}" for _, why in log.part_gaps]
+    for f in log.files():
+        dropped = f.metadata.get(CAN_META, {}).get("dropped", "0")
+        if dropped != "0":
+            lines.append(
+                f"warning: {f.path}: /can lacks {dropped} frames the full capture ring "
+                "dropped (log.can_ring)"
+            )
     if not log.parts and log.part_index is not None:
         lines.append(
             f"note: {log.path} is part {log.part_index} of a split run; give all its parts "
@@ -330,6 +351,23 @@ def add_replay_parser(subparsers: Any) -> None:
     p.add_argument("--csv", type=Path, metavar="DIR", help="write one CSV per topic")
     p.add_argument("--rerun", action="store_true", help="re-run the controller on the logged q")
     p.add_argument(
+        "--export",
+        type=_export_path,
+        metavar="FILE",
+        help="write the log's /can frames as .asc, .blf or .log (candump), by python-can",
+    )
+    p.add_argument(
+        "--to-bus",
+        metavar="CHANNEL",
+        help="play the log's /can frames onto a CAN bus with their timing (as can.player)",
+    )
+    p.add_argument(
+        "--interface",
+        default=None,
+        help="python-can interface of --to-bus (default: socketcan)",
+    )
+
+    p.add_argument(
         "--recover",
         action="store_true",
         help="first rewrite a truncated or damaged log as FILE.recovered (never overwritten)",
@@ -346,6 +384,12 @@ def add_replay_parser(subparsers: Any) -> None:
     )
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="e.g. a router")
     p.set_defaults(func=cmd_replay)
+
+
+def _export_path(text: str) -> Path:
+    from .canreplay import export_path
+
+    return export_path(text)
 
 
 def add_monitor_parser(subparsers: Any) -> None:
@@ -372,6 +416,19 @@ def add_monitor_parser(subparsers: Any) -> None:
     )
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
     p.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="serve the telemetry to Foxglove (WebSocket, foxglove-sdk) instead of the "
+        "terminal view, until Ctrl-C",
+    )
+    p.add_argument(
+        "--port",
+        type=port_number,
+        default=8765,
+        metavar="P",
+        help="--foxglove: the port on 127.0.0.1 (default: 8765; 0: any free one, printed)",
+    )
+    p.add_argument(
         "--timeout",
         type=seconds(MAX_DURATION_S),
         default=5.0,
@@ -389,4 +446,12 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     tel = TelemetryConfig() if args.config is None else load_telemetry(args.config)
     connect = args.connect or tel.connect or monitor_endpoints(tel.listen) or (DEFAULT_ENDPOINT,)
     rig = args.rig or tel.rig
+    if args.foxglove:
+        if args.once:
+            raise ConfigError("--once and --foxglove do not go together")
+        from .foxglove_live import serve
+
+        return serve(rig, connect, args.port, tel)
+    if args.port != 8765:
+        raise ConfigError("--port applies to --foxglove only")
     return run_monitor(rig, connect, once=args.once, timeout=args.timeout, tel=tel)
