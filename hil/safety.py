@@ -37,6 +37,7 @@ class FaultReason(enum.IntEnum):
     SPOOFED_FEEDBACK = 11  # two different positions for one joint and cycle
     FOREIGN_MASTER = 12  # a SYNC, set-point or command this host did not send, or an RTR
     SETPOINT_MISMATCH = 13  # a drive reports applying other than this host's last set-point
+    OVER_TEMPERATURE = 14  # a drive reports a temperature above safety.max_temperature_c
 
 
 class FaultReaction(enum.Enum):
@@ -69,6 +70,9 @@ class SafetyConfig:
     damping_torque_max: Vec = ()
     reaction_time_s: float = 0.25
     overrun_limit: int = 0
+    #: A drive reporting a higher temperature (°C, where its profile measures one) trips
+    #: OVER_TEMPERATURE; 0: no host-side limit (the drive's own protection only).
+    max_temperature_c: float = 0.0
 
     def __post_init__(self) -> None:
         n = len(self.tau_max)
@@ -87,6 +91,10 @@ class SafetyConfig:
         )
         require(self.reaction_time_s >= 0, "safety.reaction_time_s must be >= 0")
         require(self.overrun_limit >= 0, "safety.overrun_limit must be >= 0 (0 = count only)")
+        require(
+            0 <= self.max_temperature_c < 1000,
+            "safety.max_temperature_c must be in [0, 1000) °C (0 = no host-side limit)",
+        )
         if self.fault_reaction is FaultReaction.DAMPING:
             require(
                 len(self.damping) == n and len(self.damping_torque_max) == n,
@@ -220,6 +228,16 @@ class Safety:
             timeout = f.state is DriveState.TIMEOUT
             self.trip(FaultReason.DRIVE_TIMEOUT if timeout else FaultReason.DRIVE_FAULT, f.text)
             return
+        temps, limit = io.temp_c, self.cfg.max_temperature_c
+        if temps is not None and limit:
+            for i, c in enumerate(temps):
+                if c > limit:  # NaN (not measured) never is
+                    self.trip(
+                        FaultReason.OVER_TEMPERATURE,
+                        f"drive of joint {i + 1} reports {c:.1f} °C, above "
+                        f"safety.max_temperature_c = {limit:g} °C",
+                    )
+                    return
         if not dry_run:
             for i, st in enumerate(io.drive_state):
                 if st is not DriveState.ENABLED:

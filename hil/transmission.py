@@ -101,6 +101,15 @@ class Transmission:
             motor += self._turns[j] * 2.0 * w
         return self.direction[j] * motor / self.ratio[j] + self.offset[j]
 
+    def joint_velocity(self, j: int, motor: float) -> float:
+        """Joint velocity from the motor's (rad/s): ``d · v_m / r``."""
+        return self.direction[j] * motor / self.ratio[j]
+
+    def joint_torque_measured(self, j: int, motor: float) -> float:
+        """Joint torque from a torque the motor reports (N m at the motor, not current):
+        ``d · r · τ_m``, the inverse of ``τ_m = d · τ_j / r``."""
+        return self.direction[j] * self.ratio[j] * motor
+
     def motor_command(self, j: int, tau_joint: float) -> float:
         """What the drive is sent for joint torque ``tau_joint`` (torque, or current)."""
         return tau_joint * self._tau_m[j]

@@ -65,6 +65,12 @@ class JointIO(ABC):
         #: The rig's joint index (0-based) of each of this profile's joints, for messages.
         self.joints = tuple(joints) if joints is not None else tuple(range(n))
         self.q = [0.0] * n
+        #: Feedback beyond position where the profile measures it (None where it does not),
+        #: each joint's latest: velocity (rad/s), torque (N m), temperature (°C). A
+        #: profile's own lists are motor side; :class:`CompositeIO` gives them in joint space.
+        self.dq: list[float] | None = None
+        self.tau_meas: list[float] | None = None
+        self.temp_c: list[float] | None = None
         self.fresh = [False] * n
         self.drive_state = [DriveState.BOOT] * n
         self.heard = [False] * n  # any heartbeat or state since start-up began

@@ -32,6 +32,11 @@ class CompositeIO(JointIO):
         self.members = list(members)
         self.tr = transmission or Transmission(TransmissionConfig(), n)
         self._tau = [[0.0] * len(joints) for _, joints in self.members]
+        nan = float("nan")  # a joint whose profile does not measure it
+        ios = [io for io, _ in self.members]
+        self.dq = [nan] * n if any(io.dq is not None for io in ios) else None
+        self.tau_meas = [nan] * n if any(io.tau_meas is not None for io in ios) else None
+        self.temp_c = [nan] * n if any(io.temp_c is not None for io in ios) else None
 
     def _gather(self) -> None:
         """Copy the members' per-joint state, events and faults into the rig's view."""
@@ -42,6 +47,7 @@ class CompositeIO(JointIO):
                 self.fresh[j] = io.fresh[i]
                 self.drive_state[j] = io.drive_state[i]
                 self.heard[j] = io.heard[i]
+            self._gather_feedback(io, joints)
             n_fresh += io._n_fresh
             while io.events:
                 self.events.append(io.events.popleft())
@@ -52,6 +58,19 @@ class CompositeIO(JointIO):
         self._n_fresh = n_fresh
         self.bus_off = any(io.bus_off for io, _ in self.members)
         self.counters = _sum(io.counters for io, _ in self.members)
+
+    def _gather_feedback(self, io: JointIO, joints: tuple[int, ...]) -> None:
+        """Velocity, torque and temperature in joint space, where the member measures them."""
+        tr = self.tr
+        if io.dq is not None and self.dq is not None:
+            for i, j in enumerate(joints):
+                self.dq[j] = tr.joint_velocity(j, io.dq[i])
+        if io.tau_meas is not None and self.tau_meas is not None:
+            for i, j in enumerate(joints):
+                self.tau_meas[j] = tr.joint_torque_measured(j, io.tau_meas[i])
+        if io.temp_c is not None and self.temp_c is not None:
+            for i, j in enumerate(joints):
+                self.temp_c[j] = io.temp_c[i]
 
     @property
     def send_failing(self) -> int:

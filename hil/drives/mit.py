@@ -67,6 +67,9 @@ class MitIO(PolledIO):
         self.velocity = [0.0] * n
         self.torque = [0.0] * n
         self.temperature: list[int | None] = [None] * n
+        self.dq, self.tau_meas = self.velocity, self.torque  # JointIO's names, same lists
+        if cfg.reply_bytes == 8:  # byte 6, taken as °C (its offset not checked here)
+            self.temp_c = [float("nan")] * n
         #: Per motor, the kinds of our frames not yet answered, oldest first: a motor answers
         #: in order, so a reply answers the oldest (the replies carry no sequence number).
         self._pending: list[deque[int]] = [deque(maxlen=4) for _ in range(n)]
@@ -173,6 +176,8 @@ class MitIO(PolledIO):
         self.velocity[j] = r.v
         self.torque[j] = r.t
         self.temperature[j] = r.temperature
+        if self.temp_c is not None and r.temperature is not None:
+            self.temp_c[j] = float(r.temperature)
         self.take_position(j, r.p)
 
     # ---------------------------------------------------------------- start-up and modes

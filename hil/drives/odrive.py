@@ -59,6 +59,7 @@ class OdriveIO(PolledIO):
         n = self.n
         #: Optional feedback beyond position: velocity (rad/s at the motor), the axis error.
         self.velocity = [0.0] * n
+        self.dq = self.velocity  # JointIO's name (torque, temperature: not polled)
         self.axis_error = [0] * n
         self.axis_state = [AxisState.UNDEFINED] * n
         self._torque = [

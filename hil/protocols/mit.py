@@ -25,13 +25,12 @@ magnitude than, the request; within ``T/4095`` of zero, the smallest magnitude t
 
 from __future__ import annotations
 
-import math
-import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from ..config import require
 from ..errors import ProtocolError
+from .fixedpoint import TorqueField, float_to_uint, uint_to_float
 
 ENTER_MOTOR_MODE = bytes((0xFF,) * 7 + (0xFC,))
 EXIT_MOTOR_MODE = bytes((0xFF,) * 7 + (0xFD,))
@@ -110,26 +109,6 @@ class MitConfig:
         require(self.reply_bytes in (6, 8), "reply_bytes must be 6 (Katz) or 8 (CubeMars)")
 
 
-_F32 = struct.Struct("<f")
-
-
-def f32(x: float) -> float:
-    """``x`` rounded to float32, as the firmware holds it."""
-    return float(_F32.unpack(_F32.pack(x))[0])
-
-
-def uint_to_float(x: int, lo: float, hi: float, bits: int) -> float:
-    """The firmware's decode, step by step in float32 (``math_ops.cpp``)."""
-    span = f32(f32(hi) - f32(lo))
-    return f32(f32(f32(f32(float(x)) * span) / f32(float((1 << bits) - 1))) + f32(lo))
-
-
-def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
-    """The firmware's encode: truncation, and no range check (the caller must give one)."""
-    span = f32(f32(hi) - f32(lo))
-    return int(f32(f32(f32(f32(x) - f32(lo)) * f32(float((1 << bits) - 1))) / span))
-
-
 @dataclass(frozen=True, slots=True)
 class Command:
     p: float
@@ -154,34 +133,14 @@ class Codec:
 
     def __init__(self, model: MotorModel) -> None:
         self.model = model
-        t = model.t_max
+        self.field = TorqueField(model.t_max, 12, "MIT command")
         #: every torque code's value as the firmware decodes it
-        self.torques = [uint_to_float(x, -t, t, 12) for x in range(4096)]
-        self.zero_hi = 2048  # smallest positive torque code
-        self.zero_lo = 2047  # smallest-magnitude negative one
-        self.torque_floor = max(abs(self.torques[2047]), self.torques[2048])
-
-    # ------------------------------------------------------------------ torque
-    def torque_code(self, tau: float) -> int:
-        """The 12-bit code sent for torque ``tau`` (N m): never larger in magnitude than
-        ``tau`` where a code allows it (toward zero), and never beyond ``±t_max``."""
-        t = self.model.t_max
-        if not -t <= tau <= t:  # also NaN
-            raise ProtocolError(f"MIT command: torque {tau!r} N m outside ±{t:g} N m")
-        table = self.torques
-        if tau >= 0.0:
-            x = min(4095, int((tau + t) * 4095.0 / (2 * t)))
-            while x > self.zero_hi and table[x] > tau:
-                x -= 1
-            while x < 4095 and table[x + 1] <= tau:
-                x += 1
-            return max(x, self.zero_hi)
-        x = max(0, math.ceil((tau + t) * 4095.0 / (2 * t)))
-        while x < self.zero_lo and table[x] < tau:
-            x += 1
-        while x > 0 and table[x - 1] >= tau:
-            x -= 1
-        return min(x, self.zero_lo)
+        self.torques: list[float] = self.field.table or []
+        self.zero_hi = self.field.zero_hi  # smallest positive torque code
+        self.zero_lo = self.field.zero_lo  # smallest-magnitude negative one
+        self.torque_floor = self.field.floor
+        #: The 12-bit code sent for a torque (N m): toward zero, never beyond ``±t_max``.
+        self.torque_code = self.field.code
 
     # ------------------------------------------------------------------ command
     def _code(self, what: str, x: float, lo: float, hi: float, bits: int) -> int:

@@ -1,0 +1,275 @@
+"""The Robstride drive profile (RS01–RS04, the private protocol): frames in
+:mod:`hil.protocols.robstride`.
+
+Request/response, as the MIT profile (:mod:`hil.drives.mit`): cycle k's
+``send_torques`` sends one operation-control frame per motor (torque only, kp = kd = 0);
+each motor answers with a feedback frame measured as the command arrives, and that is
+cycle k+1's position (one period of delay). A cycle in which no command went out (a dry
+run, ``hil calibrate``) polls with a stop frame (type 4, faults kept): answered with
+feedback, it sends no torque and leaves a stopped motor stopped.
+
+Unlike the MIT reply, the feedback names the motor's mode (reset, calibration, run) and
+its fault bits, so the drive state is read from every answer: a fault bit is a drive
+FAULT (named), a motor that leaves run mode is seen at once. A type-21 fault frame is a
+FAULT too. Velocity, torque and temperature of each answer fill ``dq``, ``tau_meas``,
+``temp_c`` (motor side). A frame on a standard id is not ours (counted foreign); a
+host-to-motor frame on one of our motors' ids is another master; a feedback frame with
+no frame of ours outstanding is stale, or, differing from the one taken, spoofed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import can
+
+from ..budget import FrameSpec
+from ..errors import ConfigError, ProtocolError, StartupError
+from ..plugins import DriveContext, DriveProfile
+from ..protocols.robstride import (
+    CONTROL,
+    ENABLE,
+    FAULT_FEEDBACK,
+    FAULT_WORD_BITS,
+    FEEDBACK,
+    MODE_RUN,
+    MODELS,
+    MODES,
+    SET_ZERO,
+    STOP,
+    Codec,
+    Feedback,
+    RobstrideConfig,
+    decode_fault_frame,
+    fault_text,
+    mode_frame,
+    split_id,
+)
+from ..protocols.state import DriveState
+from .polled import PolledIO
+
+_HOST_KINDS = frozenset({CONTROL, ENABLE, STOP, SET_ZERO, 7, 17, 18})  # frames only a host sends
+
+
+class RobstrideIO(PolledIO):
+    """Host side of one group of Robstride motors (see the module docstring)."""
+
+    def __init__(
+        self, bus: can.BusABC, cfg: RobstrideConfig, joints: Sequence[int] | None = None
+    ) -> None:
+        super().__init__(bus, len(cfg.node_ids), joints)
+        self.cfg = cfg
+        self.nodes = cfg.node_ids
+        self.codecs = [Codec(MODELS[m]) for m in cfg.models]
+        self._joint_of = {node: i for i, node in enumerate(self.nodes)}
+        n = self.n
+        self.dq = self._dq = [0.0] * n  # the same lists: typed as measured here
+        self.tau_meas = self._tau = [0.0] * n
+        self.temp_c = self._temp = [float("nan")] * n
+        self.mode = [-1] * n
+        self._pending = [0] * n  # our frames not yet answered, per motor
+        self._answered: list[Feedback | None] = [None] * n
+        self._held = [c.encode_torque(node, 0.0) for c, node in zip(self.codecs, self.nodes)]
+        self._msgs = [can.Message(is_extended_id=True, dlc=8) for _ in self.nodes]
+        self.counters.extra["lost_replies"] = 0
+
+    # ---------------------------------------------------------------- send
+    def _frame(self, j: int, frame: tuple[int, bytes], command: bool) -> None:
+        m = self._msgs[j]
+        m.arbitration_id, data = frame
+        m.data = bytearray(data)
+        if command and self._pending[j]:
+            self.counters.extra["lost_replies"] += self._pending[j]
+            self._pending[j] = 0
+        self._pending[j] += 1
+        self._answered[j] = None
+        self.send(m)
+
+    def _all(self, kind: int, byte0: int = 0) -> None:
+        self.frames_sent()
+        for j, node in enumerate(self.nodes):
+            self._frame(j, mode_frame(kind, self.cfg.host_id, node, byte0), False)
+
+    def send_torques(self, tau: Sequence[float], cycle: int) -> None:
+        self.frames_sent()
+        for j, node in enumerate(self.nodes):
+            try:
+                frame = self.codecs[j].encode_torque(node, tau[j])
+            except ProtocolError as exc:  # the loop's clamp keeps tau in range: a bug
+                self.counters.bad_frames += 1
+                self.event("error", "torque_refused", f"{self.label(j)}: {exc}; sent 0")
+                frame = self.codecs[j].encode_torque(node, 0.0)
+            self._held[j] = frame
+            self._frame(j, frame, True)
+
+    def poll(self) -> None:
+        """A stop frame (faults kept): answered with feedback, no torque sent."""
+        self.frames_sent()
+        for j, node in enumerate(self.nodes):
+            self._frame(j, mode_frame(STOP, self.cfg.host_id, node), True)
+
+    # ---------------------------------------------------------------- receive
+    def _dispatch(self, msg: can.Message) -> None:
+        self.counters.rx_frames += 1
+        if msg.is_error_frame:
+            self.error_frame(msg)
+            return
+        if not msg.is_extended_id:
+            self.counters.foreign_frames += 1
+            return
+        kind, area2, target = split_id(msg.arbitration_id)
+        if target in self._joint_of and kind in _HOST_KINDS:
+            self.foreign_master(msg, f"Robstride type {kind} to motor {target}")
+            return
+        if target != self.cfg.host_id or kind not in (FEEDBACK, FAULT_FEEDBACK):
+            self.counters.foreign_frames += 1
+            return
+        j = self._joint_of.get(area2 & 0xFF)
+        if j is None:
+            self.counters.foreign_frames += 1
+            return
+        if msg.is_remote_frame:
+            self.foreign_master(msg, "Robstride feedback")
+            return
+        try:
+            if kind == FAULT_FEEDBACK:
+                word, _warning = decode_fault_frame(msg.data)
+                if word:
+                    self._fault(j, word, fault_text(word, FAULT_WORD_BITS))
+                return
+            fb = self.codecs[j].decode_feedback(msg.arbitration_id, msg.data)
+        except ProtocolError as exc:
+            self.counters.bad_frames += 1
+            self.event("warning", "bad_frame", f"{self.label(j)}: {exc}")
+            return
+        self._on_feedback(j, fb)
+
+    def _fault(self, j: int, code: int, text: str) -> None:
+        self.event("error", "motor_fault", f"{self.label(j)} (motor {self.nodes[j]}): {text}")
+        self.report_drive_state(j, self.nodes[j], DriveState.FAULT, code)
+
+    def _on_feedback(self, j: int, fb: Feedback) -> None:
+        if not self._pending[j]:
+            prev = self._answered[j]
+            if prev is not None and (prev.p, prev.v, prev.t, prev.mode) != (
+                fb.p,
+                fb.v,
+                fb.t,
+                fb.mode,
+            ):
+                self.spoofed(j, f"a second, different feedback from motor {fb.motor}")
+            else:
+                self.counters.stale_frames += 1
+            return
+        self._pending[j] -= 1
+        self._answered[j] = fb
+        self.mode[j] = fb.mode
+        if fb.faults:
+            self._fault(j, fb.faults, fault_text(fb.faults))
+        else:
+            state = DriveState.ENABLED if fb.mode == MODE_RUN else DriveState.DISABLED
+            if state is not self.drive_state[j] or not self.heard[j]:
+                self.report_drive_state(j, self.nodes[j], state, 0)
+        self._dq[j] = fb.v
+        self._tau[j] = fb.t
+        self._temp[j] = fb.temp_c
+        self.take_position(j, fb.p)
+
+    # ---------------------------------------------------------------- start-up and modes
+    def _states(self) -> str:
+        return ", ".join(
+            f"{self.label(i)} (motor {n}): "
+            + (f"{MODES.get(self.mode[i], self.mode[i])} mode" if self.heard[i] else "silent")
+            for i, n in enumerate(self.nodes)
+        )
+
+    def _exchange(self, kind: int, timeout_s: float, byte0: int = 0) -> bool:
+        self._all(kind, byte0)
+        return self.wait_until(lambda: not any(self._pending), timeout_s)
+
+    def startup(self, timeout_s: float, enable: bool) -> None:
+        """A stop frame first: every motor heard, its mode, faults and position read
+        without any torque."""
+        if not self._exchange(STOP, timeout_s):
+            raise StartupError(
+                f"no Robstride feedback within {timeout_s:g} s: {self._states()}; is each "
+                f"motor powered, on this bus at 1 Mbit/s, with this id, in the private "
+                f"protocol, answering host id {self.cfg.host_id}?"
+            )
+        if self.drive_fault is not None:
+            raise StartupError(f"motors not ready: {self.drive_fault.text}")
+        if enable:
+            self.enable(timeout_s)
+
+    def enable(self, timeout_s: float) -> None:
+        ok = self._exchange(ENABLE, timeout_s)
+        if (
+            not ok
+            or self.drive_fault is not None
+            or any(s is not DriveState.ENABLED for s in self.drive_state)
+        ):
+            why = self.drive_fault.text if self.drive_fault else self._states()
+            raise StartupError(f"motors did not enter run mode: {why}")
+
+    def disable(self, timeout_s: float) -> None:
+        self._exchange(STOP, timeout_s)
+
+    def reset(self, timeout_s: float) -> None:
+        """Stop with the fault-clear byte; a motor whose fault persists reports it again."""
+        self.clear_fault()
+        self._exchange(STOP, timeout_s, byte0=1)
+        if self.drive_fault is not None:
+            raise StartupError(f"motors still report a fault: {self.drive_fault.text}")
+
+    def set_zero(self, timeout_s: float) -> bool:
+        """The present positions become the mechanical zero (type 6; only while stopped)."""
+        if any(s is DriveState.ENABLED for s in self.drive_state):
+            raise StartupError("set zero refused: motors are in run mode")
+        return self._exchange(SET_ZERO, timeout_s, byte0=1)
+
+
+# --------------------------------------------------------------------------- the plug-in
+
+
+def make_io(ctx: DriveContext, bus: can.BusABC) -> RobstrideIO:
+    return RobstrideIO(bus, ctx.section, ctx.joints)
+
+
+def frames(ctx: DriveContext) -> list[FrameSpec]:
+    """Per cycle and motor: one operation-control frame and its feedback (29-bit ids)."""
+    n = len(ctx.joints)
+    return [
+        FrameSpec(8, n, extended=True, what="Robstride operation control"),
+        FrameSpec(8, n, extended=True, what="Robstride feedback"),
+    ]
+
+
+def check(ctx: DriveContext) -> None:
+    """``tau_max`` (motor units) within each model's torque range and above ten steps of
+    its 16-bit field."""
+    cfg: RobstrideConfig = ctx.section
+    for i, (tm, model) in enumerate(zip(ctx.tau_max, cfg.models)):
+        codec = Codec(MODELS[model])
+        j = ctx.joints[i]
+        if tm > codec.model.t_max:
+            raise ConfigError(
+                f"{ctx.cfg.path}: safety.tau_max[{j}] is {tm:.4g} N m at motor {cfg.node_ids[i]}"
+                f", beyond the {model}'s ±{codec.model.t_max:g} N m (lower tau_max or gear it)"
+            )
+        if tm < 10 * codec.torque_floor:
+            raise ConfigError(
+                f"{ctx.cfg.path}: safety.tau_max[{j}] is {tm:.4g} N m at motor "
+                f"{cfg.node_ids[i]}, under ten steps of the {model}'s 16-bit torque field"
+            )
+
+
+PROFILE = DriveProfile(
+    "robstride",
+    "robstride",
+    RobstrideConfig,
+    make_io,
+    "firmware_sim.robstride_node:make_node",
+    "Robstride RS01-RS04 private protocol (29-bit ids): torque-only, request/response",
+    frames,
+    check,
+)
