@@ -20,6 +20,7 @@ no frame of ours outstanding is stale, or, differing from the one taken, spoofed
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import can
 
@@ -146,7 +147,10 @@ class RobstrideIO(PolledIO):
 
     def _fault(self, j: int, code: int, text: str) -> None:
         self.event("error", "motor_fault", f"{self.label(j)} (motor {self.nodes[j]}): {text}")
+        first = self.drive_fault is None
         self.report_drive_state(j, self.nodes[j], DriveState.FAULT, code)
+        if first and self.drive_fault is not None:  # the fault's name in the loop's reason
+            self.drive_fault = replace(self.drive_fault, text=f"{self.drive_fault.text} ({text})")
 
     def _on_feedback(self, j: int, fb: Feedback) -> None:
         if not self._pending[j]:
