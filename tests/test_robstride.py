@@ -1,4 +1,4 @@
-"""The Robstride profile (hil/drives/robstride.py) against its twin (firmware_sim/robstride_node.py).
+"""The Robstride profile (hil/drives/robstride.py) against its twin (firmware_sim/robstride_node).
 
 Golden frames are built from the vendor's sample driver's formulas (``RS/Robstride01.cpp``:
 ``ExtId = type << 24 | data area 2 << 8 | target``, ``float_to_uint`` clamps and
@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import itertools
 import math
+import shutil
+import time
 
 import can
 import numpy as np
@@ -160,13 +162,13 @@ def test_config_table_refuses_nonsense():
 
 
 def test_a_tau_max_beyond_the_motors_range_is_refused_at_load(tmp_path):
+    """An RS01 in place of the RS04 on joint 1: 75 N m at its motor, beyond ±17 N m."""
+    for f in ("robot_arm2dof.toml", "spsdc_ga.toml"):
+        shutil.copy(ROOT / "config" / f, tmp_path / f)
     text = (ROOT / "config/sim_robstride.toml").read_text()
-    text = text.replace('robot = "robot_arm2dof.toml"', f'robot = "{ROOT}/config/robot_arm2dof.toml"')
-    text = text.replace('controller = "spsdc_ga.toml"', f'controller = "{ROOT}/config/spsdc_ga.toml"')
-    p = tmp_path / "rs.toml"
-    p.write_text(text.replace('models = ["RS04", "RS01"]', 'models = ["RS01", "RS01"]'))
-    with pytest.raises(ConfigError, match=r"beyond the RS01's ±17 N m"):
-        load_run_config(p)
+    (tmp_path / "run.toml").write_text(text.replace('["RS04", "RS01"]', '["RS01", "RS01"]'))
+    with pytest.raises(ConfigError, match=r"tau_max\[0\] is 75 N m .* RS01's ±17 N m"):
+        load_run_config(tmp_path / "run.toml")
 
 
 def test_the_bus_budget_of_a_six_dof_robstride_arm(capsys):
@@ -263,7 +265,7 @@ def test_dry_run_sends_no_torque_frame_at_all():
     operation-control frame goes out; every cycle has fresh positions."""
     cfg = rs_config(run={"dry_run": True, "duration_s": 0.5})
     box = {}
-    rep, rec = run_recorded(cfg, sim_hook=lambda node: box.setdefault("node", node))
+    rep, _ = run_recorded(cfg, sim_hook=lambda node: box.setdefault("node", node))
     node = box["node"]
     assert rep.stats.stale_cycles == 0 and not rep.stats.fault
     assert all(m.mode == MODE_RESET for m in node.motors)
@@ -375,8 +377,6 @@ def test_enable_torque_and_the_can_timeout(rig):
     _cycle(io, [5.0, 1.0], 0)
     assert until(lambda: node.counters.commands >= 2)
     assert node.plant.tau[0] == pytest.approx(5.0, abs=2 * 120 / 65535)
-    import time
-
     time.sleep(0.35)  # > 0.2 s timeout
     assert node.counters.timeouts == 2 and node.plant.tau == [0.0, 0.0]
     _cycle(io, [5.0, 1.0], 1)
@@ -416,7 +416,7 @@ def test_bad_frames_are_not_obeyed(rig):
 
 
 def test_the_host_flags_another_master_and_a_spoofed_feedback(rig):
-    io, node, other = rig
+    io, _, other = rig
     io.startup(1.0, enable=False)
     other.send(can.Message(arbitration_id=0x0300FD01, is_extended_id=True, data=bytes(8)))
     assert until(lambda: (io.receive(0.01), io.bus_fault)[1] is not None)
@@ -432,7 +432,7 @@ def test_the_host_flags_another_master_and_a_spoofed_feedback(rig):
 
 
 def test_startup_names_a_silent_motor(rig):
-    io, node, _ = rig
+    io = rig[0]
     io2 = RobstrideIO(io.bus, RobstrideConfig(node_ids=(1, 9), models=("RS04", "RS01")))
     with pytest.raises(StartupError, match=r"joint 2 \(motor 9\): silent"):
         io2.startup(0.3, enable=False)
