@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import math
 import struct
+from array import array
 from collections.abc import Callable
+
+import numpy as np
 
 from ..errors import ProtocolError
 
@@ -38,8 +41,8 @@ def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
 class TorqueField:
     """A symmetric ``±t_max`` torque field of ``bits`` bits, as the firmware decodes it.
 
-    ``table`` holds every code's torque for fields of at most 12 bits (the search then
-    costs list lookups); wider fields decode on demand.
+    ``table`` holds every code's torque (computed in numpy float32, each operation rounded
+    as the firmware's C ``float``; 512 KiB for 16 bits), so the search costs lookups.
     """
 
     def __init__(self, t_max: float, bits: int, what: str) -> None:
@@ -49,17 +52,13 @@ class TorqueField:
         self.what = what
         self.zero_hi = 1 << (bits - 1)  # smallest positive code
         self.zero_lo = self.zero_hi - 1  # smallest-magnitude negative one
-        self.table: list[float] | None = (
-            [self.decode_code(x) for x in range(self.top + 1)] if bits <= 12 else None
-        )
-        value: Callable[[int], float] = (
-            self.table.__getitem__ if self.table is not None else self.decode_code
-        )
+        f = np.float32
+        codes = np.arange(self.top + 1, dtype=f)
+        values = codes * (f(t_max) - f(-t_max)) / f(self.top) + f(-t_max)
+        self.table = array("d", values.astype(np.float64).tobytes())
+        value: Callable[[int], float] = self.table.__getitem__
         self.value = value
         self.floor = max(abs(value(self.zero_lo)), value(self.zero_hi))
-
-    def decode_code(self, x: int) -> float:
-        return uint_to_float(x, -self.t_max, self.t_max, self.bits)
 
     def code(self, tau: float) -> int:
         """The code sent for torque ``tau`` (N m): never larger in magnitude than ``tau``

@@ -135,7 +135,7 @@ class Codec:
         self.model = model
         self.field = TorqueField(model.t_max, 12, "MIT command")
         #: every torque code's value as the firmware decodes it
-        self.torques: list[float] = self.field.table or []
+        self.torques = self.field.table
         self.zero_hi = self.field.zero_hi  # smallest positive torque code
         self.zero_lo = self.field.zero_lo  # smallest-magnitude negative one
         self.torque_floor = self.field.floor
