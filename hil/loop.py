@@ -26,6 +26,8 @@ from .drives.base import JointIO
 from .record import LoopState, RecordLayout, RecordRing
 from .safety import FaultReason, Safety
 
+_NAN = float("nan")  # a joint whose drive does not measure a feedback field
+
 EventSink = Callable[[float, str, str, str], None]
 
 
@@ -104,7 +106,12 @@ class ControlLoop:
         self.torque_bounds = list(torque_bounds)
         self.ring = ring
         self._on_event = on_event
-        self.layout = RecordLayout(controller.n, controller.p, controller.state_layout())
+        # the ring's layout, when there is one, says which feedback fields are recorded
+        self.layout = (
+            ring.layout
+            if ring is not None
+            else RecordLayout(controller.n, controller.p, controller.state_layout())
+        )
         self._off = self.layout.offsets
         # (offset in a row, the controller's list, width) of each declared state field
         self._state_slots = tuple(
@@ -204,6 +211,11 @@ class ControlLoop:
             o += base
             for j in range(width):
                 d[o + j] = values[j]
+        for name in self.layout.feedback:
+            o = base + off[name][0]
+            fb = getattr(self.io, name)
+            for i in range(n):
+                d[o + i] = fb[i] if fb is not None else _NAN
         d[base + off["lateness_us"][0]] = lateness_us
         d[base + off["compute_us"][0]] = compute_us
         d[base + off["rx_wait_us"][0]] = rx_us

@@ -78,6 +78,9 @@ class DriveProfile:
     #: Cross-checks of the group's table against the run (e.g. its torque range covers
     #: ``tau_max``); raises :class:`ConfigError`. Run at load, so by ``hil check`` too.
     check: Callable[[DriveContext], None] | None = None
+    #: The feedback beyond position the group's ``JointIO`` fills (of ``dq``,
+    #: ``tau_meas``, ``temp_c``): recorded as optional ``/joint_state`` fields.
+    measures: Callable[[DriveContext], Sequence[str]] | None = None
 
     def sim_factory(self) -> Callable[..., Any]:
         if self.sim_node is None:
@@ -184,8 +187,7 @@ class Registry(Generic[T]):
             obj: T = eps[0].load()
         except Exception as exc:  # a broken third-party package: name it, do not crash
             raise ConfigError(
-                f"{self.what} {name!r} ({eps[0].value}) failed to load: "
-                f"{type(exc).__name__}: {exc}"
+                f"{self.what} {name!r} ({eps[0].value}) failed to load: {type(exc).__name__}: {exc}"
             ) from None
         self._loaded[name] = obj
         return obj

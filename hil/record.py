@@ -47,6 +47,9 @@ class RecordLayout:
     p: int
     #: The controller's declared state (``Controller.state_layout()``): (name, width) pairs.
     state: tuple[tuple[str, int], ...] = ()
+    #: Feedback beyond position the drives measure (of :data:`FEEDBACK_FIELDS`, in that
+    #: order), each ``n`` wide; NaN for a joint whose profile does not measure it.
+    feedback: tuple[str, ...] = ()
 
     def fields(self) -> list[tuple[str, int]]:
         """``stamp_s``/``stamp_ns``: the host's wall clock when the cycle's SYNC was sent,
@@ -54,7 +57,8 @@ class RecordLayout:
         n = self.n
         return [
             ("t", 1), ("cycle", 1), ("stamp_s", 1), ("stamp_ns", 1), ("q", n), ("q_d", n),
-            ("u", n), ("tau", n), ("clamped", n), ("margin", n), *self.state, ("lateness_us", 1),
+            ("u", n), ("tau", n), ("clamped", n), ("margin", n), *self.state,
+            *((name, n) for name in self.feedback), ("lateness_us", 1),
             ("compute_us", 1), ("rx_wait_us", 1), ("missed", 1), ("stale", 1), ("state", 1),
         ]  # fmt: skip
 
@@ -80,6 +84,10 @@ class RecordLayout:
                 d[name] = [float(v) for v in row[off : off + w]]
         return d
 
+
+#: Optional per-joint feedback (``JointIO``'s names): joint velocity (rad/s), measured
+#: torque (N m), drive temperature (°C).
+FEEDBACK_FIELDS = ("dq", "tau_meas", "temp_c")
 
 SCALAR_FIELDS = frozenset(
     {

@@ -49,6 +49,17 @@ def make_io(cfg: RunConfig, buses: Sequence[Any]) -> JointIO:
     return CompositeIO(members, cfg.robot.n, cfg.transmissions())
 
 
+def feedback_fields(cfg: RunConfig) -> tuple[str, ...]:
+    """The feedback fields some drive group of the run measures (the record's optional ones)."""
+    from .record import FEEDBACK_FIELDS
+
+    got: set[str] = set()
+    for prof, ctx in cfg.contexts():
+        if prof.measures is not None:
+            got.update(prof.measures(ctx))
+    return tuple(f for f in FEEDBACK_FIELDS if f in got)
+
+
 def run_meta(cfg: RunConfig, start_ns: int, inline: bool = False) -> dict[str, Any]:
     """What the log records of the run; ``inline``: the drives are served on ``hil_inproc``
     (:func:`run`), which the recorded config then says instead of the configured bus."""
@@ -248,7 +259,7 @@ def run(
                 raise ConfigError(f"{f}: cannot read for the log: {exc.strerror}") from None
         start_ns = time.time_ns()
         telemetry = TelemetryProcess(
-            RecordLayout(model.n, model.p, controller.state_layout()),
+            RecordLayout(model.n, model.p, controller.state_layout(), feedback_fields(cfg)),
             cfg.log,
             cfg.telemetry,
             run_meta(cfg, start_ns, inline=with_sim and cfg.run.inline_sim),
@@ -268,9 +279,7 @@ def run(
         # integrates over wall-clock time with each torque held from its arrival.
         inline = with_sim and cfg.run.inline_sim
         bus_cfgs = [
-            dataclasses.replace(cfg.bus_of(g), interface="hil_inproc")
-            if inline
-            else cfg.bus_of(g)
+            dataclasses.replace(cfg.bus_of(g), interface="hil_inproc") if inline else cfg.bus_of(g)
             for g in cfg.groups
         ]
         host_buses = [faults.wrap("host", open_bus(b)) for b in bus_cfgs]

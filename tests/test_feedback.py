@@ -38,3 +38,69 @@ def test_power_is_the_same_on_both_sides():
     tau_m, v_m = 2.0, 30.0
     p_joint = tr.joint_torque_measured(0, tau_m) * tr.joint_velocity(0, v_m)
     assert math.isclose(p_joint, tau_m * v_m)
+
+
+# --------------------------------------------------------------------------- the record
+
+
+def _logged_run(tmp_path, config, **overrides):
+    from can_helpers import rig_config
+
+    from hil.rig import run
+    from hil.telemetry.mcap_io import read_log
+
+    out = tmp_path / "run.mcap"
+    cfg = rig_config(config, log={"enabled": True, "path": str(out)}, **overrides)
+    rep = run(cfg, with_sim=True, quiet=True)
+    return rep, read_log(out)
+
+
+def test_joint_state_carries_the_measured_feedback(tmp_path):
+    """A Robstride run records velocity, torque and temperature in /joint_state (the
+    log's schema says so); the joint velocity follows the recorded positions."""
+    rep, log = _logged_run(tmp_path, "config/sim_robstride.toml", run={"duration_s": 0.5})
+    assert not rep.stats.fault
+    msgs = log.messages("/joint_state")
+    assert len(msgs) == 200
+    for m in msgs[1:]:
+        assert len(m["dq"]) == len(m["tau_meas"]) == len(m["temp_c"]) == 2
+        assert m["temp_c"] == [30.0, 30.0]
+    # each cycle's dq and q come from the same feedback frame: the mean velocity over a
+    # stretch equals the position change over it (to the position field's resolution)
+    k0, k1 = 40, 120
+    dt = (k1 - k0) * 0.0025
+    for j in range(2):
+        mean_dq = sum(m["dq"][j] for m in msgs[k0:k1]) / (k1 - k0)
+        dq_pos = (msgs[k1]["q"][j] - msgs[k0]["q"][j]) / dt
+        assert abs(mean_dq - dq_pos) < 0.05 * abs(dq_pos) + 0.01
+
+
+def test_joint_state_keeps_its_contract_without_feedback(tmp_path):
+    """The default protocol measures none of it: /joint_state is what it always was."""
+    _, log = _logged_run(tmp_path, "config/demo.toml", run={"duration_s": 0.1})
+    m = log.messages("/joint_state")[-1]
+    assert set(m) == {"t", "cycle", "q", "q_d", "q_err"}
+
+
+def test_the_monitor_shows_the_feedback_it_is_given():
+    from hil.telemetry.monitor import MonitorView, render
+
+    view = MonitorView("r")
+    state = {"t": 1.0, "cycle": 400, "q": [0.1, 0.2], "q_d": [0.0, 0.0], "q_err": [0.1, 0.2]}
+    view.latest = {"state": state | {"dq": [1.0, None], "temp_c": [41.5, None]}}
+    plain = render(view, colour=False)
+    assert "dq [deg/s]" in plain and "temp [°C]" in plain and "tau_m" not in plain
+    assert "+57.3" in plain and "41.5" in plain  # 1 rad/s in deg/s
+    view.latest = {"state": state}
+    assert "temp" not in render(view, colour=False)
+
+
+def test_two_profiles_fill_what_each_measures(tmp_path):
+    """ODrive (velocity only) on joint 1, a CubeMars MIT motor on joint 2 (velocity,
+    torque, temperature): the ODrive's joint has null torque and temperature in the log."""
+    rep, log = _logged_run(tmp_path, "config/sim_two_buses.toml", run={"duration_s": 0.2})
+    assert not rep.stats.fault
+    m = log.messages("/joint_state")[-1]
+    assert m["temp_c"][0] is None and m["temp_c"][1] == 30.0
+    assert m["tau_meas"][0] is None and isinstance(m["tau_meas"][1], float)
+    assert all(isinstance(v, float) for v in m["dq"])

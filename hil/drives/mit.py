@@ -272,6 +272,11 @@ def check(ctx: DriveContext) -> None:
             )
 
 
+def measures(ctx: DriveContext) -> tuple[str, ...]:
+    """Velocity and torque in every reply; the temperature in CubeMars' 8-byte one."""
+    return ("dq", "tau_meas", "temp_c") if ctx.section.reply_bytes == 8 else ("dq", "tau_meas")
+
+
 PROFILE = DriveProfile(
     "mit",
     "mit",
@@ -281,4 +286,5 @@ PROFILE = DriveProfile(
     "MIT mini-cheetah protocol (T-Motor AK, CubeMars): torque-only, request/response",
     frames,
     check,
+    measures=measures,
 )

@@ -236,6 +236,11 @@ def frames(ctx: DriveContext) -> list[FrameSpec]:
     ]
 
 
+def measures(ctx: DriveContext) -> tuple[str, ...]:
+    """The encoder estimates' velocity (torque and temperature are not polled)."""
+    return ("dq",)
+
+
 PROFILE = DriveProfile(
     "odrive",
     "odrive",
@@ -244,4 +249,5 @@ PROFILE = DriveProfile(
     "firmware_sim.odrive_node:make_node",
     "ODrive CANSimple (S1/Pro, firmware 0.6): torque control, estimates polled by RTR",
     frames,
+    measures=measures,
 )

@@ -267,6 +267,10 @@ def check(ctx: DriveContext) -> None:
             )
 
 
+def measures(ctx: DriveContext) -> tuple[str, ...]:
+    return ("dq", "tau_meas", "temp_c")
+
+
 PROFILE = DriveProfile(
     "robstride",
     "robstride",
@@ -276,4 +280,5 @@ PROFILE = DriveProfile(
     "Robstride RS01-RS04 private protocol (29-bit ids): torque-only, request/response",
     frames,
     check,
+    measures=measures,
 )

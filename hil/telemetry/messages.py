@@ -89,9 +89,13 @@ _INSTANTS = {
 
 def topic_fields(topic: str, layout: RecordLayout | None = None) -> dict[str, dict[str, Any]]:
     """Field names and JSON types of ``topic``; ``/estimator`` follows the controller's
-    declared state (``layout.state``), SP-SDc-ga's by default."""
-    if topic != ESTIMATOR or layout is None:
+    declared state (``layout.state``), SP-SDc-ga's by default; ``/joint_state`` adds the
+    feedback the drives measure (``layout.feedback``: ``dq`` rad/s, ``tau_meas`` N m,
+    ``temp_c`` °C; null for a joint whose drive does not measure it)."""
+    if layout is None or topic not in (ESTIMATOR, JOINT_STATE):
         return FIELDS[topic]
+    if topic == JOINT_STATE:
+        return FIELDS[topic] | {name: _NUMS for name in layout.feedback}
     return {"t": _NUM, "cycle": _INT} | {name: _NUMS for name, _ in layout.state}
 
 
@@ -197,14 +201,19 @@ class RowEncoder:
             k: slice(off, off + w) for k, (off, w) in offsets.items() if k not in SCALAR_FIELDS
         }
         self.state = tuple((name, self.vector[name]) for name, _ in layout.state)
+        self.feedback = tuple((name, self.vector[name]) for name in layout.feedback)
 
     def messages(self, v: list[float], dropped: int) -> list[dict[str, Any]]:
         s, a = self.scalar, self.vector
         t = v[s["t"]]
         cycle = int(v[s["cycle"]])
         q, q_d = v[a["q"]], v[a["q_d"]]
+        q_err = [x - y for x, y in zip(q, q_d)]
+        joint = {"t": t, "cycle": cycle, "q": q, "q_d": q_d, "q_err": q_err}
+        for name, sl in self.feedback:
+            joint[name] = v[sl]
         return [
-            {"t": t, "cycle": cycle, "q": q, "q_d": q_d, "q_err": [x - y for x, y in zip(q, q_d)]},
+            joint,
             {
                 "t": t,
                 "cycle": cycle,

@@ -177,6 +177,14 @@ def _stats(d: dict[str, Any] | None) -> str:
     return f"{d['p50']:.0f} / {d['p99']:.0f} / {d['max']:.0f} us"
 
 
+_FEEDBACK_COLUMNS = (("dq", "dq [deg/s]"), ("tau_meas", "tau_m [N m]"), ("temp_c", "temp [°C]"))
+_FEEDBACK_FORMAT = {
+    "dq": lambda v: f"{math.degrees(v):+.1f}",
+    "tau_meas": lambda v: f"{v:+.2f}",
+    "temp_c": lambda v: f"{v:.1f}",
+}
+
+
 def render(view: MonitorView, colour: bool) -> str:
     """The view as text (ANSI colours when ``colour``); pure, so it can be tested."""
     with view.lock:
@@ -197,9 +205,11 @@ def render(view: MonitorView, colour: bool) -> str:
         return "\n".join(lines)
     ctl = latest.get("control", {})
     bounds = status.get("torque_bounds") or []
+    # the feedback the drives measure, where the run records it (optional /joint_state fields)
+    extra = [(k, h) for k, h in _FEEDBACK_COLUMNS if k in st]
     lines.append(
         f"{'joint':>5} {'q [deg]':>10} {'q_d [deg]':>10} {'err [deg]':>10} "
-        f"{'u [N m]':>10} {'tau [N m]':>10} {'bound':>8}"
+        f"{'u [N m]':>10} {'tau [N m]':>10} {'bound':>8}" + "".join(f" {h:>11}" for _, h in extra)
     )
     for i in range(len(st.get("q", ctl.get("u", [])))):
         cells = [f"{i + 1:>5}"]
@@ -218,6 +228,9 @@ def render(view: MonitorView, colour: bool) -> str:
                 torque = _paint(torque, _YELLOW, colour)
         cells.append(torque)
         cells.append(f"{'-' if bound is None else f'{bound:g}':>8}")
+        for key, _ in extra:
+            v = st[key][i] if i < len(st[key]) else None
+            cells.append(f"{'-' if v is None else _FEEDBACK_FORMAT[key](v):>11}")
         lines.append(" ".join(cells))
     est = latest.get("estimator", {})
     lines += [
