@@ -22,7 +22,7 @@ from .config import (
     ConfigError,
     load_experiment,
 )
-from .errors import HilError, LogError
+from .errors import CalibrationError, HilError, LogError
 from .templates import resolve, shipped
 
 if TYPE_CHECKING:
@@ -358,6 +358,49 @@ def cmd_reset(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from .bus import open_bus
+    from .calibrate import measure, write
+    from .runconfig import load_run_config
+
+    cfg = _run_config(args)
+    if args.out is not None and args.out.suffix != ".toml":
+        raise ConfigError(f"--out {args.out}: give a .toml file")
+
+    def ask(text: str) -> None:
+        try:
+            input(text + " ")
+        except EOFError:
+            raise CalibrationError(
+                "stdin closed before the answer: run it at a terminal, or --zero-from-current"
+            ) from None
+
+    buses = [open_bus(cfg.bus_of(g)) for g in cfg.groups]
+    nodes: list[Any] = []
+    try:
+        if args.sim:  # the config's simulated drives in this process, on their own handles
+            from .plugins import load_simulator
+
+            sim_buses = [open_bus(cfg.bus_of(g)) for g in cfg.groups]
+            buses += sim_buses
+            nodes = load_simulator().make_nodes(cfg, sim_buses, lockstep=True)
+            for node in nodes:
+                threading.Thread(target=node.run, name="firmware-sim", daemon=True).start()
+        cal = measure(cfg, buses[: len(cfg.groups)], None if args.zero_from_current else ask)
+    finally:
+        for node in nodes:
+            node.stop()
+        for b in buses:
+            b.shutdown()
+    target, backup = write(cfg.path, args.out, cal.transmission)
+    load_run_config(target)  # what was written loads as a run config
+    tc = cal.transmission
+    for j, (d, o, m) in enumerate(zip(tc.direction, tc.offset_deg, cal.zero_motor)):
+        print(f"joint {j + 1}: direction {d:+d}, offset_deg {o:.4f} (motor reads {m:+.5f} rad)")
+    print(f"wrote [transmission] to {target}" + (f" (backup {backup})" if backup else ""))
+    return 0
+
+
 _CONFIG_HELP = "a TOML file, or the name of a shipped config (demo.toml; see hil init)"
 
 
@@ -537,6 +580,27 @@ def build_parser() -> argparse.ArgumentParser:
     add_dbc_parser(sub)
     add_replay_parser(sub)
     add_monitor_parser(sub)
+
+    p = sub.add_parser(
+        "calibrate",
+        help="measure each joint's zero and direction, torque off; write [transmission]",
+    )
+    p.add_argument("--config", type=Path, required=True, help=f"run config: {_CONFIG_HELP}")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="write the config with the new [transmission] here (default: in place, FILE.bak)",
+    )
+    p.add_argument(
+        "--zero-from-current",
+        action="store_true",
+        help="no prompts: the present pose is every joint's zero, directions as configured",
+    )
+    p.add_argument(
+        "--sim", action="store_true", help="against the config's simulated drives, in-process"
+    )
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("reset", help="clear the drives' latched faults")
     p.add_argument("--config", type=Path, required=True, help=f"run config: {_CONFIG_HELP}")

@@ -50,3 +50,7 @@ class LogError(HilError, OSError):
     """A log cannot be written or read."""
 
     exit_code = 6
+
+
+class CalibrationError(StartupError):
+    """``hil calibrate`` could not measure a joint (it did not move, or no position came)."""

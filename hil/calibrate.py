@@ -1,0 +1,192 @@
+"""``hil calibrate``: each joint's zero and direction, measured with the torque off.
+
+The drives are started as for a dry run and never enabled (``JointIO.startup(enable=
+False)``): what each profile sends to read its encoders is all that goes out (SYNCs for
+the SYNC profiles, stop frames for Robstride, zero commands that rest mode ignores for
+MIT, RTRs for ODrive); no profile sends a torque a drive obeys. The readings are the
+drives' own (motor side, before the transmission), so a wrong ``[transmission]`` cannot
+bias them. Per joint:
+
+1. the operator moves the joint to its zero pose: the motor reads ``m0``;
+2. then a few degrees in the joint's positive direction: the motor reads ``m1``;
+   ``direction = sign(m1 − m0)`` (a move under :data:`MIN_MOVE_DEG` of joint angle is
+   refused), and ``offset_deg = −direction · m0 / ratio`` so that ``q_j(m0) = 0``.
+
+``--zero-from-current`` takes the present pose as every joint's zero and keeps the
+configured directions (no prompts: tests, or an arm held in a zero fixture). The ratio,
+torque constant and wrap stay as configured: they are the hardware's, not measured here.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .errors import CalibrationError, ConfigError
+from .runconfig import RunConfig
+from .transmission import Transmission, TransmissionConfig
+
+#: The least joint motion (degrees) a direction is read from.
+MIN_MOVE_DEG = 1.0
+
+
+@dataclass(frozen=True)
+class Calibration:
+    transmission: TransmissionConfig
+    zero_motor: tuple[float, ...]  # each motor's reading at its joint's zero (rad)
+
+
+class _Drives:
+    """The rig's drive groups, started with the torque off, read cycle by cycle."""
+
+    def __init__(self, cfg: RunConfig, buses: Sequence[Any]) -> None:
+        self.cfg = cfg
+        self.members = [
+            (prof.make_io(ctx, bus), ctx.joints) for (prof, ctx), bus in zip(cfg.contexts(), buses)
+        ]
+        self.cycle = 0
+
+    def start(self) -> None:
+        for io, _ in self.members:
+            io.startup(self.cfg.run.startup_timeout_s, enable=False)
+
+    def read(self) -> list[float]:
+        """Every motor's position, fresh from this cycle (motor side, rig joint order)."""
+        self.cycle += 1
+        out = [math.nan] * self.cfg.robot.n
+        timeout = max(0.2, 20 * self.cfg.run.period_s)
+        for io, joints in self.members:
+            io.begin_cycle(self.cycle)
+            if not io.collect(self.cycle, timeout):
+                raise CalibrationError(
+                    f"no position within {timeout:g} s from {io.missing_joints()}"
+                )
+            for i, j in enumerate(joints):
+                out[j] = io.q[i]
+        return out
+
+    def stop(self) -> None:
+        for io, _ in self.members:
+            io.disable(self.cfg.run.startup_timeout_s)
+
+
+def measure(
+    cfg: RunConfig,
+    buses: Sequence[Any],
+    prompt: Callable[[str], object] | None,
+) -> Calibration:
+    """Zero and direction of every joint; ``prompt`` None: the present pose is the zero."""
+    n = cfg.robot.n
+    tc = cfg.transmission
+    tr = Transmission(tc, n)
+    drives = _Drives(cfg, buses)
+    drives.start()
+    try:
+        drives.read()  # the start-up's answers settle; this one is a cycle's own
+        if prompt is None:
+            zero = drives.read()
+            direction = [int(d) for d in tr.direction]
+        else:
+            zero, direction = [0.0] * n, [1] * n
+            for j in range(n):
+                prompt(f"move joint {j + 1} to its zero pose, press Enter")
+                zero[j] = drives.read()[j]
+                prompt(f"move joint {j + 1} a few degrees in its positive direction, press Enter")
+                moved = drives.read()[j] - zero[j]
+                w = tr.wrap[j]
+                if w:  # the shorter way round a wrapping reading
+                    moved = (moved + w) % (2 * w) - w
+                joint_deg = math.degrees(abs(moved) / tr.ratio[j])
+                if joint_deg < MIN_MOVE_DEG:
+                    raise CalibrationError(
+                        f"joint {j + 1} moved {joint_deg:.2f} deg, under {MIN_MOVE_DEG:g} deg: "
+                        "its direction cannot be read (move it further, or check its motor id)"
+                    )
+                direction[j] = 1 if moved > 0 else -1
+    finally:
+        drives.stop()
+    offsets = tuple(
+        round(math.degrees(-d * m / r), 6) for d, m, r in zip(direction, zero, tr.ratio)
+    )
+    return Calibration(
+        TransmissionConfig(
+            ratio=tuple(tr.ratio),
+            direction=tuple(direction),
+            offset_deg=offsets,
+            torque_constant=tc.torque_constant,
+            motor_wrap_rad=tc.motor_wrap_rad,
+        ),
+        tuple(zero),
+    )
+
+
+# --------------------------------------------------------------------------- the TOML
+
+
+def transmission_table(tc: TransmissionConfig) -> str:
+    def vec(v: Sequence[float]) -> str:
+        return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+
+    lines = [
+        "[transmission]",
+        "# written by hil calibrate: direction and offset_deg measured, the rest as configured",
+        f"ratio = {vec(tc.ratio)}",
+        "direction = [" + ", ".join(str(int(d)) for d in tc.direction) + "]",
+        f"offset_deg = {vec(tc.offset_deg)}",
+    ]
+    if tc.torque_constant:
+        lines.append(f"torque_constant = {vec(tc.torque_constant)}")
+    if tc.motor_wrap_rad:
+        lines.append(f"motor_wrap_rad = {vec(tc.motor_wrap_rad)}")
+    return "\n".join(lines) + "\n"
+
+
+_HEADER = re.compile(r"^\s*\[\s*transmission\s*\]\s*(#.*)?$")
+_ANY_HEADER = re.compile(r"^\s*\[")
+
+
+def with_transmission(text: str, tc: TransmissionConfig) -> str:
+    """``text`` (a run config) with its ``[transmission]`` table replaced (or added at the
+    end); everything else, comments included, as it was."""
+    lines = text.splitlines(keepends=True)
+    start = next((i for i, line in enumerate(lines) if _HEADER.match(line)), None)
+    table = transmission_table(tc)
+    if start is None:
+        body = "".join(lines)
+        return body + ("" if body.endswith("\n") or not body else "\n") + "\n" + table
+    end = next((i for i in range(start + 1, len(lines)) if _ANY_HEADER.match(lines[i])), len(lines))
+    tail = lines[end:]
+    return "".join(lines[:start]) + table + ("\n" if tail else "") + "".join(tail)
+
+
+def write(cfg_path: Path, out: Path | None, tc: TransmissionConfig) -> tuple[Path, Path | None]:
+    """Write the new table: to ``out`` (a new file), or in place with ``FILE.bak`` beside
+    it (the previous backup replaced). Returns (written, backup)."""
+    from .templates import config_dir
+
+    try:
+        text = cfg_path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{cfg_path}: cannot read: {exc.strerror}") from None
+    new = with_transmission(text, tc)
+    backup = None
+    target = out
+    if target is None:
+        if cfg_path.resolve().parent == config_dir().resolve():
+            raise ConfigError(
+                f"{cfg_path} is a shipped config: give --out FILE (or copy it with hil init)"
+            )
+        target = cfg_path
+        backup = cfg_path.with_name(cfg_path.name + ".bak")
+    try:
+        if backup is not None:
+            shutil.copyfile(cfg_path, backup)
+        target.write_text(new)
+    except OSError as exc:
+        raise ConfigError(f"{target}: cannot write: {exc.strerror}") from None
+    return target, backup
