@@ -36,7 +36,8 @@ from hil.errors import ProtocolError
 from hil.plugins import DriveContext
 from hil.protocols.mit import MODELS, SPECIAL, Codec, Command, MitConfig, Reply
 
-from .bus_node import BusNode, TimeMode
+from .bus_node import TimeMode
+from .commanded import CommandedNode
 
 _ZERO_CMD = Command(0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -76,7 +77,7 @@ class Motor:
         return lim if t > lim else (-lim if t < -lim else t)
 
 
-class MitNode(BusNode):
+class MitNode(CommandedNode):
     def __init__(
         self,
         bus: can.BusABC,
@@ -111,19 +112,8 @@ class MitNode(BusNode):
         for i, m in enumerate(self.motors):
             self.plant.apply_joint(i, m.torque(q[i] - m.zero, dq[i]))
 
-    def _advance_realtime(self) -> None:
-        """Integrate to now; a motor whose CAN timeout falls before now is cut there."""
-        now = self.now()
-        while True:
-            live = [m for m in self.motors if m.motor_mode and not m.timed_out]
-            deadline = min((m.last_rx + self.timeout_s for m in live), default=now)
-            self._integrate_to(min(now, deadline))
-            if deadline >= now:
-                return
-            for m in live:
-                if m.last_rx + self.timeout_s <= deadline:
-                    self._time_out(m)
-            self._apply()
+    def _armed(self, m: Motor) -> bool:
+        return m.motor_mode and not m.timed_out
 
     def _time_out(self, m: Motor) -> None:
         m.timed_out = True
@@ -131,10 +121,6 @@ class MitNode(BusNode):
         self.counters.timeouts += 1
 
     # ------------------------------------------------------------------ frames
-    def boot(self) -> None:
-        for m in self.motors:
-            m.last_rx = self.now()
-
     def inject_fault(self, joint: int, code: int = 1) -> None:
         """A motor-internal fault (CubeMars error ``code``): rest mode, torque off; 0: the
         condition is gone."""
@@ -191,21 +177,6 @@ class MitNode(BusNode):
             self.bus.send(self._reply, timeout=0.01)
         except can.CanError:
             self.counters.send_errors += 1
-
-    def timers(self, wall: float, received: bool) -> None:
-        if received:
-            self._wall_last_rx = wall
-        elif self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s:
-            # The host vanished: lockstep time stands still, wall time does not.
-            for m in self.motors:
-                if m.motor_mode and not m.timed_out:
-                    self._time_out(m)
-            self._apply()
-        if self.mode is TimeMode.REALTIME and not received:
-            self._advance_realtime()
-
-    def poll_s(self) -> float:
-        return min(0.05, self.timeout_s / 4)
 
 
 def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) -> MitNode:

@@ -54,7 +54,8 @@ from hil.protocols.robstride import (
     split_id,
 )
 
-from .bus_node import BusNode, TimeMode
+from .bus_node import TimeMode
+from .commanded import CommandedNode
 
 _ZERO_CMD = Command(0.0, 0.0, 0.0, 0.0, 0.0)
 #: The fault word bit of a type-21 frame for each feedback fault bit it stands for.
@@ -96,7 +97,7 @@ class Motor:
         return lim if t > lim else (-lim if t < -lim else t)
 
 
-class RobstrideNode(BusNode):
+class RobstrideNode(CommandedNode):
     def __init__(
         self,
         bus: can.BusABC,
@@ -128,18 +129,8 @@ class RobstrideNode(BusNode):
         for i, m in enumerate(self.motors):
             self.plant.apply_joint(i, m.torque(q[i] - m.zero, dq[i]))
 
-    def _advance_realtime(self) -> None:
-        now = self.now()
-        while True:
-            live = [m for m in self.motors if m.mode == MODE_RUN and not m.timed_out]
-            deadline = min((m.last_rx + self.timeout_s for m in live), default=now)
-            self._integrate_to(min(now, deadline))
-            if deadline >= now:
-                return
-            for m in live:
-                if m.last_rx + self.timeout_s <= deadline:
-                    self._time_out(m)
-            self._apply()
+    def _armed(self, m: Motor) -> bool:
+        return m.mode == MODE_RUN and not m.timed_out
 
     def _time_out(self, m: Motor) -> None:
         m.timed_out = True
@@ -169,10 +160,6 @@ class RobstrideNode(BusNode):
             self.inject_fault(joint, FAULT_OVER_TEMPERATURE)
 
     # ------------------------------------------------------------------ frames
-    def boot(self) -> None:
-        for m in self.motors:
-            m.last_rx = self.now()
-
     def handle(self, msg: can.Message) -> None:
         if msg.is_error_frame or not msg.is_extended_id:
             self.counters.foreign_frames += 1
@@ -247,20 +234,6 @@ class RobstrideNode(BusNode):
             self.bus.send(self._out, timeout=0.01)
         except can.CanError:
             self.counters.send_errors += 1
-
-    def timers(self, wall: float, received: bool) -> None:
-        if received:
-            self._wall_last_rx = wall
-        elif self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s:
-            for m in self.motors:  # the host vanished: lockstep time stands still, wall does not
-                if m.mode == MODE_RUN and not m.timed_out:
-                    self._time_out(m)
-            self._apply()
-        if self.mode is TimeMode.REALTIME and not received:
-            self._advance_realtime()
-
-    def poll_s(self) -> float:
-        return min(0.05, self.timeout_s / 4)
 
 
 def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) -> RobstrideNode:

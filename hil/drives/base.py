@@ -14,13 +14,18 @@ from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 
 from ..config import Vec
 from ..errors import BusError, ConfigError
+from ..protocols.fixedpoint import TorqueField
 from ..protocols.state import DriveState
 from ..safety import FaultReason
+
+if TYPE_CHECKING:
+    from ..plugins import DriveContext
 
 
 @dataclass(frozen=True)
@@ -254,4 +259,23 @@ def check_torque_range(
             raise ConfigError(
                 f"{path}: {name}: one unit is more than safety.tau_max[{i}] = {tm:g} N m, "
                 "so every torque would go out as 0"
+            )
+
+
+def check_motor_torque(
+    ctx: DriveContext, fields: Sequence[TorqueField], models: Sequence[str]
+) -> None:
+    """``tau_max`` (motor units) within each motor's torque field ``±t_max``, and above ten
+    of its steps nearest zero (a request/response motor's fixed-point torque field)."""
+    for i, (tm, f, model) in enumerate(zip(ctx.tau_max, fields, models)):
+        j, node = ctx.joints[i], ctx.section.node_ids[i]
+        if tm > f.t_max:
+            raise ConfigError(
+                f"{ctx.cfg.path}: safety.tau_max[{j}] is {tm:.4g} N m at motor {node}, "
+                f"beyond the {model}'s ±{f.t_max:g} N m (lower tau_max or gear it)"
+            )
+        if tm < 10 * f.floor:
+            raise ConfigError(
+                f"{ctx.cfg.path}: safety.tau_max[{j}] is {tm:.4g} N m at motor {node}, under "
+                f"ten steps of the {model}'s {f.bits}-bit torque field ({f.floor:.3g} N m each)"
             )

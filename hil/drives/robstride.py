@@ -25,7 +25,7 @@ from dataclasses import replace
 import can
 
 from ..budget import FrameSpec
-from ..errors import ConfigError, ProtocolError, StartupError
+from ..errors import ProtocolError, StartupError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.robstride import (
     CONTROL,
@@ -47,6 +47,7 @@ from ..protocols.robstride import (
     split_id,
 )
 from ..protocols.state import DriveState
+from .base import check_motor_torque
 from .polled import PolledIO
 
 _HOST_KINDS = frozenset({CONTROL, ENABLE, STOP, SET_ZERO, 7, 17, 18})  # frames only a host sends
@@ -249,22 +250,9 @@ def frames(ctx: DriveContext) -> list[FrameSpec]:
 
 
 def check(ctx: DriveContext) -> None:
-    """``tau_max`` (motor units) within each model's torque range and above ten steps of
-    its 16-bit field."""
-    cfg: RobstrideConfig = ctx.section
-    for i, (tm, model) in enumerate(zip(ctx.tau_max, cfg.models)):
-        codec = Codec(MODELS[model])
-        j = ctx.joints[i]
-        if tm > codec.model.t_max:
-            raise ConfigError(
-                f"{ctx.cfg.path}: safety.tau_max[{j}] is {tm:.4g} N m at motor {cfg.node_ids[i]}"
-                f", beyond the {model}'s ±{codec.model.t_max:g} N m (lower tau_max or gear it)"
-            )
-        if tm < 10 * codec.torque_floor:
-            raise ConfigError(
-                f"{ctx.cfg.path}: safety.tau_max[{j}] is {tm:.4g} N m at motor "
-                f"{cfg.node_ids[i]}, under ten steps of the {model}'s 16-bit torque field"
-            )
+    """``tau_max`` within each model's torque range and above ten steps of its field."""
+    models = ctx.section.models
+    check_motor_torque(ctx, [Codec(MODELS[m]).field for m in models], models)
 
 
 def measures(ctx: DriveContext) -> tuple[str, ...]:
