@@ -37,7 +37,7 @@ from hil.plugins import DriveContext
 from hil.protocols.mit import MODELS, SPECIAL, Codec, Command, MitConfig, Reply
 
 from .bus_node import TimeMode
-from .commanded import CommandedNode
+from .commanded import CommandedNode, impedance
 
 _ZERO_CMD = Command(0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -72,9 +72,7 @@ class Motor:
         if not self.motor_mode:
             return 0.0
         c = self.cmd
-        t = c.kp * (c.p - p) + c.kd * (c.v - v) + c.t_ff
-        lim = self.limit
-        return lim if t > lim else (-lim if t < -lim else t)
+        return impedance(c.kp, c.p, p, c.kd, c.v, v, c.t_ff, self.limit)
 
 
 class MitNode(CommandedNode):

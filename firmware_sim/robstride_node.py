@@ -55,7 +55,7 @@ from hil.protocols.robstride import (
 )
 
 from .bus_node import TimeMode
-from .commanded import CommandedNode
+from .commanded import CommandedNode, impedance
 
 _ZERO_CMD = Command(0.0, 0.0, 0.0, 0.0, 0.0)
 #: The fault word bit of a type-21 frame for each feedback fault bit it stands for.
@@ -92,9 +92,7 @@ class Motor:
         if self.mode != MODE_RUN:
             return 0.0
         c = self.cmd
-        t = c.kp * (c.p - p) + c.kd * (c.v - v) + c.t
-        lim = self.limit
-        return lim if t > lim else (-lim if t < -lim else t)
+        return impedance(c.kp, c.p, p, c.kd, c.v, v, c.t, self.limit)
 
 
 class RobstrideNode(CommandedNode):

@@ -210,14 +210,7 @@ class MitIO(PolledIO):
             self.enable(timeout_s)
 
     def enable(self, timeout_s: float) -> None:
-        ok = self._exchange(ENTER_MOTOR_MODE, timeout_s)
-        if (
-            not ok
-            or self.drive_fault is not None
-            or any(s is not DriveState.ENABLED for s in self.drive_state)
-        ):
-            why = self.drive_fault.text if self.drive_fault else self._states()
-            raise StartupError(f"motors did not enter motor mode: {why}")
+        self.require_enabled(self._exchange(ENTER_MOTOR_MODE, timeout_s), "motor mode")
 
     def disable(self, timeout_s: float) -> None:
         self._exchange(EXIT_MOTOR_MODE, timeout_s)

@@ -15,6 +15,8 @@ from collections.abc import Sequence
 
 import can
 
+from ..errors import StartupError
+from ..protocols.state import DriveState
 from .base import JointIO
 
 
@@ -29,6 +31,20 @@ class PolledIO(JointIO):
     @abstractmethod
     def poll(self) -> None:
         """Ask every drive for a reading without changing what it does."""
+
+    @abstractmethod
+    def _states(self) -> str:
+        """Each drive's state as start-up errors name it."""
+
+    def require_enabled(self, answered: bool, what: str) -> None:
+        """After an enable exchange: every drive answered, ENABLED, none in fault."""
+        if (
+            not answered
+            or self.drive_fault is not None
+            or any(s is not DriveState.ENABLED for s in self.drive_state)
+        ):
+            why = self.drive_fault.text if self.drive_fault else self._states()
+            raise StartupError(f"motors did not enter {what}: {why}")
 
     def frames_sent(self) -> None:
         """This cycle's frames are going out: readings from here on are the next cycle's."""

@@ -207,14 +207,7 @@ class RobstrideIO(PolledIO):
             self.enable(timeout_s)
 
     def enable(self, timeout_s: float) -> None:
-        ok = self._exchange(ENABLE, timeout_s)
-        if (
-            not ok
-            or self.drive_fault is not None
-            or any(s is not DriveState.ENABLED for s in self.drive_state)
-        ):
-            why = self.drive_fault.text if self.drive_fault else self._states()
-            raise StartupError(f"motors did not enter run mode: {why}")
+        self.require_enabled(self._exchange(ENABLE, timeout_s), "run mode")
 
     def disable(self, timeout_s: float) -> None:
         self._exchange(STOP, timeout_s)
