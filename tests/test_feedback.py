@@ -104,3 +104,12 @@ def test_two_profiles_fill_what_each_measures(tmp_path):
     assert m["temp_c"][0] is None and m["temp_c"][1] == 30.0
     assert m["tau_meas"][0] is None and isinstance(m["tau_meas"][1], float)
     assert all(isinstance(v, float) for v in m["dq"])
+
+
+def test_max_temperature_is_validated_at_load():
+    from can_helpers import rig_config
+
+    from hil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="max_temperature_c"):
+        rig_config("config/sim_robstride.toml", safety={"max_temperature_c": -5.0})

@@ -436,3 +436,30 @@ def test_startup_names_a_silent_motor(rig):
     io2 = RobstrideIO(io.bus, RobstrideConfig(node_ids=(1, 9), models=("RS04", "RS01")))
     with pytest.raises(StartupError, match=r"joint 2 \(motor 9\): silent"):
         io2.startup(0.3, enable=False)
+
+
+def test_a_silent_host_stops_the_lockstep_motors():
+    """In lockstep time stands still while the host is silent: after silence_timeout_s of
+    wall time without a frame the motors drop to reset mode (the host vanished)."""
+    cfg = rs_config()
+    ch = cfg.bus.channel
+    host_bus = can.Bus(interface="virtual", channel=ch)
+    sim_bus = can.Bus(interface="virtual", channel=ch)
+    plant = load_simulator().make_plant(cfg.robot)
+    plant.reset([0.0, 0.0])
+    section = RobstrideConfig(node_ids=(1, 2), models=("RS04", "RS01"))
+    node = RobstrideNode(sim_bus, section, plant, 0.25, cfg.run.period_s, TimeMode.LOCKSTEP, 0.3)
+    thread = node.start_thread()
+    try:
+        io = RobstrideIO(host_bus, section)
+        io.startup(1.0, enable=True)
+        _cycle(io, [5.0, 1.0], 0)
+        assert until(lambda: node.counters.commands == 2)
+        assert all(m.mode == MODE_RUN for m in node.motors)
+        assert until(lambda: node.counters.timeouts == 2, 2.0)
+        assert all(m.mode == MODE_RESET for m in node.motors) and node.plant.tau == [0.0, 0.0]
+    finally:
+        node.stop()
+        thread.join(2)
+        host_bus.shutdown()
+        sim_bus.shutdown()
