@@ -111,7 +111,8 @@ def measure(
     finally:
         drives.stop()
     offsets = tuple(
-        round(math.degrees(-d * m / r), 6) for d, m, r in zip(direction, zero, tr.ratio)
+        round(math.degrees(-d * m / r), 6) + 0.0  # + 0.0: no "-0.0" in the file
+        for d, m, r in zip(direction, zero, tr.ratio)
     )
     return Calibration(
         TransmissionConfig(

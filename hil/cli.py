@@ -366,6 +366,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     cfg = _run_config(args)
     if args.out is not None and args.out.suffix != ".toml":
         raise ConfigError(f"--out {args.out}: give a .toml file")
+    if args.out is not None and args.out.resolve().parent != cfg.path.resolve().parent:
+        raise ConfigError(
+            f"--out {args.out}: write it beside {cfg.path} (the config's own references, "
+            "robot and controller files, resolve from its folder)"
+        )
 
     def ask(text: str) -> None:
         try:

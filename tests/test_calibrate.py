@@ -146,3 +146,32 @@ def test_the_table_replaces_the_old_one_and_keeps_the_rest():
     assert new.count("[transmission]") == 1
     added = with_transmission('[run]\nprofile = "mit"\n', tc)
     assert added.endswith("\n\n" + new[new.index("[transmission]") : new.index("\n[safety]")])
+
+
+PROFILES = ["demo.toml", "sim_mit.toml", "sim_odrive.toml", "sim_cia402.toml"]
+
+
+@pytest.mark.parametrize("config", PROFILES)
+def test_every_profile_calibrates_against_its_twin(tmp_path, config):
+    """The default protocol, MIT, ODrive and CiA 402 twins read in a dry run: the held
+    pose (the twins' q0 = 0) gives offsets within one encoder step of 0."""
+    from hil.cli import main
+
+    for f in ROOT.joinpath("config").iterdir():
+        if f.suffix in (".toml", ".eds", ".dbc", ".json5"):
+            shutil.copy(f, tmp_path / f.name)
+    out = tmp_path / "cal.toml"
+    assert main(["calibrate", "--config", str(tmp_path / config), "--sim",
+                 "--zero-from-current", "--out", str(out)]) == 0  # fmt: skip
+    tc = load_run_config(out).transmission
+    assert all(abs(o) < 0.05 for o in tc.offset_deg), tc.offset_deg
+
+
+def test_out_elsewhere_is_refused_before_anything_starts(tmp_path, capsys):
+    from hil.cli import main
+
+    path = _copy(tmp_path)
+    rc = main(["calibrate", "--config", str(path), "--sim", "--zero-from-current",
+               "--out", str(tmp_path / "sub" / "x.toml")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "beside" in err and len(err.strip().splitlines()) == 1
