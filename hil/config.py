@@ -315,6 +315,7 @@ class RobotConfig:
         return f"robot.theta_uncertainty = {self.theta_uncertainty:g}"
 
 
+
 # --------------------------------------------------------------------------- loading
 
 

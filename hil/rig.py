@@ -279,7 +279,9 @@ def run(
         # integrates over wall-clock time with each torque held from its arrival.
         inline = with_sim and cfg.run.inline_sim
         bus_cfgs = [
-            dataclasses.replace(cfg.bus_of(g), interface="hil_inproc") if inline else cfg.bus_of(g)
+            dataclasses.replace(cfg.bus_of(g), interface="hil_inproc")
+            if inline
+            else cfg.bus_of(g)
             for g in cfg.groups
         ]
         host_buses = [faults.wrap("host", open_bus(b)) for b in bus_cfgs]
