@@ -107,10 +107,11 @@ class ControlLoop:
         self.ring = ring
         self._on_event = on_event
         # the ring's layout, when there is one, says which feedback fields are recorded
-        self.layout = (
-            ring.layout
-            if ring is not None
-            else RecordLayout(controller.n, controller.p, controller.state_layout())
+        self.layout = RecordLayout(
+            controller.n,
+            controller.p,
+            controller.state_layout(),
+            ring.layout.feedback if ring is not None else (),
         )
         self._off = self.layout.offsets
         # (offset in a row, the controller's list, width) of each declared state field
