@@ -78,6 +78,9 @@ class DriveProfile:
     #: Cross-checks of the group's table against the run (e.g. its torque range covers
     #: ``tau_max``); raises :class:`ConfigError`. Run at load, so by ``hil check`` too.
     check: Callable[[DriveContext], None] | None = None
+    #: The feedback beyond position the group's ``JointIO`` fills (of ``dq``,
+    #: ``tau_meas``, ``temp_c``): recorded as optional ``/joint_state`` fields.
+    measures: Callable[[DriveContext], Sequence[str]] | None = None
 
     def sim_factory(self) -> Callable[..., Any]:
         if self.sim_node is None:

@@ -51,6 +51,17 @@ def make_io(cfg: RunConfig, buses: Sequence[Any]) -> JointIO:
     return CompositeIO(members, cfg.robot.n, cfg.transmissions())
 
 
+def feedback_fields(cfg: RunConfig) -> tuple[str, ...]:
+    """The feedback fields some drive group of the run measures (the record's optional ones)."""
+    from .record import FEEDBACK_FIELDS
+
+    got: set[str] = set()
+    for prof, ctx in cfg.contexts():
+        if prof.measures is not None:
+            got.update(prof.measures(ctx))
+    return tuple(f for f in FEEDBACK_FIELDS if f in got)
+
+
 def run_meta(cfg: RunConfig, start_ns: int, inline: bool = False) -> dict[str, Any]:
     """What the log records of the run; ``inline``: the drives are served on ``hil_inproc``
     (:func:`run`), which the recorded config then says instead of the configured bus."""
@@ -261,7 +272,7 @@ def run(
                 raise ConfigError(f"{f}: cannot read for the log: {exc.strerror}") from None
         start_ns = time.time_ns()
         telemetry = TelemetryProcess(
-            RecordLayout(model.n, model.p, controller.state_layout()),
+            RecordLayout(model.n, model.p, controller.state_layout(), feedback_fields(cfg)),
             cfg.log,
             cfg.telemetry,
             run_meta(cfg, start_ns, inline=inline),

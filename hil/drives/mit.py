@@ -33,7 +33,7 @@ from collections.abc import Sequence
 import can
 
 from ..budget import FrameSpec
-from ..errors import ConfigError, ProtocolError, StartupError
+from ..errors import ProtocolError, StartupError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.mit import (
     ENTER_MOTOR_MODE,
@@ -46,6 +46,7 @@ from ..protocols.mit import (
     Reply,
 )
 from ..protocols.state import DriveState
+from .base import check_motor_torque
 from .polled import PolledIO
 
 _CMD, _ENTER, _EXIT, _ZERO = range(4)
@@ -67,6 +68,9 @@ class MitIO(PolledIO):
         self.velocity = [0.0] * n
         self.torque = [0.0] * n
         self.temperature: list[int | None] = [None] * n
+        self.dq, self.tau_meas = self.velocity, self.torque  # JointIO's names, same lists
+        if cfg.reply_bytes == 8:  # byte 6, taken as °C (its offset not checked here)
+            self.temp_c = [float("nan")] * n
         #: Per motor, the kinds of our frames not yet answered, oldest first: a motor answers
         #: in order, so a reply answers the oldest (the replies carry no sequence number).
         self._pending: list[deque[int]] = [deque(maxlen=4) for _ in range(n)]
@@ -173,6 +177,8 @@ class MitIO(PolledIO):
         self.velocity[j] = r.v
         self.torque[j] = r.t
         self.temperature[j] = r.temperature
+        if self.temp_c is not None and r.temperature is not None:
+            self.temp_c[j] = float(r.temperature)
         self.take_position(j, r.p)
 
     # ---------------------------------------------------------------- start-up and modes
@@ -204,14 +210,7 @@ class MitIO(PolledIO):
             self.enable(timeout_s)
 
     def enable(self, timeout_s: float) -> None:
-        ok = self._exchange(ENTER_MOTOR_MODE, timeout_s)
-        if (
-            not ok
-            or self.drive_fault is not None
-            or any(s is not DriveState.ENABLED for s in self.drive_state)
-        ):
-            why = self.drive_fault.text if self.drive_fault else self._states()
-            raise StartupError(f"motors did not enter motor mode: {why}")
+        self.require_enabled(self._exchange(ENTER_MOTOR_MODE, timeout_s), "motor mode")
 
     def disable(self, timeout_s: float) -> None:
         self._exchange(EXIT_MOTOR_MODE, timeout_s)
@@ -248,23 +247,14 @@ def frames(ctx: DriveContext) -> list[FrameSpec]:
 
 
 def check(ctx: DriveContext) -> None:
-    """``tau_max`` (motor units) within each model's torque range, and above the torque
-    the 12-bit field cannot go below (its codes nearest zero)."""
-    cfg: MitConfig = ctx.section
-    for i, (tm, model) in enumerate(zip(ctx.tau_max, cfg.models)):
-        codec = Codec(MODELS[model])
-        j = ctx.joints[i]
-        if tm > codec.model.t_max:
-            raise ConfigError(
-                f"{ctx.cfg.path}: safety.tau_max[{j}] is {tm:.4g} N m at motor {cfg.node_ids[i]}"
-                f", beyond the {model}'s ±{codec.model.t_max:g} N m (lower tau_max or gear it)"
-            )
-        if tm < 10 * codec.torque_floor:
-            raise ConfigError(
-                f"{ctx.cfg.path}: safety.tau_max[{j}] is {tm:.4g} N m at motor "
-                f"{cfg.node_ids[i]}, under ten steps of the {model}'s 12-bit torque field "
-                f"({codec.torque_floor:.3g} N m each)"
-            )
+    """``tau_max`` within each model's torque range and above ten steps of its field."""
+    models = ctx.section.models
+    check_motor_torque(ctx, [Codec(MODELS[m]).field for m in models], models)
+
+
+def measures(ctx: DriveContext) -> tuple[str, ...]:
+    """Velocity and torque in every reply; the temperature in CubeMars' 8-byte one."""
+    return ("dq", "tau_meas", "temp_c") if ctx.section.reply_bytes == 8 else ("dq", "tau_meas")
 
 
 PROFILE = DriveProfile(
@@ -276,4 +266,5 @@ PROFILE = DriveProfile(
     "MIT mini-cheetah protocol (T-Motor AK, CubeMars): torque-only, request/response",
     frames,
     check,
+    measures=measures,
 )

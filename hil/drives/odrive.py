@@ -59,6 +59,7 @@ class OdriveIO(PolledIO):
         n = self.n
         #: Optional feedback beyond position: velocity (rad/s at the motor), the axis error.
         self.velocity = [0.0] * n
+        self.dq = self.velocity  # JointIO's name (torque, temperature: not polled)
         self.axis_error = [0] * n
         self.axis_state = [AxisState.UNDEFINED] * n
         self._torque = [
@@ -235,6 +236,11 @@ def frames(ctx: DriveContext) -> list[FrameSpec]:
     ]
 
 
+def measures(ctx: DriveContext) -> tuple[str, ...]:
+    """The encoder estimates' velocity (torque and temperature are not polled)."""
+    return ("dq",)
+
+
 PROFILE = DriveProfile(
     "odrive",
     "odrive",
@@ -243,4 +249,5 @@ PROFILE = DriveProfile(
     "firmware_sim.odrive_node:make_node",
     "ODrive CANSimple (S1/Pro, firmware 0.6): torque control, estimates polled by RTR",
     frames,
+    measures=measures,
 )
