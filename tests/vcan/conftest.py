@@ -11,6 +11,8 @@ Fixtures:
                      ``candump.frames()`` parses it.
     module_candump -> the same, shared by the tests of one module.
     cansend       -> ``cansend("123#DEADBEEF")`` runs ``cansend vcan0 123#DEADBEEF``.
+    hil           -> ``hil(name, *args)`` starts ``python -m hil.cli *args`` (rig.py); all
+                     are killed at teardown.
 """
 
 from __future__ import annotations
@@ -261,3 +263,20 @@ def cansend(vcan_channel: str):
         subprocess.run([tool, channel, frame], check=True, timeout=TIMEOUT)
 
     return send
+
+
+@pytest.fixture
+def hil(tmp_path: Path):
+    """``hil(name, *args)`` starts ``python -m hil.cli *args``; all are killed at teardown."""
+    from rig import HilProcess
+
+    procs: list[HilProcess] = []
+
+    def start(name: str, *args: str) -> HilProcess:
+        proc = HilProcess(name, list(args), tmp_path)
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        proc.cleanup()

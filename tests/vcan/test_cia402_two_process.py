@@ -3,7 +3,7 @@ CiA 402 drives and the arm) and ``hil run`` (the host), lockstep, on vcan0.
 
 The bus is recorded by candump and decoded against the object dictionary: the PDO
 mapping is read back from the host's own SDO downloads to 0x1600/0x1A00 on the wire, the
-data types from the EDS. Modelled on ``test_two_process.py``, whose process helpers it uses.
+data types from the EDS.
 """
 
 from __future__ import annotations
@@ -11,66 +11,37 @@ from __future__ import annotations
 import itertools
 import math
 import struct
-from pathlib import Path
 from typing import Any
 
 import pytest
-from test_two_process import (
-    _toml_value,
-    cycles_line,
+from rig import (
+    CONFIG,
+    LOCKSTEP,
+    VCAN_BUS,
+    bus_order,
     fault_events,
-    run_lockstep_rig,
+    merged,
+    record_lockstep_run,
     summary,
+    write_config,
 )
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
+pytestmark = pytest.mark.vcan
 
-pytestmark = [
-    pytest.mark.vcan,
-    pytest.mark.skip(
-        reason="not yet reliable in the emulated guest: candump has shown a TPDO missing from "
-        "one period and an Operation Enabled statusword after the final disable; open in issue 20"
-    ),
-]
-
-ROOT = Path(__file__).resolve().parents[2]
-BASE_CONFIG = ROOT / "config" / "sim_cia402.toml"
-EDS = ROOT / "config" / "cia402_drive.eds"
-PAPER_S = 4.0
+BASE_CONFIG = CONFIG / "sim_cia402.toml"
+EDS = CONFIG / "cia402_drive.eds"
+PAPER_S = 2.0  # simulated seconds: settled within 1 degree from 1.475 s (README)
 NODES = (1, 2)
 SYNC, EMCY, TPDO1, RPDO1, SDO_RX, HEARTBEAT = 0x080, 0x080, 0x180, 0x200, 0x600, 0x700
 
 
-def write_config(path: Path, duration_s: float) -> Path:
+def write_cia402_config(path, duration_s: float):
     """``config/sim_cia402.toml`` on vcan0, lockstep, with a slow emulated guest's timeouts."""
-    data = tomllib.loads(BASE_CONFIG.read_text())
-    for key in ("robot", "controller"):
-        data["run"][key] = str((BASE_CONFIG.parent / data["run"][key]).resolve())
-    data["cia402"]["eds"] = str(EDS)
     sections: dict[str, dict[str, Any]] = {
-        "run": {
-            "duration_s": duration_s,
-            "lockstep_rx_timeout_s": 10.0,
-            "startup_timeout_s": 90.0,
-            "shutdown_timeout_s": 5.0,
-        },
-        "bus": {"interface": "socketcan", "channel": "vcan0"},
+        "run": {"duration_s": duration_s},
         "cia402": {"sdo_timeout_s": 5.0, "state_timeout_s": 10.0},
-        "sim": {"silence_timeout_s": 60.0},
-        "log": {"dir": str(path.parent)},
     }
-    for name, fields in sections.items():
-        data.setdefault(name, {}).update(fields)
-    lines = []
-    for name, fields in data.items():
-        lines.append(f"[{name}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in fields.items()]
-        lines.append("")
-    path.write_text("\n".join(lines))
-    return path
+    return write_config(path, BASE_CONFIG, **merged(LOCKSTEP, VCAN_BUS, sections))
 
 
 def reference(cfg):
@@ -100,21 +71,9 @@ def reference(cfg):
 @pytest.fixture(scope="module")
 def cia402_run(tmp_path_factory, module_candump):
     """The paper's experiment, hil sim --lockstep + hil run --lockstep, recorded by candump."""
-    from hil.runconfig import load_run_config
-    from hil.telemetry.mcap_io import read_log
-
     tmp = tmp_path_factory.mktemp("cia402")
-    cfg_path = write_config(tmp / "rig.toml", PAPER_S)
-    out = tmp / "run.mcap"
-    run, report, wall = run_lockstep_rig(tmp, cfg_path, out, module_candump)
-    print(f"\n  CiA 402 lockstep, {wall:.1f} s from start to exit: {cycles_line(run)}")
-    return {
-        "cfg": load_run_config(cfg_path),
-        "log": read_log(out),
-        "run": run,
-        "sim": report,
-        "frames": [(f.arbitration_id, f.data) for f in module_candump.frames()],
-    }
+    cfg_path = write_cia402_config(tmp / "rig.toml", PAPER_S)
+    return record_lockstep_run(tmp, cfg_path, module_candump, "CiA 402")
 
 
 def test_cia402_two_processes_reproduce_the_delayed_closed_loop(cia402_run):
@@ -177,7 +136,9 @@ def _codec(od, mapping) -> struct.Struct:
 def test_candump_decoded_against_the_eds_is_what_the_log_says(cia402_run):
     import canopen
 
-    cfg, log, frames = cia402_run["cfg"], cia402_run["log"], cia402_run["frames"]
+    cfg, log = cia402_run["cfg"], cia402_run["log"]
+    stamped, moved = bus_order(cia402_run["frames"])
+    frames = [(arb, data) for _, arb, data in stamped]
     steps = round(PAPER_S / cfg.run.period_s)
     od = canopen.import_od(str(EDS), 1)
     rated = dict(zip(NODES, cfg.cia402.rated_torque_nm))
@@ -185,36 +146,46 @@ def test_candump_decoded_against_the_eds_is_what_the_log_says(cia402_run):
     logged_q = {m["cycle"]: m["q"] for m in log.messages("/joint_state")}
     logged_tau = {m["cycle"]: m["tau"] for m in log.messages("/control")}
     assert not [f for f in frames if f[0] in (EMCY + 1, EMCY + 2)], "an EMCY on the bus"
+    sync_t = [t for t, arb, _ in stamped if arb == SYNC]
+    assert all(data == b"" for arb, data in frames if arb == SYNC), "SYNC data, 0x1019 = 0"
+    # The loop's SYNCs, one that ends the last period, one after the disabling RPDO1s.
+    assert len(sync_t) == steps + 2
 
+    late = []
     for j, node in enumerate(NODES):
         tmap, rmap = _mapping(frames, node, 0x1A00), _mapping(frames, node, 0x1600)
         assert tmap == [(0x6064, 0, 32), (0x6041, 0, 16)]  # position, statusword
         assert rmap == [(0x6071, 0, 16), (0x6040, 0, 16)]  # target torque, controlword
         tcodec, rcodec = _codec(od, tmap), _codec(od, rmap)
-        # Walk the bus as the drive sees it: SYNC k opens period k.
+        # The host's own frames in the order it sent them: SYNC k opens period k.
         period = -1
-        positions: dict[int, float] = {}
         torques: dict[int, float] = {}
-        last_cw = None
+        cws: dict[int, int] = {}
         for arb, data in frames:
             if arb == SYNC:
-                assert data == b"", "SYNC with data while 0x1019 = 0"
                 period += 1
-            elif arb == TPDO1 + node:
-                counts, sw = tcodec.unpack(data)
-                if period <= steps:  # Operation Enabled in CST (bit 12: follows the command)
-                    assert sw & 0x6F == 0x27 and sw & 0x1000, f"{sw:#06x} at SYNC {period}"
-                    positions[period] = counts * rad
-                else:  # the SYNC after the final disable: Switch On Disabled
-                    assert sw & 0x4F == 0x40, f"{sw:#06x} after the last cycle"
             elif arb == RPDO1 + node:
                 target, cw = rcodec.unpack(data)
                 assert period not in torques, f"two RPDO1s of node {node} in period {period}"
-                torques[period] = target * rated[node] / 1000.0
-                last_cw = cw
-        assert period == steps + 1  # the loop's SYNCs, then one that ends the last period,
-        assert last_cw == 0x0000  # and one after the disabling RPDO1
-        assert [positions[k] for k in range(steps)] == [logged_q[k][j] for k in range(steps)]
+                torques[period], cws[period] = target * rated[node] / 1000.0, cw
+        # The drive's: TPDO1 is synchronous (type 1), so its m-th answers SYNC m, sent after
+        # it. The host waits for the loop's TPDOs before the next SYNC (lockstep), not for
+        # the two after the loop (the SDO read of 0x6041 confirms those): these two may
+        # legitimately be stamped after a later SYNC.
+        tpdos = [(t, *tcodec.unpack(data)) for t, arb, data in stamped if arb == TPDO1 + node]
+        assert len(tpdos) == len(sync_t), f"node {node}: {len(tpdos)} TPDO1s"
+        for m, (t, _, sw) in enumerate(tpdos):
+            assert t >= sync_t[m], f"node {node}: TPDO1 {m} before its SYNC"
+            if m < steps:
+                assert t <= sync_t[m + 1], f"node {node}: TPDO1 {m} after SYNC {m + 1}"
+            if m <= steps:  # Operation Enabled in CST (bit 12: follows the command)
+                assert sw & 0x6F == 0x27 and sw & 0x1000, f"{sw:#06x} at SYNC {m}"
+        late += [m for m, (t, _, _) in enumerate(tpdos[:-1]) if t > sync_t[m + 1]]
+        # The SYNC after the disabling RPDO1: it acted by PDO, Switch On Disabled.
+        assert tpdos[-1][2] & 0x4F == 0x40, f"{tpdos[-1][2]:#06x} after the last cycle"
+        assert sorted(torques) == list(range(steps + 1)) and cws[steps] == 0x0000
+        assert all(cws[k] == 0x000F for k in range(steps))  # enable operation
+        assert [tpdos[k][1] * rad for k in range(steps)] == [logged_q[k][j] for k in range(steps)]
         lsb = rated[node] / 1000.0
         # toward zero: the wire carries at most the logged torque, less by under one unit
         worst = max(abs(logged_tau[k][j]) - abs(torques[k]) for k in range(steps))
@@ -223,3 +194,7 @@ def test_candump_decoded_against_the_eds_is_what_the_log_says(cia402_run):
         assert any(abs(torques[k]) > 1.0 for k in range(steps))  # real torques, not zeros
         beats = [data for arb, data in frames if arb == HEARTBEAT + node]
         assert b"\x05" in beats and beats[-1] == b"\x7f"  # pre-operational at the end
+    print(
+        f"\n  candump: {len(stamped)} frames, {moved} out of send order in the log; "
+        f"TPDO1s after the next SYNC: {sorted(set(late))} (of SYNCs {steps}, {steps + 1})"
+    )

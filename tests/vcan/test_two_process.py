@@ -7,260 +7,42 @@ on vcan0, with a per-test config written into tmp_path from ``config/sim_vcan.to
 
 from __future__ import annotations
 
-import contextlib
-import json
 import math
-import os
 import re
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
+from rig import (
+    CONFIG,
+    KILL_WATCHDOG_S,
+    KILLABLE,
+    LOCKSTEP,
+    TIMEOUT,
+    BusWatch,
+    all_described,
+    cycles_line,
+    fault_events,
+    load_cfg,
+    merged,
+    realtime_sections,
+    record_lockstep_run,
+    start_holding_torque,
+    start_rig,
+    stop_sim,
+    summary,
+    write_config,
+)
 
 pytestmark = pytest.mark.vcan
 
-ROOT = Path(__file__).resolve().parents[2]
-BASE_CONFIG = ROOT / "config" / "sim_vcan.toml"
-DBC = ROOT / "config" / "hil_protocol.dbc"
-TIMEOUT = float(os.environ.get("VCAN_TEST_TIMEOUT", "120"))
-
-
-# --------------------------------------------------------------------------- configs
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"no TOML for {v!r}")
-
-
-def write_config(path: Path, **sections: dict[str, Any]) -> Path:
-    """``config/sim_vcan.toml`` with ``sections`` merged in, robot/controller made absolute."""
-    data = tomllib.loads(BASE_CONFIG.read_text())
-    run = data["run"]
-    for key in ("robot", "controller"):
-        run[key] = str((BASE_CONFIG.parent / run[key]).resolve())
-    data.setdefault("log", {})["dir"] = str(path.parent)
-    for name, fields in sections.items():
-        data.setdefault(name, {}).update(fields)
-    lines = []
-    for name, fields in data.items():
-        lines.append(f"[{name}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in fields.items()]
-        lines.append("")
-    path.write_text("\n".join(lines))
-    return path
-
-
-# --------------------------------------------------------------------------- processes
-
-
-class HilProcess:
-    """``python -m hil.cli ARGS`` in its own session, stdout and stderr into files."""
-
-    def __init__(self, name: str, args: list[str], cwd: Path) -> None:
-        self.name = name
-        self.out_path = cwd / f"{name}.stdout"
-        self.err_path = cwd / f"{name}.stderr"
-        with self.out_path.open("wb") as out, self.err_path.open("wb") as err:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "hil.cli", *args],
-                stdin=subprocess.DEVNULL,
-                stdout=out,
-                stderr=err,
-                cwd=cwd,
-                start_new_session=True,  # its own process group: cleanup() reaches its children
-            )
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    @property
-    def returncode(self) -> int | None:
-        return self.proc.poll()
-
-    def stdout(self) -> str:
-        return self.out_path.read_text(errors="replace")
-
-    def stderr(self) -> str:
-        return self.err_path.read_text(errors="replace")
-
-    def describe(self) -> str:
-        def tail(text: str) -> str:
-            return "\n".join(text.splitlines()[-25:])
-
-        return (
-            f"--- {self.name} (pid {self.pid}, exit {self.proc.poll()}) stdout:\n"
-            f"{tail(self.stdout())}\n--- {self.name} stderr:\n{tail(self.stderr())}"
-        )
-
-    def wait(self, timeout: float = TIMEOUT) -> int:
-        try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"{self.name} did not exit within {timeout:g} s\n{self.describe()}")
-
-    def kill(self, sig: signal.Signals) -> None:
-        """``sig`` to this process only (not its children)."""
-        os.kill(self.pid, sig)
-
-    def cleanup(self) -> None:
-        """SIGKILL whatever is left of the process group (e.g. an orphaned telemetry child)."""
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(self.pid, signal.SIGKILL)
-        self.proc.wait()
-
-
-@pytest.fixture
-def hil(tmp_path: Path):
-    """``hil(name, *args)`` starts ``python -m hil.cli *args``; all are killed at teardown."""
-    procs: list[HilProcess] = []
-
-    def start(name: str, *args: str) -> HilProcess:
-        proc = HilProcess(name, list(args), tmp_path)
-        procs.append(proc)
-        return proc
-
-    yield start
-    for proc in procs:
-        proc.cleanup()
-
-
-def start_rig(start, cfg: Path, out: Path, *run_args: str, lockstep: bool):
-    """``hil sim`` and ``hil run`` at once (the run waits run.startup_timeout_s for the drives)."""
-    ls = ["--lockstep"] if lockstep else []
-    sim = start("sim", "sim", "--config", str(cfg), *ls)
-    run = start("run", "run", "--config", str(cfg), *ls, "--out", str(out), "--no-telemetry",
-                *run_args)  # fmt: skip
-    return sim, run
-
-
-def run_lockstep_rig(
-    tmp: Path, cfg: Path, out: Path, recorder: Any
-) -> tuple[HilProcess, dict[str, Any], float]:
-    """``hil sim --lockstep`` and ``hil run --lockstep`` to the run's end, then ``recorder``
-    (a candump) stopped: hil run, hil sim's final report, the wall time it took."""
-    procs: list[HilProcess] = []
-
-    def start(name: str, *args: str) -> HilProcess:
-        procs.append(HilProcess(name, list(args), tmp))
-        return procs[-1]
-
-    try:
-        t0 = time.monotonic()
-        sim, run = start_rig(start, cfg, out, lockstep=True)
-        rc = run.wait(timeout=3 * TIMEOUT)
-        wall = time.monotonic() - t0
-        report = stop_sim(sim)
-        recorder.stop()
-    finally:
-        for p in procs:
-            p.cleanup()
-    assert rc == 0, _all(procs)
-    return run, report, wall
-
-
-def stop_sim(sim: HilProcess) -> dict[str, Any]:
-    """SIGTERM ``hil sim``; its final report: drive states and torques, plant, counters."""
-    if sim.returncode is None:
-        sim.kill(signal.SIGTERM)
-    rc = sim.wait()
-    assert rc == 0, sim.describe()
-    m = re.search(r"^hil sim: final (\{.*\})$", sim.stdout(), re.M)
-    assert m, f"no final report from hil sim\n{sim.describe()}"
-    report: dict[str, Any] = json.loads(m.group(1))
-    return report
-
-
-def cycles_line(run: HilProcess) -> str:
-    """``cycles N (S s at F Hz, wall W s)`` from ``hil run``'s summary."""
-    m = re.search(r"^cycles .*$", run.stdout(), re.M)
-    return m.group(0) if m else "(no summary)"
-
-
-def summary(run: HilProcess) -> dict[str, int]:
-    """The host's frame counters from ``hil run``'s summary."""
-    m = re.search(
-        r"^frames rx (\d+): foreign (\d+), bad (\d+), stale (\d+), error (\d+); send errors (\d+)$",
-        run.stdout(),
-        re.M,
-    )
-    assert m, f"no frame counters in hil run's summary\n{run.describe()}"
-    keys = ("rx", "foreign", "bad", "stale", "error", "send_errors")
-    return dict(zip(keys, map(int, m.groups())))
-
-
-# --------------------------------------------------------------------------- the bus, live
-
-
-_LINE = re.compile(r"^\((\d+\.\d+)\) \S+ ([0-9A-F]{3})#([0-9A-F]*)$")
-
-
-class BusWatch:
-    """Reads the frames candump has logged so far, incrementally (standard ids only)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self._pos = 0
-        self.last_sync: int | None = None
-
-    def poll(self) -> list[tuple[float, int, bytes]]:
-        with self.path.open("rb") as fh:
-            fh.seek(self._pos)
-            chunk = fh.read()
-        end = chunk.rfind(b"\n") + 1
-        self._pos += end
-        frames = []
-        for line in chunk[:end].decode().splitlines():
-            m = _LINE.match(line)
-            if m:
-                arb, data = int(m.group(2), 16), bytes.fromhex(m.group(3))
-                frames.append((float(m.group(1)), arb, data))
-                if arb == 0x010 and len(data) == 4:  # the default protocol's SYNC
-                    self.last_sync = int.from_bytes(data, "little")
-        return frames
-
-    def wait_sync(self, cycle: int, *procs: HilProcess, timeout: float = TIMEOUT) -> None:
-        """Until the host has sent SYNC ``cycle`` (or later); fails if a process ends first."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            self.poll()
-            if self.last_sync is not None and self.last_sync >= cycle:
-                return
-            for p in procs:
-                if p.returncode is not None:
-                    pytest.fail(f"{p.name} ended before SYNC {cycle}\n" + _all(procs))
-            time.sleep(0.1)
-        pytest.fail(f"no SYNC {cycle} within {timeout:g} s (last {self.last_sync})\n" + _all(procs))
-
-
-def _all(procs: tuple[HilProcess, ...] | list[HilProcess]) -> str:
-    return "\n".join(p.describe() for p in procs)
+BASE_CONFIG = CONFIG / "sim_vcan.toml"
+DBC = CONFIG / "hil_protocol.dbc"
 
 
 # --------------------------------------------------------------------------- results
-
-
-def load_cfg(path: Path):
-    from hil.runconfig import load_run_config
-
-    return load_run_config(path)
 
 
 def reference(cfg):
@@ -304,24 +86,10 @@ def assert_matches_reference(log, cfg) -> None:
     assert np.max(np.abs(tr.phi_c - ref.phi_c)) < 1e-12
 
 
-def fault_events(log) -> list[dict[str, Any]]:
-    return [e for e in log.messages("/events") if e["code"].startswith("fault_")]
-
-
-# Config sections shared by the lockstep tests: generous wall-clock timeouts for a slow,
-# software-emulated guest on a loaded machine (a lockstep cycle normally takes milliseconds).
-LOCKSTEP = {
-    "run": {"lockstep_rx_timeout_s": 10.0, "startup_timeout_s": 90.0, "shutdown_timeout_s": 5.0},
-    "sim": {"silence_timeout_s": 60.0},
-}
-
-
 def lockstep_config(path: Path, duration_s: float, **extra: dict[str, Any]) -> Path:
-    sections = {k: dict(v) for k, v in LOCKSTEP.items()}
-    sections["run"]["duration_s"] = duration_s
-    for k, v in extra.items():
-        sections.setdefault(k, {}).update(v)
-    return write_config(path, **sections)
+    return write_config(
+        path, BASE_CONFIG, **merged(LOCKSTEP, {"run": {"duration_s": duration_s}}, extra)
+    )
 
 
 # --------------------------------------------------------------------------- 1 + 3: lockstep
@@ -333,20 +101,10 @@ PAPER_S = 4.0  # simulated seconds: SP-SDc-ga settles in about 1 s
 @pytest.fixture(scope="module")
 def paper_run(tmp_path_factory, module_candump):
     """The paper's experiment, hil sim --lockstep + hil run --lockstep, recorded by candump."""
-    from hil.telemetry.mcap_io import read_log
-
     tmp = tmp_path_factory.mktemp("paper")
-    cfg_path = lockstep_config(tmp / "rig.toml", PAPER_S)
-    out = tmp / "run.mcap"
-    run, report, wall = run_lockstep_rig(tmp, cfg_path, out, module_candump)
-    print(f"\n  lockstep, {wall:.1f} s from start to exit: {cycles_line(run)}")
-    return {
-        "cfg": load_cfg(cfg_path),
-        "log": read_log(out),
-        "run": run,
-        "sim": report,
-        "frames": module_candump.frames(),
-    }
+    return record_lockstep_run(
+        tmp, lockstep_config(tmp / "rig.toml", PAPER_S), module_candump, "default profile"
+    )
 
 
 def test_lockstep_two_processes_reproduce_the_paper_experiment(paper_run):
@@ -441,7 +199,7 @@ def test_foreign_and_garbage_frames_are_not_obeyed(hil, tmp_path, candump, canse
     rc = run.wait(timeout=3 * TIMEOUT)
     report = stop_sim(sim)
     candump.stop()
-    assert rc == 0, _all([run, sim])
+    assert rc == 0, all_described([run, sim])
     print(f"\n  injected at SYNC {now16}: {cycles_line(run)}")
 
     # The injected frames were on the bus while the loop ran: SYNCs before and after each.
@@ -474,34 +232,12 @@ def test_foreign_and_garbage_frames_are_not_obeyed(hil, tmp_path, candump, canse
 # --------------------------------------------------------------------------- real time
 
 
-# Real time in a software-emulated guest is a functional check (a lockstep run checks the
-# numbers): 100 Hz, and the arm starts at its target. The plant runs on wall-clock time, so
-# while a starved guest stalls the loop the drives hold the last set-point; from the paper's
-# start (an 80 N m step) that throws the light link 2 into its soft limit, and the test would
-# see that rather than the timing. Short limits turn a stall into a timing fault first.
-REALTIME = {
-    "run": {
-        "period_s": 0.01,
-        "rx_deadline_fraction": 0.9,
-        "startup_timeout_s": 90.0,
-        "shutdown_timeout_s": 5.0,
-    },
-    "safety": {"stale_limit": 5},
-    "sim": {
-        "watchdog_timeout_s": 0.1,
-        "q0_deg": tomllib.loads(BASE_CONFIG.read_text())["run"]["q_d_deg"],
-    },
-    "log": {"compression": "none"},  # less CPU for the recorder
-}
 TIMING_FAULTS = ("FEEDBACK_LOST", "DRIVE_TIMEOUT", "OVERRUN")
 
 
 def realtime_config(path: Path, duration_s: float, **extra: dict[str, Any]) -> Path:
-    sections = {k: dict(v) for k, v in REALTIME.items()}
-    sections["run"]["duration_s"] = duration_s
-    for k, v in extra.items():
-        sections.setdefault(k, {}).update(v)
-    return write_config(path, **sections)
+    sections = merged(realtime_sections(BASE_CONFIG), {"run": {"duration_s": duration_s}}, extra)
+    return write_config(path, BASE_CONFIG, **sections)
 
 
 def test_real_time_two_processes_regulate_or_end_in_a_timing_fault(hil, tmp_path):
@@ -515,7 +251,7 @@ def test_real_time_two_processes_regulate_or_end_in_a_timing_fault(hil, tmp_path
     sim, run = start_rig(hil, cfg_path, out, lockstep=False)
     rc = run.wait(timeout=3 * TIMEOUT)
     report = stop_sim(sim)
-    assert rc in (0, 4), _all([run, sim])
+    assert rc in (0, 4), all_described([run, sim])
     cfg = load_cfg(cfg_path)
     log = read_log(out)
     assert log.complete
@@ -544,49 +280,19 @@ def test_real_time_two_processes_regulate_or_end_in_a_timing_fault(hil, tmp_path
 def test_sigkill_of_the_loop_trips_the_drive_watchdogs(hil, tmp_path, candump):
     import cantools
 
-    # The loop must still be running when it is killed, however the emulated guest stalls:
-    # a watchdog longer than its stalls, and the loop's own checks (the other tests' subject)
-    # as wide open as they may be (stale_limit × period ≤ 0.1 s, speed ≤ 3600 deg/s), so that
-    # an arm thrown about by a starved loop does not end the run first.
-    watchdog_s = 1.0
-    cfg_path = realtime_config(
-        tmp_path / "rig.toml",
-        600.0,  # killed long before
-        safety={
-            "stale_limit": 10,  # 0.1 s at 100 Hz
-            "soft_limits_deg": [[-3600.0, 3600.0], [-3600.0, 3600.0]],
-            "max_speed_deg_s": 3600.0,
-        },
-        sim={"watchdog_timeout_s": watchdog_s},
-    )
+    watchdog_s = KILL_WATCHDOG_S
+    cfg_path = realtime_config(tmp_path / "rig.toml", 600.0, **KILLABLE)
     cfg = load_cfg(cfg_path)
     nodes = list(cfg.protocol.node_ids)
     db = cantools.database.load_file(str(DBC))
     watch = BusWatch(candump.path)
-    # No log: one process fewer to start (the recorder), and a killed run's log is not the point.
     torque_ids = {cfg.protocol.torque_base + n for n in nodes}
-    for _attempt in range(3):
-        # A starved guest can stall the loop past its 0.1 s blind limit before the kill: it
-        # then latches FEEDBACK_LOST and sends zero torque, which is not the case tested here.
-        watch.last_sync = None
-        sim, run = start_rig(hil, cfg_path, tmp_path / "run.mcap", "--no-log", lockstep=False)
-        try:
-            watch.wait_sync(30, sim, run, timeout=3 * TIMEOUT)  # 0.3 s in, drives enabled
-        except pytest.fail.Exception:  # the loop latched (FEEDBACK_LOST) before SYNC 30
-            recent = []
-        else:
-            time.sleep(0.2)  # wait_sync read the log so far: the next 0.2 s of frames decide
-            recent = [
-                db.decode_message(a, d)["torque"] for _, a, d in watch.poll() if a in torque_ids
-            ]
-        if run.returncode is None and any(abs(t) > 0.1 for t in recent[-4:]):
-            break
-        if run.returncode is None:
-            run.kill(signal.SIGKILL)
-        run.wait()
-        stop_sim(sim)
-    else:  # the emulated guest, not the stack: its loop cannot hold 0.1 s of feedback
-        pytest.skip("in 3 starts the guest's loop latched FEEDBACK_LOST before it could be killed")
+
+    def torque_of(arb: int, data: bytes) -> float | None:
+        return db.decode_message(arb, data)["torque"] if arb in torque_ids else None
+
+    # No log: one process fewer to start (the recorder), and a killed run's log is not the point.
+    sim, run = start_holding_torque(hil, cfg_path, watch, torque_of, tmp_path)
     run.kill(signal.SIGKILL)
     t_kill = time.time()  # candump's timestamps are wall-clock time too
     assert run.wait() == -signal.SIGKILL
