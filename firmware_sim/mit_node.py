@@ -66,8 +66,19 @@ class Motor:
         self.timed_out = False
         self.error = 0
         self.temperature = 30
+        self.torque = 0.0  # what it applies now (N m at the motor)
 
-    def torque(self, p: float, v: float) -> float:
+    @property
+    def state(self) -> str:
+        """For reports: ERROR, REST, MOTOR_MODE, or TIMED_OUT (motor mode, torque cut)."""
+        if self.error:
+            return "ERROR"
+        if not self.motor_mode:
+            return "REST"
+        return "TIMED_OUT" if self.timed_out else "MOTOR_MODE"
+
+    def output(self, p: float, v: float) -> float:
+        """The torque of the held command at position ``p``, velocity ``v``."""
         if not self.motor_mode:
             return 0.0
         c = self.cmd
@@ -109,7 +120,8 @@ class MitNode(BusNode):
     def _apply(self) -> None:
         q, dq = self.plant.q, self.plant.dq
         for i, m in enumerate(self.motors):
-            self.plant.apply_joint(i, m.torque(q[i] - m.zero, dq[i]))
+            m.torque = m.output(q[i] - m.zero, dq[i])
+            self.plant.apply_joint(i, m.torque)
 
     def _advance_realtime(self) -> None:
         """Integrate to now; a motor whose CAN timeout falls before now is cut there."""

@@ -349,6 +349,26 @@ def test_enable_command_and_the_firmwares_can_timeout(rig):
     assert io.drive_state == [DriveState.DISABLED] * 2 and node.plant.tau == [0.0, 0.0]
 
 
+def test_hil_sims_final_report_names_each_motors_state_and_torque(rig):
+    """``hil sim`` ends with a JSON report of every drive's state and applied torque (the
+    vcan stage reads it): rest mode, motor mode, and a motor cut by its CAN timeout."""
+    import json
+
+    from hil.cli import _sim_report
+
+    io, node, _ = rig
+    io.startup(1.0, enable=False)
+    assert [d["state"] for d in json.loads(_sim_report(node))["drives"]] == ["REST"] * 2
+    io.enable(1.0)
+    _cycle(io, [1.0, 0.5], 0)
+    assert until(lambda: node.plant.tau[1] != 0.0)
+    report = json.loads(_sim_report(node))
+    assert [d["state"] for d in report["drives"]] in (["MOTOR_MODE"] * 2, ["TIMED_OUT"] * 2)
+    assert until(lambda: node.counters.timeouts == 2)  # after 200 ms of silence
+    report = json.loads(_sim_report(node))
+    assert [(d["state"], d["torque"]) for d in report["drives"]] == [("TIMED_OUT", 0.0)] * 2
+
+
 def test_enable_is_refused_by_a_motor_in_error(rig):
     io, node, _ = rig
     node.inject_fault(1, 4)  # under-voltage

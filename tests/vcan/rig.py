@@ -35,6 +35,7 @@ _PATH_KEYS = (("run", "robot"), ("run", "controller"), ("cia402", "eds"))
 LOCKSTEP = {
     "run": {"lockstep_rx_timeout_s": 10.0, "startup_timeout_s": 90.0, "shutdown_timeout_s": 5.0},
     "sim": {"silence_timeout_s": 60.0},
+    "telemetry": {"start_timeout_s": 120.0},  # the log's recorder process: 20 s is too short
 }
 VCAN_BUS = {"bus": {"interface": "socketcan", "channel": "vcan0"}}
 
@@ -309,6 +310,7 @@ def realtime_sections(base: Path) -> dict[str, dict[str, Any]]:
             "q0_deg": tomllib.loads(base.read_text())["run"]["q_d_deg"],
         },
         "log": {"compression": "none"},  # less CPU for the recorder
+        "telemetry": {"start_timeout_s": 120.0},
     }
 
 
@@ -366,9 +368,9 @@ def start_holding_torque(
     pytest.skip("in 3 starts the guest's loop latched a fault before it could be killed")
 
 
-def bus_order(frames: list[Any]) -> tuple[list[tuple[float, int, bytes]], int]:
-    """candump's frames (``CandumpFrame``) as ``(timestamp, id, data)`` in the order they were
-    sent, and how many of them the log holds out of that order.
+def bus_order(frames: list[Any]) -> tuple[list[tuple[float, int, Any]], int]:
+    """candump's frames (``CandumpFrame``) as ``(timestamp, id, data)`` (data None: an RTR)
+    in the order they were sent, and how many of them the log holds out of that order.
 
     On vcan a frame is stamped once, as it enters the kernel's receive path (``netif_rx``,
     in the sender's send call), then queued on that CPU and delivered to every socket from
@@ -378,7 +380,9 @@ def bus_order(frames: list[Any]) -> tuple[list[tuple[float, int, bytes]], int]:
     keep the send order (a reply is sent after its request was stamped), which a real bus,
     one frame at a time, would show; ties keep the log's order.
     """
-    stamped = [(f.timestamp, f.arbitration_id, f.data) for f in frames]
+    stamped = [
+        (f.timestamp, f.arbitration_id, None if f.is_remote_frame else f.data) for f in frames
+    ]
     ordered = sorted(stamped, key=lambda f: f[0])
     moved = sum(a is not b for a, b in zip(stamped, ordered))
     return ordered, moved
