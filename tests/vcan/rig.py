@@ -52,6 +52,8 @@ def _toml_value(v: Any) -> str:
         return json.dumps(v)
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
     raise TypeError(f"no TOML for {v!r}")
 
 
@@ -64,9 +66,12 @@ def merged(*layers: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def write_config(path: Path, base: Path, **sections: dict[str, Any]) -> Path:
-    """``base`` with ``sections`` merged in, its file names made absolute, logs beside it."""
-    data = tomllib.loads(base.read_text())
+def write_config(
+    path: Path, base: Path, drop: tuple[str, ...] = (), **sections: dict[str, Any]
+) -> Path:
+    """``base`` without its tables ``drop``, with ``sections`` merged in, its file names
+    made absolute, logs beside it."""
+    data = {k: v for k, v in tomllib.loads(base.read_text()).items() if k not in drop}
     for section, key in _PATH_KEYS:
         if key in data.get(section, {}):
             data[section][key] = str((base.parent / data[section][key]).resolve())
@@ -164,15 +169,21 @@ def all_described(procs: tuple[HilProcess, ...] | list[HilProcess]) -> str:
     return "\n".join(p.describe() for p in procs)
 
 
-def stop_sim(sim: HilProcess) -> dict[str, Any]:
-    """SIGTERM ``hil sim``; its final report: drive states and torques, plant, counters."""
+def stop_sims(sim: HilProcess) -> list[dict[str, Any]]:
+    """SIGTERM ``hil sim``; its final reports, one per drive group: drive states and
+    torques, plant, counters."""
     if sim.returncode is None:
         sim.kill(signal.SIGTERM)
     rc = sim.wait()
     assert rc == 0, sim.describe()
-    m = re.search(r"^hil sim: final (\{.*\})$", sim.stdout(), re.M)
-    assert m, f"no final report from hil sim\n{sim.describe()}"
-    report: dict[str, Any] = json.loads(m.group(1))
+    reports = re.findall(r"^hil sim: final (\{.*\})$", sim.stdout(), re.M)
+    assert reports, f"no final report from hil sim\n{sim.describe()}"
+    return [json.loads(r) for r in reports]
+
+
+def stop_sim(sim: HilProcess) -> dict[str, Any]:
+    """:func:`stop_sims` of a rig with one drive group."""
+    (report,) = stop_sims(sim)
     return report
 
 
@@ -200,8 +211,8 @@ def fault_events(log) -> list[dict[str, Any]]:
 
 def record_lockstep_run(tmp: Path, cfg_path: Path, recorder: Any, label: str) -> dict[str, Any]:
     """``hil sim --lockstep`` and ``hil run --lockstep`` to the run's end, then ``recorder``
-    (a candump) stopped: the loaded config, the run's log, hil run, hil sim's final report
-    and candump's frames."""
+    (a candump) stopped: the loaded config, the run's log, hil run, hil sim's final reports
+    (``sims``, one per drive group; ``sim``, the first) and candump's frames."""
     from hil.telemetry.mcap_io import read_log
 
     procs: list[HilProcess] = []
@@ -216,7 +227,7 @@ def record_lockstep_run(tmp: Path, cfg_path: Path, recorder: Any, label: str) ->
         sim, run = start_rig(start, cfg_path, out, lockstep=True)
         rc = run.wait(timeout=3 * TIMEOUT)
         wall = time.monotonic() - t0
-        report = stop_sim(sim)
+        reports = stop_sims(sim)
         recorder.stop()
     finally:
         for p in procs:
@@ -227,7 +238,8 @@ def record_lockstep_run(tmp: Path, cfg_path: Path, recorder: Any, label: str) ->
         "cfg": load_cfg(cfg_path),
         "log": read_log(out),
         "run": run,
-        "sim": report,
+        "sim": reports[0],
+        "sims": reports,
         "frames": recorder.frames(),
     }
 
@@ -364,7 +376,7 @@ def start_holding_torque(
         if run.returncode is None:
             run.kill(signal.SIGKILL)
         run.wait()
-        stop_sim(sim)
+        stop_sims(sim)
     pytest.skip("in 3 starts the guest's loop latched a fault before it could be killed")
 
 
