@@ -244,6 +244,17 @@ def record_lockstep_run(tmp: Path, cfg_path: Path, recorder: Any, label: str) ->
     }
 
 
+def assert_ran_every_cycle(result: dict[str, Any], duration_s: float) -> int:
+    """A :func:`record_lockstep_run` that ran all its cycles, none missed or stale, with a
+    complete log and no fault; its number of cycles."""
+    run, log = result["run"], result["log"]
+    steps = round(duration_s / result["cfg"].run.period_s)
+    assert f"cycles {steps} " in run.stdout()
+    assert "missed deadlines 0 (0 late wake-ups, 0 overruns), stale cycles 0" in run.stdout()
+    assert log.complete and not fault_events(log)
+    return steps
+
+
 # --------------------------------------------------------------------------- the bus, live
 
 

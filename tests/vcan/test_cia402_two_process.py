@@ -18,8 +18,8 @@ from rig import (
     CONFIG,
     LOCKSTEP,
     VCAN_BUS,
+    assert_ran_every_cycle,
     bus_order,
-    fault_events,
     merged,
     record_lockstep_run,
     summary,
@@ -83,10 +83,7 @@ def test_cia402_two_processes_reproduce_the_delayed_closed_loop(cia402_run):
     from hil.trajectory import summarize
 
     cfg, log, run = cia402_run["cfg"], cia402_run["log"], cia402_run["run"]
-    steps = round(PAPER_S / cfg.run.period_s)
-    assert f"cycles {steps} " in run.stdout()
-    assert "missed deadlines 0 (0 late wake-ups, 0 overruns), stale cycles 0" in run.stdout()
-    assert log.complete and not fault_events(log)
+    steps = assert_ran_every_cycle(cia402_run, PAPER_S)
     tr, ref = to_trajectory(log), reference(cfg)
     assert list(tr.meta["cycles"]) == list(range(steps))
     assert np.max(np.abs(tr.q - ref.q)) < 1e-12

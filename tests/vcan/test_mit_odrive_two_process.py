@@ -23,8 +23,8 @@ from rig import (
     TIMEOUT,
     VCAN_BUS,
     BusWatch,
+    assert_ran_every_cycle,
     bus_order,
-    fault_events,
     load_cfg,
     merged,
     realtime_sections,
@@ -89,11 +89,7 @@ def polled_run(tmp_path_factory, module_candump):
 
 
 def test_two_processes_run_every_cycle_and_end_disabled(polled_run):
-    cfg, log, run = polled_run["cfg"], polled_run["log"], polled_run["run"]
-    steps = round(RUN_S / cfg.run.period_s)
-    assert f"cycles {steps} " in run.stdout()
-    assert "missed deadlines 0 (0 late wake-ups, 0 overruns), stale cycles 0" in run.stdout()
-    assert log.complete and not fault_events(log)
+    steps = assert_ran_every_cycle(polled_run, RUN_S)
     odrive, mit = polled_run["sims"]
     assert [d["state"] for d in odrive["drives"] + mit["drives"]] == ["IDLE", "REST"], mit
     assert [d["torque"] for d in odrive["drives"] + mit["drives"]] == [0.0, 0.0]
@@ -104,7 +100,7 @@ def test_two_processes_run_every_cycle_and_end_disabled(polled_run):
     c = mit["counters"]
     assert c["commands"] == steps and c["ignored_commands"] == 0 and c["bad_frames"] == 0, c
     assert c["timeouts"] == 0, c
-    host = summary(run)
+    host = summary(polled_run["run"])
     assert host["bad"] == 0 and host["stale"] == 0, host
 
 

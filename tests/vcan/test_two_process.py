@@ -23,6 +23,7 @@ from rig import (
     TIMEOUT,
     BusWatch,
     all_described,
+    assert_ran_every_cycle,
     cycles_line,
     fault_events,
     load_cfg,
@@ -114,13 +115,8 @@ def test_lockstep_two_processes_reproduce_the_paper_experiment(paper_run):
     from hil.tuning import check
 
     cfg, log, run = paper_run["cfg"], paper_run["log"], paper_run["run"]
-    steps = round(PAPER_S / cfg.run.period_s)
-    assert f"cycles {steps} " in run.stdout()
-    assert "missed deadlines 0 (0 late wake-ups, 0 overruns), stale cycles 0, clamp events 0" in (
-        run.stdout()
-    )
-    assert log.complete
-    assert not fault_events(log)
+    steps = assert_ran_every_cycle(paper_run, PAPER_S)
+    assert "stale cycles 0, clamp events 0" in run.stdout()
     assert_matches_reference(log, cfg)
 
     # SP-SDc-ga's claims (paper section 5, eq. 5): regulation in about one second, and
