@@ -12,6 +12,8 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from functools import cached_property
 
+import numpy as np
+
 from .bounds import FULL_TURN, Range, RegressorSup, resolve_regressor_bounds, sup_abs_sin
 from .config import Property1, RobotConfig
 from .errors import ConfigError
@@ -52,6 +54,20 @@ class RobotModel(ABC):
     @abstractmethod
     def potential_into(self, q: Sequence[float], out: list[float]) -> None:
         """Write ``ϒ(q)`` (p) into ``out``; ``ϒ(q*) = 0``."""
+
+    def regressor_array(self, q: Sequence[float]) -> np.ndarray:
+        """``G(q)`` as an n×p array the next call overwrites (the vectorized controllers').
+
+        This default goes through :meth:`regressor_into`; a model that computes ``G`` as an
+        array anyway (:class:`hil.urdf.UrdfArm`) returns its own buffer.
+        """
+        buf = self.__dict__.get("_G_array")
+        if buf is None:
+            buf = self._G_array = np.zeros((self.n, self.p))
+            self._G_rows = [[0.0] * self.p for _ in range(self.n)]
+        self.regressor_into(q, self._G_rows)
+        buf[:] = self._G_rows
+        return buf
 
     def regressor(self, q: Sequence[float]) -> list[list[float]]:
         out = [[0.0] * self.p for _ in range(self.n)]

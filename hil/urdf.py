@@ -381,13 +381,18 @@ class UrdfArm(RobotModel):
         self._S = np.zeros((10 * c.model.nv, self.p))
         self._S[self._cols, np.arange(self.p)] = self._inv_g
         self._G = np.zeros((self.n, self.p))
+        self._Y = np.zeros(self.p)
         self._rows = list(range(self.n))
 
-    def regressor_into(self, q: Sequence[float], out: list[list[float]]) -> None:
+    def regressor_array(self, q: Sequence[float]) -> np.ndarray:
         c, buf = self.chain, self._q
         buf[:] = q
         Y = c.pin.computeJointTorqueRegressor(c.model, c.data, buf, self._zero, self._zero)
-        G = np.dot(Y, self._S, out=self._G).tolist()
+        G: np.ndarray = np.dot(Y, self._S, out=self._G)
+        return G
+
+    def regressor_into(self, q: Sequence[float], out: list[list[float]]) -> None:
+        G = self.regressor_array(q).tolist()
         for i in self._rows:
             out[i][:] = G[i]
 
@@ -395,7 +400,10 @@ class UrdfArm(RobotModel):
         c, buf = self.chain, self._q
         buf[:] = q
         row = c.pin.computePotentialEnergyRegressor(c.model, c.data, buf)
-        out[:] = (np.asarray(row).reshape(-1)[self._cols] * self._inv_g - self._pot0).tolist()
+        Y = np.take(row, self._cols, out=self._Y)
+        Y *= self._inv_g
+        Y -= self._pot0
+        out[:] = Y.tolist()
 
     def regressor_sup(self, ranges: Sequence[Range]) -> RegressorSup:
         """Sampled (:func:`hil.bounds.sampled_regressor_sup`), once per process and box."""

@@ -6,12 +6,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+
 from ..config import Vec, all_positive, require, same_length
 from ..model import RobotModel
 from ..plugins import ControllerPlugin
 from ..saturation import Saturation, make_saturation
 from ..tuning import check_spsdc_ga
 from .base import Gains, PaperController
+
+#: From this many joints on, ``G θ̂`` and ``Gᵀ s_P`` are numpy products on the model's
+#: array regressor (:meth:`~hil.model.RobotModel.regressor_array`); below, plain loops are
+#: cheaper (bench/bench_models.py measures both). The paper's 2-DOF arm stays on the loops.
+VECTOR_MIN_N = 3
 
 
 @dataclass(frozen=True)
@@ -87,8 +94,11 @@ class SpsdcGa(PaperController):
             make_saturation(gains.sat_a, m, gains.L_a_fraction) for m in gains.M_a
         ]
         self._sp = [0.0] * self.n
+        self.vectorized = self.n >= VECTOR_MIN_N
 
     def step(self, q: Sequence[float]) -> list[float]:
+        if self.vectorized:
+            return self._step_vectorized(q)
         n, p = self.n, self.p
         G, Y, sp, u = self._G, self._Y, self._sp, self.u
         self._take_up_state()
@@ -117,6 +127,36 @@ class SpsdcGa(PaperController):
             for i in range(n):
                 acc += G[i][j] * sp[i]
             phi_c_next[j] = phi_c[j] - self._phi_gain[j] * acc
+        self.steps += 1
+        return u
+
+    def _step_vectorized(self, q: Sequence[float]) -> list[float]:
+        """:meth:`step` with the two n×p products in numpy (equal to rounding)."""
+        Y, sp, u = self._Y, self._sp, self.u
+        self._take_up_state()
+        q_c, phi_c, q_c_next, phi_c_next = self.q_c, self.phi_c, self._q_c_next, self._phi_c_next
+        G = self.model.regressor_array(q)
+        self.model.potential_into(q, Y)
+        th, s_a, Gamma = self.theta_hat, self.s_a, self.Gamma
+        for j in range(self.p):
+            th[j] = s_a[j](phi_c[j] - Gamma[j] * Y[j])
+        gc = np.dot(G, th).tolist()
+        q_d, q_err, vt, B = self.q_d, self.q_err, self.vartheta, self.B
+        K_P, K_D, s_P, s_D, qc_gain = self.K_P, self.K_D, self.s_P, self.s_D, self._qc_gain
+        for i in range(self.n):
+            e = q[i] - q_d[i]
+            q_err[i] = e
+            v = q_c[i] + B[i] * e
+            vt[i] = v
+            spi = s_P[i](K_P[i] * e)
+            sdi = s_D[i](K_D[i] * v)
+            sp[i] = spi
+            u[i] = -spi - sdi + gc[i]
+            q_c_next[i] = q_c[i] - qc_gain[i] * sdi
+        acc = np.dot(sp, G).tolist()
+        phi_gain = self._phi_gain
+        for j in range(self.p):
+            phi_c_next[j] = phi_c[j] - phi_gain[j] * acc[j]
         self.steps += 1
         return u
 
