@@ -56,6 +56,8 @@ class NodeCounters:
     send_errors: int = 0
 
 
+_ENABLED = DriveState.ENABLED
+
 class SimNode(BusNode):
     """Serves ``drives[i]`` (joint ``i``) over ``plant``; :meth:`run` in a thread or process."""
 
@@ -96,14 +98,17 @@ class SimNode(BusNode):
         """Integrate up to now; a watchdog that expired meanwhile cuts its torque at its
         deadline, as a drive checking on its own clock would have, not when we look."""
         now = self.now()
+        drives = self.drives
         while True:
-            expiring = [d for d in self.drives if d.state is DriveState.ENABLED]
-            deadline = min((d.deadline for d in expiring), default=now)
-            self._integrate_to(min(now, deadline))
+            deadline = now  # the earliest enabled drive's deadline, if before now
+            for d in drives:
+                if d.state is _ENABLED and d.deadline < deadline:
+                    deadline = d.deadline
+            self._integrate_to(deadline)
             if deadline >= now:
                 return
-            for d in expiring:
-                if d.deadline <= deadline:
+            for d in drives:  # faulting one drive changes no other's state or deadline
+                if d.state is _ENABLED and d.deadline <= deadline:
                     self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, deadline)
 
     # ---------------------------------------------------------------- frames out
@@ -141,7 +146,10 @@ class SimNode(BusNode):
 
     def _watchdog_due(self) -> bool:
         now = self.now()
-        return any(d.state is DriveState.ENABLED and d.deadline <= now for d in self.drives)
+        for d in self.drives:  # noqa: SIM110 - after every frame: no generator, no any()
+            if d.state is _ENABLED and d.deadline <= now:
+                return True
+        return False
 
     def _check_watchdogs(self, now: float) -> None:
         for d in self.drives:
@@ -177,18 +185,22 @@ class SimNode(BusNode):
         c16 = cycle & 0xFFFF
         step = self._step
         codec = self.codec
-        for i, d in enumerate(self.drives):
+        to_counts, encode, send, hook = (
+            codec.rad_to_counts,
+            codec.encode_state_fast,
+            self._send,
+            self.state_hook,
+        )
+        for i, (d, arb) in enumerate(zip(self.drives, self._state_ids)):
             flags = d.on_sync(c16)
             pos = round(q[i] / step) * step if step else q[i]
-            counts = codec.rad_to_counts(pos)
-            if self.state_hook is not None:
-                altered = self.state_hook(cycle, i, counts)
+            counts = to_counts(pos)
+            if hook is not None:
+                altered = hook(cycle, i, counts)
                 if altered is None:
                     continue
                 counts = altered
-            self._send(
-                self._state_ids[i], codec.encode_state_fast(counts, c16, d.state, flags), slot=i
-            )
+            send(arb, encode(counts, c16, d.state, flags), slot=i)
 
     def _on_torque(self, node: int, data: bytes | bytearray) -> None:
         raw, cycle16 = self.codec.decode_torque_fast(data)

@@ -111,6 +111,13 @@ class ControlLoop:
             (self._off[name][0], getattr(controller, name), width)
             for name, width in self.layout.state
         )
+        # the record row's per-cycle fields: offsets looked up once, not per cycle
+        head = ("t", "cycle", "stamp_s", "stamp_ns", "q", "q_d", "u", "tau", "clamped", "margin")
+        self._row_head = tuple(self._off[k][0] for k in head)
+        self._row_tail = tuple(
+            self._off[k][0]
+            for k in ("lateness_us", "compute_us", "rx_wait_us", "missed", "stale", "state")
+        )
         self.tau = [0.0] * self.n
         self.velocity = [0.0] * self.n
         self._q_last = [0.0] * self.n
@@ -182,34 +189,40 @@ class ControlLoop:
         if base < 0:
             return
         d = ring.data
-        off = self._off
-        c = self.controller
-        n = self.n
-        d[base + off["t"][0]] = t
-        d[base + off["cycle"][0]] = cycle
-        d[base + off["stamp_s"][0]] = stamp_ns // 1_000_000_000
-        d[base + off["stamp_ns"][0]] = stamp_ns % 1_000_000_000
-        o_q, o_qd, o_u = base + off["q"][0], base + off["q_d"][0], base + off["u"][0]
-        o_tau, o_cl, o_m = base + off["tau"][0], base + off["clamped"][0], base + off["margin"][0]
-        q = self.io.q
+        o_t, o_cyc, o_s, o_ns, o_q, o_qd, o_u, o_tau, o_cl, o_m = self._row_head
+        d[base + o_t] = t
+        d[base + o_cyc] = cycle
+        d[base + o_s] = stamp_ns // 1_000_000_000
+        d[base + o_ns] = stamp_ns % 1_000_000_000
+        o_q, o_qd, o_u, o_tau, o_cl, o_m = (
+            base + o_q,
+            base + o_qd,
+            base + o_u,
+            base + o_tau,
+            base + o_cl,
+            base + o_m,
+        )
+        q, q_d, tau, bounds = self.io.q, self.controller.q_d, self.tau, self.torque_bounds
         clamped = self.safety.clamped
-        for i in range(n):
+        for i in range(self.n):
             d[o_q + i] = q[i]
-            d[o_qd + i] = c.q_d[i]
-            d[o_u + i] = u[i]
-            d[o_tau + i] = self.tau[i]
+            d[o_qd + i] = q_d[i]
+            ui = u[i]
+            d[o_u + i] = ui
+            d[o_tau + i] = tau[i]
             d[o_cl + i] = 1.0 if clamped[i] else 0.0
-            d[o_m + i] = self.torque_bounds[i] - abs(u[i])
+            d[o_m + i] = bounds[i] - abs(ui)
         for o, values, width in self._state_slots:
             o += base
             for j in range(width):
                 d[o + j] = values[j]
-        d[base + off["lateness_us"][0]] = lateness_us
-        d[base + off["compute_us"][0]] = compute_us
-        d[base + off["rx_wait_us"][0]] = rx_us
-        d[base + off["missed"][0]] = missed
-        d[base + off["stale"][0]] = stale
-        d[base + off["state"][0]] = int(self.stats.state)
+        o_late, o_comp, o_rx, o_missed, o_stale, o_state = self._row_tail
+        d[base + o_late] = lateness_us
+        d[base + o_comp] = compute_us
+        d[base + o_rx] = rx_us
+        d[base + o_missed] = missed
+        d[base + o_stale] = stale
+        d[base + o_state] = int(self.stats.state)
         ring.publish()
 
     def _handle_reset(self, t: float) -> None:
@@ -359,15 +372,16 @@ class ControlLoop:
             latency[h] = (t_done - t_sync) * 1e6
             comp[h] = comp_us
             q_now, q_d = io.q, ctrl.q_d
+            max_u, margin, bounds = stats.max_abs_u, stats.min_margin, self.torque_bounds
             for i in range(n):
                 if abs(q_now[i] - q_d[i]) > SETTLE_BAND_RAD:
                     stats.last_unsettled_s = t
                 a = abs(u[i])
-                if a > stats.max_abs_u[i]:
-                    stats.max_abs_u[i] = a
-                m = self.torque_bounds[i] - a
-                if m < stats.min_margin[i]:
-                    stats.min_margin[i] = m
+                if a > max_u[i]:
+                    max_u[i] = a
+                m = bounds[i] - a
+                if m < margin[i]:
+                    margin[i] = m
             stats.clamp_events = safety.clamp_events
             self._record(
                 t,

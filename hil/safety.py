@@ -172,10 +172,10 @@ class Safety:
             return
         span = self.max_speed * max((slot - self._slot_prev) * self.period_s, t_sync - self._t_prev)
         self.stale_run = 0
-        prev = self._q_prev
+        prev, lo, hi, finite = self._q_prev, self.lo, self.hi, math.isfinite
         for i in range(self.n):
             v = q[i]
-            if not math.isfinite(v):
+            if not finite(v):
                 self.trip(FaultReason.NON_FINITE, f"joint {i + 1} position is {v}")
                 return
             if prev is not None and abs(v - prev[i]) > span:
@@ -185,7 +185,7 @@ class Safety:
                     f"(limit {math.degrees(span):.2f} deg)",
                 )
                 return
-            if not self.lo[i] <= v <= self.hi[i]:
+            if not lo[i] <= v <= hi[i]:
                 self.trip(
                     FaultReason.SOFT_LIMIT,
                     f"joint {i + 1} at {math.degrees(v):.2f} deg is outside its soft limits "
@@ -241,12 +241,12 @@ class Safety:
 
     def clamp_into(self, u: Sequence[float], tau: list[float]) -> None:
         """``tau = clamp(u, ±τ_max)``; a non-finite ``u`` trips a fault and gives zero."""
-        clamped = self.clamped
+        clamped, tau_max, finite = self.clamped, self.tau_max, math.isfinite
         any_clamped = False
         for i in range(self.n):
             v = u[i]
-            m = self.tau_max[i]
-            if not math.isfinite(v):
+            m = tau_max[i]
+            if not finite(v):
                 self.trip(FaultReason.NON_FINITE, f"controller output u{i + 1} is {v}")
                 for k in range(self.n):
                     tau[k] = 0.0

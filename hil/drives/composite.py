@@ -50,12 +50,12 @@ class CompositeIO(JointIO):
             if self.bus_fault is None and io.bus_fault is not None:
                 self.bus_fault = io.bus_fault
         self._n_fresh = n_fresh
-        self.bus_off = any(io.bus_off for io, _ in self.members)
+        self.bus_off = any([io.bus_off for io, _ in self.members])
         self.counters = _sum(io.counters for io, _ in self.members)
 
     @property
     def send_failing(self) -> int:
-        return max(io.send_failing for io, _ in self.members)
+        return max([io.send_failing for io, _ in self.members])
 
     def receive(self, timeout_s: float) -> bool:
         got = any([io.receive(timeout_s / len(self.members)) for io, _ in self.members])
@@ -114,12 +114,14 @@ class CompositeIO(JointIO):
             io.close()
 
 
+_COUNTS = tuple(f.name for f in dataclasses.fields(IOCounters) if f.name != "extra")
+
+
 def _sum(counters: Iterable[IOCounters]) -> IOCounters:
     total = IOCounters()
     for c in counters:
-        for f in dataclasses.fields(c):
-            if f.name != "extra":
-                setattr(total, f.name, getattr(total, f.name) + getattr(c, f.name))
+        for name in _COUNTS:
+            setattr(total, name, getattr(total, name) + getattr(c, name))
         for k, v in c.extra.items():
             total.extra[k] = total.extra.get(k, 0) + v
     return total

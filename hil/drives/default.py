@@ -75,6 +75,10 @@ class HilProtocolIO(JointIO):
         self._seen_counts = [0] * n
         self._seen_state = [DriveState.BOOT] * n
         self._seen_flags = [0] * n
+        self._none_fresh, self._none_seen = [False] * n, [-1] * n
+        self._applied = encode_ack(0, SetpointAck.APPLIED)  # the flags' ack bits of APPLIED
+        #: STATE ids -> node: the one frame every cycle brings per drive, routed first.
+        self._state_node = {codec.state_id(node): node for node in self.nodes}
         # Set-point acknowledgement: the cycle whose set-points the next STATE frames report.
         self._sent_cycle = -1  # set-points sent in this cycle (its number), -1: none
         self._sync_sent = False  # this cycle's SYNC went out
@@ -91,6 +95,21 @@ class HilProtocolIO(JointIO):
     # ---------------------------------------------------------------- receive
     def _dispatch(self, msg: can.Message) -> None:
         self.counters.rx_frames += 1
+        node = self._state_node.get(msg.arbitration_id)
+        if node is None or msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
+            self._dispatch_other(msg)
+            return
+        try:
+            self._on_state(node, msg.data)
+        except ProtocolError as exc:
+            self._bad_frame(exc)
+
+    def _bad_frame(self, exc: ProtocolError) -> None:
+        self.counters.bad_frames += 1
+        self.event("warning", "bad_frame", str(exc))
+
+    def _dispatch_other(self, msg: can.Message) -> None:
+        """Every frame but a well-formed standard-id STATE (the per-cycle one, routed first)."""
         if msg.is_error_frame:
             self.error_frame(msg)
             return
@@ -140,8 +159,7 @@ class HilProtocolIO(JointIO):
                 self.codec.decode(msg.arbitration_id, msg.data)
                 self.foreign_master(msg, LAYOUTS[kind].frame_name(node))
         except ProtocolError as exc:
-            self.counters.bad_frames += 1
-            self.event("warning", "bad_frame", str(exc))
+            self._bad_frame(exc)
 
     def _on_state(self, node: int, data: bytearray) -> None:
         counts, c16, state, flags = self._decode_state(data)
@@ -212,28 +230,24 @@ class HilProtocolIO(JointIO):
 
     # ---------------------------------------------------------------- cycle
     def begin_cycle(self, cycle: int) -> None:
-        fresh, seen = self.fresh, self._seen_c16
         c16 = cycle & 0xFFFF
-        repeated = c16 == self._cycle16  # start-up's SYNC 0, then the loop's: new readings
-        for i in range(self.n):
-            fresh[i] = False
-            if repeated:
-                seen[i] = -1
+        self.fresh[:] = self._none_fresh
+        if c16 == self._cycle16:  # start-up's SYNC 0, then the loop's: new readings
+            self._seen_c16[:] = self._none_seen
         self._n_fresh = 0
         # The drives' next STATE frames report on the set-points of the cycle now ending.
         exp = self._ack_expect = self._sent_cycle if self._sync_sent else -1
-        self._ack_ok = encode_ack(exp, SetpointAck.APPLIED) if exp >= 0 else -1
+        self._ack_ok = (exp & ACK_CYCLE_MASK) | self._applied if exp >= 0 else -1
         self._sent_cycle = -1
         self._cycle16 = c16
         self._sync.data = bytearray(self.codec.encode_sync(cycle))
         self._sync_sent = self.send(self._sync)
 
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:
-        enc = self.codec.encode_torque
-        for i, node in enumerate(self.nodes):
-            m = self._torque[i]
-            m.data = bytearray(enc(node, tau[i], cycle))
-            self.send(m)
+        enc, send = self.codec.encode_torque, self.send
+        for m, node, t in zip(self._torque, self.nodes, tau):
+            m.data = bytearray(enc(node, t, cycle))
+            send(m)
         self._sent_cycle = cycle
 
     # ---------------------------------------------------------------- state changes
