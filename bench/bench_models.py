@@ -54,19 +54,31 @@ def chain7(folder: Path) -> Path:
     return folder / "chain7.toml"
 
 
-def per_call_us(fn: object, arg: object, calls: int, repeat: int = 5) -> float:
+BATCH = 200  # calls per timed batch: a few ms, shorter than a shared machine's time slice
+
+
+def per_call_us(fn: object, arg: object, calls: int) -> float:
+    """The best batch of :data:`BATCH` calls over ``calls`` calls: on a loaded machine a
+    preemption then spoils a few batches, not every one."""
     best = []
-    for _ in range(repeat):
+    for _ in range(max(5, calls // BATCH)):
         t0 = time.perf_counter()
-        for _ in range(calls):
+        for _ in range(BATCH):
             fn(arg)  # type: ignore[operator]
-        best.append((time.perf_counter() - t0) / calls * 1e6)
+        best.append((time.perf_counter() - t0) / BATCH * 1e6)
     return min(best)
 
 
 def steps(calls: int) -> None:
-    print(f"controller step (SP-SDc-ga, gains from hil tune), best of 5 x {calls} calls, µs")
-    print(f"{'robot':<14} {'n':>2} {'p':>3} {'regressor':>10} {'potential':>10} {'step':>8}")
+    print(
+        f"controller step (SP-SDc-ga, gains from hil tune), µs per call: the best batch of"
+        f" {BATCH} calls over {calls} calls"
+    )
+    print("  regressor and step: the path the controller takes; loops / numpy: each forced")
+    print(
+        f"{'robot':<14} {'n':>2} {'p':>3} {'regressor':>10} {'potential':>10} {'step':>8}"
+        f" {'loops':>8} {'numpy':>8}"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         files = [ROOT / f"config/robots/{r}.toml" for r in ("arm2dof_urdf", "arm3dof", "ur5e")]
         for path in [*files, chain7(Path(tmp))]:
@@ -75,11 +87,21 @@ def steps(calls: int) -> None:
             q = [0.1 * (i + 1) for i in range(robot.n)]
             ctrl = make_controller(model, propose(robot, 0.0025, q).gains, 0.0025, q)
             G, Y = model.regressor(q), model.potential(q)
-            reg = per_call_us(partial(model.regressor_into, out=G), q, calls)
+            # the regressor as the controller's path reads it: an array, or into lists
+            reg = per_call_us(
+                model.regressor_array if ctrl.vectorized else partial(model.regressor_into, out=G),
+                q,
+                calls,
+            )
             pot = per_call_us(partial(model.potential_into, out=Y), q, calls)
             step = per_call_us(ctrl.step, q, calls)
+            chosen, forced = ctrl.vectorized, []
+            for vectorized in (False, True):
+                ctrl.vectorized = vectorized
+                forced.append(per_call_us(ctrl.step, q, calls))
+            ctrl.vectorized = chosen
             row = f"{path.stem:<14} {robot.n:>2} {robot.p:>3} {reg:>10.2f} {pot:>10.2f}"
-            print(f"{row} {step:>8.2f}")
+            print(f"{row} {step:>8.2f} {forced[0]:>8.2f} {forced[1]:>8.2f}")
 
 
 def lockstep(duration: float, rounds: int) -> None:
@@ -87,12 +109,20 @@ def lockstep(duration: float, rounds: int) -> None:
         f"\nlockstep demo through the CAN stack (telemetry and log off, as hil bench),"
         f" {duration:g} s simulated, {rounds} rounds"
     )
+    print("  (CPU: simulated time over the process's CPU time, what a core to itself would give)")
     for name in ("demo", "ur5e"):
         cfg = hil.load(ROOT / f"config/{name}.toml")
-        rtf = bench_lockstep(cfg, duration, rounds)
+        wall, cpu = [], []
+        for _ in range(rounds):
+            c0 = time.process_time()
+            wall.append(bench_lockstep(cfg, duration, 1)["best"])
+            cpu.append(duration / (time.process_time() - c0))
+        wall.sort()
+        cpu.sort()
         print(
-            f"  {name:<6} n = {cfg.robot.n}: real-time factor best {rtf['best']:.1f}x,"
-            f" median {rtf['median']:.1f}x"
+            f"  {name:<6} n = {cfg.robot.n}: real-time factor best {wall[-1]:.1f}x,"
+            f" median {wall[len(wall) // 2]:.1f}x; CPU best {cpu[-1]:.1f}x,"
+            f" median {cpu[len(cpu) // 2]:.1f}x"
         )
 
 
