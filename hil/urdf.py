@@ -381,7 +381,6 @@ class UrdfArm(RobotModel):
         self._S = np.zeros((10 * c.model.nv, self.p))
         self._S[self._cols, np.arange(self.p)] = self._inv_g
         self._G = np.zeros((self.n, self.p))
-        self._Y = np.zeros(self.p)
         self._rows = list(range(self.n))
 
     def regressor_array(self, q: Sequence[float]) -> np.ndarray:
@@ -399,11 +398,8 @@ class UrdfArm(RobotModel):
     def potential_into(self, q: Sequence[float], out: list[float]) -> None:
         c, buf = self.chain, self._q
         buf[:] = q
-        row = c.pin.computePotentialEnergyRegressor(c.model, c.data, buf)
-        Y = np.take(row, self._cols, out=self._Y)
-        Y *= self._inv_g
-        Y -= self._pot0
-        out[:] = Y.tolist()
+        row = c.pin.computePotentialEnergyRegressor(c.model, c.data, buf)  # 1-D, 10 per body
+        out[:] = (row[self._cols] * self._inv_g - self._pot0).tolist()
 
     def regressor_sup(self, ranges: Sequence[Range]) -> RegressorSup:
         """Sampled (:func:`hil.bounds.sampled_regressor_sup`), once per process and box."""
