@@ -25,6 +25,8 @@ class RobotModel(ABC):
 
     n: int
     p: int
+    _G_array: np.ndarray | None = None  # regressor_array's buffer, made on its first call
+    _G_rows: list[list[float]]
 
     def __init__(self, cfg: RobotConfig) -> None:
         self.cfg = cfg
@@ -61,7 +63,7 @@ class RobotModel(ABC):
         This default goes through :meth:`regressor_into`; a model that computes ``G`` as an
         array anyway (:class:`hil.urdf.UrdfArm`) returns its own buffer.
         """
-        buf = self.__dict__.get("_G_array")
+        buf = self._G_array
         if buf is None:
             buf = self._G_array = np.zeros((self.n, self.p))
             self._G_rows = [[0.0] * self.p for _ in range(self.n)]

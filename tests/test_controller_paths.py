@@ -75,3 +75,13 @@ def test_the_paper_arm_steps_on_the_plain_loops():
     model = make_model(cfg.robot)
     ctrl = make_controller(model, cfg.gains, cfg.run.period_s, cfg.q_d)
     assert model.n < VECTOR_MIN_N and not ctrl.vectorized
+
+
+def test_the_default_array_regressor_is_the_list_one():
+    """A model with only ``regressor_into`` (the paper's hand-coded arm) gets the array one."""
+    model = make_model(hil.load(ROOT / "config/demo.toml").robot)
+    rng = np.random.default_rng(7)
+    for q in rng.uniform(-math.pi, math.pi, (20, model.n)).tolist():
+        G = model.regressor_array(q)
+        assert G.shape == (model.n, model.p)
+        assert G.tolist() == model.regressor(q)
