@@ -13,11 +13,17 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import can
 
 from .plant import Plant
+
+if TYPE_CHECKING:
+    from hil.plugins import DriveContext
+
+_N = TypeVar("_N", bound="BusNode")
 
 
 class TimeMode(enum.Enum):
@@ -39,17 +45,42 @@ class BusNode(ABC):
         period_s: float,
         mode: TimeMode,
         silence_timeout_s: float,
+        watchdog_s: float = 0.02,
+        heartbeat_period_s: float = 0.1,
     ) -> None:
         self.bus = bus
         self.plant = plant
         self.period_s = period_s
         self.mode = mode
         self.silence_timeout_s = silence_timeout_s
+        self.watchdog_s = watchdog_s
+        self.heartbeat_period_s = heartbeat_period_s
         self._sim_time = 0.0
         self._wall_t0 = time.monotonic()
         self._wall_last_rx = self._wall_t0
+        self._hb_wall = 0.0  # the next periodic heartbeat, in wall time ...
+        self._hb_node = 0.0  # ... and node time: a lockstep node also reports when idle
         self._stop = threading.Event()
         self.bad_rx = 0  # receive errors reported by the bus itself
+
+    @classmethod
+    def from_sim(
+        cls: type[_N], ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool,
+        *args: Any, **kw: Any,
+    ) -> _N:  # fmt: skip
+        """The twin of one drive group (``DriveProfile.sim_node``), timed by ``[run]`` and
+        ``[sim]``: a twin's constructor takes ``plant`` and these keywords; ``args`` and
+        ``kw`` are its own."""
+        sim = ctx.cfg.sim
+        timing: dict[str, Any] = {
+            "period_s": ctx.cfg.run.period_s,
+            "mode": TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
+            "watchdog_s": sim.watchdog_timeout_s,
+            "heartbeat_period_s": sim.heartbeat_period_s,
+            "silence_timeout_s": sim.silence_timeout_s,
+        }
+        make: Callable[..., _N] = cls  # each twin's own signature, not the base's
+        return make(bus, *args, plant=plant, **timing, **kw)
 
     def share_time(self, owner: BusNode) -> None:
         """Run on ``owner``'s wall-clock base: nodes sharing a plant share its time."""
@@ -71,6 +102,28 @@ class BusNode(ABC):
         dt = t - self.plant.time
         if dt > 1e-9:
             self.plant.advance(dt, math.ceil(dt * self.plant.substeps / self.period_s - 1e-9))
+
+    def host_silent(self, wall: float, received: bool) -> bool:
+        """Note a frame's arrival; True once a lockstep host has sent nothing for
+        ``silence_timeout_s`` of wall time (it vanished: lockstep time stands still, wall
+        time does not), the twin's cue to act as its watchdog would."""
+        if received:
+            self._wall_last_rx = wall
+            return False
+        return self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s
+
+    def schedule_heartbeat(self, wall: float | None = None) -> None:
+        """The next periodic heartbeat one period from now, in node and wall time."""
+        self._hb_wall = (time.monotonic() if wall is None else wall) + self.heartbeat_period_s
+        self._hb_node = self.now() + self.heartbeat_period_s
+
+    def heartbeat_due(self, wall: float) -> bool:
+        """Whether a heartbeat period passed in node or wall time; the next one is scheduled
+        before the caller sends (an inline send may re-enter)."""
+        if wall >= self._hb_wall or self.now() >= self._hb_node:
+            self.schedule_heartbeat(wall)
+            return True
+        return False
 
     @abstractmethod
     def boot(self) -> None:

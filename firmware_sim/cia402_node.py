@@ -356,7 +356,9 @@ class Cia402SimNode(BusNode):
         encoder_counts_per_rev: int = 0,
         rpdo_actuation: RpdoActuation = "next_sync",
     ) -> None:
-        super().__init__(bus, plant, period_s, mode, silence_timeout_s)
+        super().__init__(
+            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
+        )
         if rpdo_actuation not in ("next_sync", "on_receipt"):
             raise ValueError(f"rpdo_actuation must be next_sync or on_receipt: {rpdo_actuation!r}")
         self.cfg = cfg
@@ -1076,17 +1078,14 @@ class Cia402SimNode(BusNode):
 def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) -> Cia402SimNode:
     """The simulated CiA 402 drives of one drive group (rated torque: config, else T_i)."""
     c, cfg = ctx.section, ctx.cfg
-    return Cia402SimNode(
+    return Cia402SimNode.from_sim(
+        ctx,
         bus,
+        plant,
+        lockstep,
         c,
         c.eds_path(cfg.path.parent),
-        plant,
-        period_s=cfg.run.period_s,
-        mode=TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
         rated_torque_nm=c.rated_torque_nm or ctx.torque_bounds,
-        watchdog_s=cfg.sim.watchdog_timeout_s,
-        heartbeat_period_s=cfg.sim.heartbeat_period_s,
-        silence_timeout_s=cfg.sim.silence_timeout_s,
         encoder_counts_per_rev=cfg.robot.plant.encoder_counts_per_rev,
         rpdo_actuation=cfg.sim.rpdo_actuation,
     )

@@ -82,14 +82,16 @@ class MitNode(BusNode):
         bus: can.BusABC,
         cfg: MitConfig,
         plant: Any,
-        timeout_s: float,
+        watchdog_s: float,
         period_s: float,
         mode: TimeMode,
         silence_timeout_s: float,
+        heartbeat_period_s: float = 0.1,  # the protocol has no heartbeat
     ) -> None:
-        super().__init__(bus, plant, period_s, mode, silence_timeout_s)
+        super().__init__(
+            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
+        )
         self.cfg = cfg
-        self.timeout_s = timeout_s
         self.motors = [
             Motor(n, Codec(MODELS[m]), b)
             for n, m, b in zip(cfg.node_ids, cfg.models, plant.torque_bounds)
@@ -116,12 +118,12 @@ class MitNode(BusNode):
         now = self.now()
         while True:
             live = [m for m in self.motors if m.motor_mode and not m.timed_out]
-            deadline = min((m.last_rx + self.timeout_s for m in live), default=now)
+            deadline = min((m.last_rx + self.watchdog_s for m in live), default=now)
             self._integrate_to(min(now, deadline))
             if deadline >= now:
                 return
             for m in live:
-                if m.last_rx + self.timeout_s <= deadline:
+                if m.last_rx + self.watchdog_s <= deadline:
                     self._time_out(m)
             self._apply()
 
@@ -193,10 +195,7 @@ class MitNode(BusNode):
             self.counters.send_errors += 1
 
     def timers(self, wall: float, received: bool) -> None:
-        if received:
-            self._wall_last_rx = wall
-        elif self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s:
-            # The host vanished: lockstep time stands still, wall time does not.
+        if self.host_silent(wall, received):
             for m in self.motors:
                 if m.motor_mode and not m.timed_out:
                     self._time_out(m)
@@ -205,19 +204,9 @@ class MitNode(BusNode):
             self._advance_realtime()
 
     def poll_s(self) -> float:
-        return min(0.05, self.timeout_s / 4)
+        return min(0.05, self.watchdog_s / 4)
 
 
 def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) -> MitNode:
-    """The simulated motors of one group (``DriveProfile.sim_node``); the CAN timeout is
-    ``[sim] watchdog_timeout_s``."""
-    sim = ctx.cfg.sim
-    return MitNode(
-        bus,
-        ctx.section,
-        plant,
-        timeout_s=sim.watchdog_timeout_s,
-        period_s=ctx.cfg.run.period_s,
-        mode=TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
-        silence_timeout_s=sim.silence_timeout_s,
-    )
+    """The simulated motors of one group; the CAN timeout is ``[sim] watchdog_timeout_s``."""
+    return MitNode.from_sim(ctx, bus, plant, lockstep, ctx.section)

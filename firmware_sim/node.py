@@ -12,7 +12,6 @@ the drives' watchdogs when the host vanishes.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -71,9 +70,10 @@ class SimNode(BusNode):
         silence_timeout_s: float = 1.0,
         encoder_counts_per_rev: int = 0,
     ) -> None:
-        super().__init__(bus, plant, period_s, mode, silence_timeout_s)
+        super().__init__(
+            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
+        )
         self.codec = codec
-        self.heartbeat_period_s = heartbeat_period_s
         nodes = codec.cfg.node_ids
         self.drives = [Drive(n, t, watchdog_s) for n, t in zip(nodes, plant.torque_bounds)]
         self._by_node = {d.node: d for d in self.drives}
@@ -81,8 +81,6 @@ class SimNode(BusNode):
         self._state_ids = [codec.state_id(n) for n in nodes]
         self.counters = NodeCounters()
         self._last_cycle: int | None = None
-        self._hb_wall = 0.0
-        self._hb_sim = 0.0
         self._hb_counter = 0
         self._step = 2 * math.pi / encoder_counts_per_rev if encoder_counts_per_rev else 0.0
         self._tx = [can.Message(arbitration_id=0, is_extended_id=False, dlc=8) for _ in nodes]
@@ -133,8 +131,7 @@ class SimNode(BusNode):
         for d in self.drives:
             d.handle(Event.BOOTED, now)
         self.send_heartbeats()
-        self._hb_wall = time.monotonic() + self.heartbeat_period_s
-        self._hb_sim = self._sim_time + self.heartbeat_period_s
+        self.schedule_heartbeat()
 
     def _apply_torques(self) -> None:
         self.plant.apply([d.torque for d in self.drives])
@@ -262,9 +259,7 @@ class SimNode(BusNode):
             self.counters.bad_frames += 1
 
     def timers(self, wall: float, received: bool) -> None:
-        if received:
-            self._wall_last_rx = wall
-        elif self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s:
+        if self.host_silent(wall, received):
             for d in self.drives:
                 if d.state is DriveState.ENABLED:
                     self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, self.now())
@@ -272,11 +267,7 @@ class SimNode(BusNode):
             # A watchdog fires at its own deadline. After a SYNC or torque frame the plant
             # is already at now; integrating the few µs since is left to the next frame.
             self._advance_realtime()
-        if wall >= self._hb_wall or (
-            self.mode is TimeMode.LOCKSTEP and self._sim_time >= self._hb_sim
-        ):
-            self._hb_wall = wall + self.heartbeat_period_s  # rescheduled first: the send
-            self._hb_sim = self._sim_time + self.heartbeat_period_s  # may re-enter (inline)
+        if self.heartbeat_due(wall):
             self.send_heartbeats()
 
     def poll_s(self) -> float:
@@ -293,16 +284,7 @@ class SimNode(BusNode):
 
 def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) -> SimNode:
     """The default protocol's simulated drives for one drive group (its ``[protocol]``)."""
-    cfg = ctx.cfg
-    plant_cfg = cfg.robot.plant
-    return SimNode(
-        bus,
-        Codec(ctx.section),
-        plant,
-        watchdog_s=cfg.sim.watchdog_timeout_s,
-        period_s=cfg.run.period_s,
-        mode=TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
-        heartbeat_period_s=cfg.sim.heartbeat_period_s,
-        silence_timeout_s=cfg.sim.silence_timeout_s,
-        encoder_counts_per_rev=plant_cfg.encoder_counts_per_rev,
+    counts = ctx.cfg.robot.plant.encoder_counts_per_rev
+    return SimNode.from_sim(
+        ctx, bus, plant, lockstep, Codec(ctx.section), encoder_counts_per_rev=counts
     )

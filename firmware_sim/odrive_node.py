@@ -21,7 +21,6 @@ after the first is one period; the first samples time 0.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -95,20 +94,18 @@ class OdriveNode(BusNode):
         watchdog_s: float,
         period_s: float,
         mode: TimeMode,
-        heartbeat_s: float,
+        heartbeat_period_s: float,
         silence_timeout_s: float,
     ) -> None:
-        super().__init__(bus, plant, period_s, mode, silence_timeout_s)
+        super().__init__(
+            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
+        )
         self.axes = [Axis(n, b) for n, b in zip(cfg.node_ids, plant.torque_bounds)]
         self.drives = self.axes
         self._joint_of = {a.node: i for i, a in enumerate(self.axes)}
         self._first = cfg.node_ids[0]
-        self.watchdog_s = watchdog_s
-        self.heartbeat_s = heartbeat_s
         self.counters = OdriveCounters()
-        self._hb_due = 0.0
         self._sampled = False  # lockstep: the first poll samples time 0
-        self._hb_wall = 0.0
 
     # ------------------------------------------------------------------ output
     def _send(self, arb: int, data: bytes) -> None:
@@ -119,8 +116,7 @@ class OdriveNode(BusNode):
             self.counters.send_errors += 1
 
     def _heartbeats(self) -> None:
-        self._hb_due = self.now() + self.heartbeat_s
-        self._hb_wall = time.monotonic() + self.heartbeat_s
+        self.schedule_heartbeat()
         for a in self.axes:
             hb = Heartbeat(a.error, a.state, 0, True)
             self._send(frame_id(a.node, Cmd.HEARTBEAT), encode_heartbeat(hb))
@@ -236,10 +232,8 @@ class OdriveNode(BusNode):
         self._heartbeats()
 
     def timers(self, wall: float, received: bool) -> None:
-        if received:
-            self._wall_last_rx = wall
-        elif self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s:
-            for a in self.axes:  # the host vanished: lockstep time stands still, wall time not
+        if self.host_silent(wall, received):
+            for a in self.axes:
                 if a.state == AxisState.CLOSED_LOOP_CONTROL:
                     self._trip(a)
             self._apply()
@@ -247,7 +241,7 @@ class OdriveNode(BusNode):
             if not received:
                 self._advance_realtime()
             self._check_watchdogs()
-        if self.now() >= self._hb_due or wall >= self._hb_wall:
+        if self.heartbeat_due(wall):
             self._heartbeats()
 
     def poll_s(self) -> float:
@@ -255,14 +249,4 @@ class OdriveNode(BusNode):
 
 
 def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) -> OdriveNode:
-    sim = ctx.cfg.sim
-    return OdriveNode(
-        bus,
-        ctx.section,
-        plant,
-        watchdog_s=sim.watchdog_timeout_s,
-        period_s=ctx.cfg.run.period_s,
-        mode=TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
-        heartbeat_s=sim.heartbeat_period_s,
-        silence_timeout_s=sim.silence_timeout_s,
-    )
+    return OdriveNode.from_sim(ctx, bus, plant, lockstep, ctx.section)
