@@ -1,0 +1,279 @@
+"""The moteus drive profile (mjbots, CAN-FD register protocol): frames in
+:mod:`hil.protocols.moteus`.
+
+Torque only: each cycle every servo gets one frame, position mode with kp scale = kd
+scale = 0, the feed-forward torque ``u`` (N m at the servo's output; gear and sign in
+``[transmission]``) and the torque limit ``tau_max`` (register 0x025), with the reply
+flag and the query of mode, position, velocity, torque, voltage, temperature and fault.
+There is no SYNC; the cycle is the MIT profile's:
+
+* cycle k's ``send_torques`` sends command k; each servo applies it and answers with its
+  measurement at that instant (position and velocity in revolutions, converted to rad);
+* cycle k+1's ``collect`` takes those replies: the position used at cycle k+1 is the
+  reply to command k, sampled one period before cycle k+1 starts (one period of delay
+  against a SYNC profile, one frame each way per servo and cycle).
+
+A cycle with no command (a dry run) polls in ``begin_cycle`` with a query-only frame,
+which changes nothing on the servo. Every reply carries the mode: 10 (position) is
+ENABLED, 0 (stopped) DISABLED, 1 (fault) a drive FAULT with the fault code (0x00f,
+named), 11 (position timeout: ``servo.default_timeout_s`` without a command) TIMEOUT;
+either latches the loop, and start-up refuses it. ``reset`` sends stop mode, which
+clears a fault on the servo. A reply with no frame of ours outstanding is stale; a
+second, different one is another node sending as the servo (SPOOFED_FEEDBACK); a
+command to one of our servos that this host did not send is another master.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import can
+
+from ..budget import FrameSpec
+from ..errors import ConfigError, ProtocolError, StartupError
+from ..plugins import DriveContext, DriveProfile
+from ..protocols.moteus import (
+    FAULTS,
+    Mode,
+    MoteusConfig,
+    Reply,
+    arbitration_id,
+    decode_reply,
+    encode_position,
+    encode_query,
+    encode_stop,
+    split_id,
+)
+from ..protocols.state import DriveState
+from .base import DriveFault
+from .polled import PolledIO
+
+_TURN = 2.0 * math.pi
+_STATE: dict[int, DriveState] = {
+    Mode.POSITION: DriveState.ENABLED,
+    Mode.STOPPED: DriveState.DISABLED,
+    Mode.FAULT: DriveState.FAULT,
+    Mode.TIMEOUT: DriveState.TIMEOUT,
+}
+#: frame lengths on the wire (padded): a command with its query, the reply
+COMMAND_BYTES = len(encode_position(0.0, 1.0))
+REPLY_BYTES = 24
+
+
+def fault_text(mode: int, code: int) -> str:
+    if mode == Mode.TIMEOUT:
+        return "position timeout (mode 11: no command within servo.default_timeout_s)"
+    if mode == Mode.FAULT:
+        return f"fault {code} ({FAULTS.get(code, 'unknown fault code')})"
+    return f"mode {mode}"
+
+
+class MoteusIO(PolledIO):
+    """Host side of one group of moteus servos (see the module docstring for the cycle)."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        cfg: MoteusConfig,
+        max_torque: Sequence[float],
+        joints: Sequence[int] | None = None,
+    ) -> None:
+        super().__init__(bus, len(cfg.node_ids), joints)
+        self.cfg = cfg
+        self.nodes = cfg.node_ids
+        self.max_torque = tuple(max_torque)
+        self._joint_of = {node: i for i, node in enumerate(self.nodes)}
+        n = self.n
+        #: Feedback beyond position, at the servo (motor side): rad/s, N m, °C.
+        self.dq: list[float] | None = [0.0] * n
+        self.tau_meas: list[float] | None = [0.0] * n
+        self.temp_c: list[float] | None = [math.nan] * n
+        self.mode = [-1] * n  # the latest reply's mode register
+        self.fault_code = [0] * n
+        self._pending = [0] * n  # our frames to each servo not yet answered
+        self._answered: list[Reply | None] = [None] * n
+        self._msgs = []
+        for node in self.nodes:
+            arb = arbitration_id(cfg.source_id, node, True)
+            self._msgs.append(
+                can.Message(
+                    arbitration_id=arb, is_extended_id=arb > 0x7FF, is_fd=True,
+                    bitrate_switch=cfg.bitrate_switch,
+                )
+            )  # fmt: skip
+        self._query = encode_query()
+        self._stop = encode_stop()
+        self.counters.extra["unsolicited_replies"] = 0
+        self.counters.extra["lost_replies"] = 0
+
+    # ---------------------------------------------------------------- send
+    def _frame(self, j: int, data: bytes) -> None:
+        m = self._msgs[j]
+        m.data = bytearray(data)
+        m.dlc = len(data)
+        if self._pending[j]:  # the last frame was never answered: lost
+            self.counters.extra["lost_replies"] += self._pending[j]
+        self._pending[j] = 1
+        self._answered[j] = None
+        self.send(m)
+
+    def _all(self, data: bytes) -> None:
+        self.frames_sent()
+        for j in range(self.n):
+            self._frame(j, data)
+
+    def send_torques(self, tau: Sequence[float], cycle: int) -> None:
+        self.frames_sent()
+        lim = self.max_torque
+        for j in range(self.n):
+            t = tau[j]
+            if not -lim[j] <= t <= lim[j]:  # the loop's clamp keeps tau in range: a bug
+                self.counters.bad_frames += 1
+                self.event("error", "torque_refused", f"{self.label(j)}: torque {t!r}; sent 0")
+                t = 0.0
+            self._frame(j, encode_position(t, lim[j]))
+
+    def poll(self) -> None:
+        """A query-only frame: the servo's mode and command stand."""
+        self._all(self._query)
+
+    # ---------------------------------------------------------------- receive
+    def _dispatch(self, msg: can.Message) -> None:
+        self.counters.rx_frames += 1
+        if msg.is_error_frame:
+            self.error_frame(msg)
+            return
+        src, dst, _ = split_id(msg.arbitration_id)
+        j = self._joint_of.get(src)
+        if j is not None and dst == self.cfg.source_id and not msg.is_remote_frame:
+            try:
+                r = decode_reply(msg.data)
+            except ProtocolError as exc:
+                self.counters.bad_frames += 1
+                self.event("warning", "bad_frame", f"{self.label(j)}: {exc}")
+                return
+            self._on_reply(j, r)
+        elif dst in self._joint_of and msg.arbitration_id >> 16 == 0:
+            self.foreign_master(msg, f"moteus command to servo {dst}")
+        else:
+            self.counters.foreign_frames += 1
+
+    def _on_reply(self, j: int, r: Reply) -> None:
+        if not self._pending[j]:
+            prev = self._answered[j]
+            if prev is not None and prev != r:
+                self.spoofed(j, f"a second, different moteus reply from servo {self.nodes[j]}")
+            else:
+                self.counters.stale_frames += 1
+                self.counters.extra["unsolicited_replies"] += 1
+            return
+        self._pending[j] = 0
+        self._answered[j] = r
+        self.mode[j] = r.mode
+        self.fault_code[j] = r.fault
+        state = _STATE.get(r.mode)
+        if state is None:  # 2-4 preparing, or a mode this host never commands
+            state = DriveState.BOOT if 2 <= r.mode <= 4 else DriveState.FAULT
+        if state is not self.drive_state[j] or not self.heard[j]:
+            if state in (DriveState.FAULT, DriveState.TIMEOUT) and self.drive_fault is None:
+                text = f"servo {self.nodes[j]} of {self.label(j)}: {fault_text(r.mode, r.fault)}"
+                self.event("error", "servo_fault", text)
+                self.drive_fault = DriveFault(j, self.nodes[j], state, r.fault, text)
+            self.report_drive_state(j, self.nodes[j], state, r.fault)
+        dq, tau, temp = self.dq, self.tau_meas, self.temp_c
+        assert dq is not None and tau is not None and temp is not None
+        dq[j] = r.velocity * _TURN
+        tau[j] = r.torque
+        temp[j] = r.temperature
+        self.take_position(j, r.position * _TURN)
+
+    # ---------------------------------------------------------------- start-up and modes
+    def _states(self) -> str:
+        return ", ".join(
+            f"{self.label(i)} (servo {n}): "
+            + (fault_text(self.mode[i], self.fault_code[i]) if self.heard[i] else "silent")
+            for i, n in enumerate(self.nodes)
+        )
+
+    def _exchange(self, data: bytes, timeout_s: float) -> bool:
+        self._all(data)
+        return self.wait_until(lambda: not any(self._pending), timeout_s)
+
+    def startup(self, timeout_s: float, enable: bool) -> None:
+        """Stop mode first, with the query: every servo heard and its position read
+        without torque (stop also clears a fault whose cause is gone)."""
+        if not self._exchange(self._stop, timeout_s):
+            raise StartupError(
+                f"no moteus reply within {timeout_s:g} s: {self._states()}; is each servo "
+                f"powered, on this CAN-FD bus at the bitrates, with this id?"
+            )
+        if self.drive_fault is not None:
+            raise StartupError(f"servos not ready: {self.drive_fault.text}")
+        if enable:
+            self.enable(timeout_s)
+
+    def enable(self, timeout_s: float) -> None:
+        """Position mode with zero torque, then a query: a reply reports the mode before
+        its frame's command took effect. A servo in fault stays there (refused)."""
+        self.frames_sent()
+        for j in range(self.n):
+            self._frame(j, encode_position(0.0, self.max_torque[j]))
+        ok = self.wait_until(lambda: not any(self._pending), timeout_s)
+        ok = ok and self._exchange(self._query, timeout_s)
+        if (
+            not ok
+            or self.drive_fault is not None
+            or any(s is not DriveState.ENABLED for s in self.drive_state)
+        ):
+            why = self.drive_fault.text if self.drive_fault else self._states()
+            raise StartupError(f"servos did not enter position mode: {why}")
+
+    def disable(self, timeout_s: float) -> None:
+        self._exchange(self._stop, timeout_s)
+
+    def reset(self, timeout_s: float) -> None:
+        """Stop mode clears the servo's fault; one whose cause stands reports it again."""
+        self.clear_fault()
+        self._exchange(self._stop, timeout_s)
+        if self.drive_fault is not None:
+            raise StartupError(f"servos still report a fault: {self.drive_fault.text}")
+
+
+# --------------------------------------------------------------------------- the plug-in
+
+
+def make_io(ctx: DriveContext, bus: can.BusABC) -> MoteusIO:
+    return MoteusIO(bus, ctx.section, ctx.tau_max, ctx.joints)
+
+
+def frames(ctx: DriveContext) -> list[FrameSpec]:
+    """Per cycle and servo: the command with its query and the reply (CAN-FD; the id is
+    29-bit when the reply flag makes it exceed 0x7ff, the reply's 11-bit)."""
+    n = len(ctx.joints)
+    brs = ctx.section.bitrate_switch
+    return [
+        FrameSpec(COMMAND_BYTES, n, extended=True, fd=True, brs=brs, what="moteus command"),
+        FrameSpec(REPLY_BYTES, n, fd=True, brs=brs, what="moteus reply"),
+    ]
+
+
+def check(ctx: DriveContext) -> None:
+    """The group's bus must carry CAN-FD frames."""
+    cfg = ctx.cfg
+    for g in cfg.groups:
+        if tuple(j - 1 for j in g.joints) == ctx.joints and not cfg.bus_of(g).fd:
+            name = f"[buses.{g.bus}]" if g.bus else "[bus]"
+            raise ConfigError(f"{cfg.path}: {name}: moteus servos need CAN-FD: set fd = true")
+
+
+PROFILE = DriveProfile(
+    "moteus",
+    "moteus",
+    MoteusConfig,
+    make_io,
+    "firmware_sim.moteus_node:make_node",
+    "moteus (mjbots) over CAN-FD: position mode with kp = kd = 0, feed-forward torque",
+    frames,
+    check,
+)
