@@ -148,7 +148,7 @@ def f32_toward_zero(x: float) -> float:
     (v,) = _F1.unpack(_F1.pack(x))
     if abs(v) > abs(x):
         (bits,) = _I1.unpack(_F1.pack(v))
-        (v,) = _F1.unpack(_I1.pack(bits - 1 if bits > 0 else bits + 1))
+        (v,) = _F1.unpack(_I1.pack(bits - 1))  # one step less in magnitude, either sign
     return float(v)
 
 
