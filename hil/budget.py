@@ -57,13 +57,14 @@ def frame_time_s(f: FrameSpec, bitrate: int, data_bitrate: int | None = None) ->
         g = 54 if f.extended else 34
         bits = g + 8 * s + 13 + (g + 8 * s - 1) // 4
         return bits / bitrate
-    # FD: SOF, id, (SRR, IDE, 18-bit ext. id,) RRS, IDE, FDF, res, BRS at the nominal rate
-    head = 1 + (32 if f.extended else 12) + 5
+    # FD at the nominal rate: SOF, 11-bit id, RRS, IDE, FDF, res, BRS (17 bits); extended:
+    # SOF, 11-bit base id, SRR, IDE, 18-bit id extension, RRS, FDF, res, BRS (36)
+    head = 36 if f.extended else 17
     head += (head - 1) // 4
     crc = 17 if s <= 16 else 21
     data = 1 + 4 + 8 * s  # ESI, DLC, data
     data += data // 4  # dynamic stuffing up to the CRC
-    data += 4 + 1 + 1  # stuff count, its parity, the fixed stuff bit before it
+    data += 1 + 4  # the fixed stuff bit before the stuff count (3 bits and parity)
     data += crc + math.ceil(crc / 4)  # CRC with its fixed stuff bits
     tail = 1 + 1 + 1 + 7 + 3  # CRC delimiter, ACK, ACK delimiter, EOF, IFS
     rate = (data_bitrate or bitrate) if f.brs else bitrate
