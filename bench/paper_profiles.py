@@ -3,8 +3,9 @@
 SP-SDc-ga from the paper's start for ``--duration`` simulated seconds (20, as in the
 README's table of ``hil paper``) on the default protocol (``config/demo.toml``), on
 CiA 402 drives as CiA 301 specifies (a synchronous RPDO acts at the next SYNC: one period
-of delay) and on CiA 402 drives acting on receipt (``[sim] rpdo_actuation``). Prints the
-``hil paper`` figures of each run; asserts nothing. Uses only the Python API::
+of delay), on CiA 402 drives acting on receipt (``[sim] rpdo_actuation``), and on the
+request/response profiles (MIT, moteus: the reply to command k is cycle k+1's position,
+one period of delay). Prints the ``hil paper`` figures of each run; asserts nothing. Uses only the Python API::
 
     python bench/paper_profiles.py [--duration 20]
 """
@@ -22,6 +23,8 @@ RUNS = (
     ("default protocol (on receipt)", "demo.toml", {}),
     ("CiA 402, next SYNC (CiA 301)", "sim_cia402.toml", {}),
     ("CiA 402, on receipt", "sim_cia402.toml", {"sim": {"rpdo_actuation": "on_receipt"}}),
+    ("MIT (request/response)", "sim_mit.toml", {}),
+    ("moteus CAN-FD (request/response)", "sim_moteus.toml", {}),
 )
 
 
