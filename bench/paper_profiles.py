@@ -5,7 +5,8 @@ README's table of ``hil paper``) on the default protocol (``config/demo.toml``),
 CiA 402 drives as CiA 301 specifies (a synchronous RPDO acts at the next SYNC: one period
 of delay), on CiA 402 drives acting on receipt (``[sim] rpdo_actuation``), and on the
 request/response profiles (MIT, moteus: the reply to command k is cycle k+1's position,
-one period of delay). Prints the ``hil paper`` figures of each run; asserts nothing. Uses only the Python API::
+one period of delay). Prints the ``hil paper`` figures of each run; asserts nothing.
+Uses only the Python API::
 
     python bench/paper_profiles.py [--duration 20]
 """

@@ -127,8 +127,14 @@ class Servo:
     last_cmd: float = 0.0
     temperature: float = 30.0
     voltage: float = 24.0
+    torque: float = 0.0  # applied, N m
 
-    def torque(self, p_rev: float, v_rev: float) -> float:
+    @property
+    def state(self) -> str:
+        """The mode by name (``hil sim``'s final report)."""
+        return Mode(self.mode).name if self.mode in Mode._value2member_map_ else str(self.mode)
+
+    def compute(self, p_rev: float, v_rev: float) -> float:
         if self.mode != Mode.POSITION:
             return 0.0
         c = self.cmd
@@ -169,7 +175,8 @@ class MoteusNode(BusNode):
     def _apply(self) -> None:
         q, dq = self.plant.q, self.plant.dq
         for i, s in enumerate(self.servos):
-            self.plant.apply_joint(i, s.torque(q[i] / _TURN, dq[i] / _TURN))
+            s.torque = s.compute(q[i] / _TURN, dq[i] / _TURN)
+            self.plant.apply_joint(i, s.torque)
 
     def _deadline(self, s: Servo) -> float:
         t = s.cmd.timeout

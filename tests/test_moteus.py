@@ -346,6 +346,32 @@ def test_lockstep_run_is_the_closed_loop_one_period_late_and_settles(capsys):
     assert settle is not None and np.all(umax <= np.asarray(cfg.safety.tau_max))
 
 
+def test_the_torques_on_the_wire_are_the_records():
+    """A listener on the in-process bus decodes every command: after the enable's zero,
+    one per cycle, its torque geared back to the joint the recorded one, never more."""
+    cfg = moteus_config(run={"duration_s": 0.5})
+    tap = can.Bus(interface="hil_inproc", channel=cfg.bus.channel)
+    try:
+        rep, rec = run_recorded(cfg)
+        frames = []
+        while (m := tap.recv(0.1)) is not None:
+            frames.append(m)
+    finally:
+        tap.shutdown()
+    assert not rep.stats.fault
+    ratio, sign = cfg.transmission.ratio, cfg.transmission.direction
+    for j, servo in enumerate(cfg.moteus.node_ids):
+        wire = [t for m in frames if m.arbitration_id == 0x8000 | servo
+                and (t := mp.command_torque(m.data)) is not None]  # fmt: skip
+        assert all(m.is_fd and m.bitrate_switch for m in frames)
+        assert wire[0] == 0.0 and len(wire) == 1 + 200
+        joint = np.array(wire[1:]) * ratio[j] * sign[j]
+        tol = np.abs(np.spacing(F(rec["tau"][:, j] / ratio[j]))) * ratio[j]
+        assert np.all(np.abs(joint - rec["tau"][:, j]) <= tol)
+        assert np.all(np.abs(joint) <= np.abs(rec["tau"][:, j]) * (1 + 1e-12))
+        assert np.any(joint != 0.0)
+
+
 def test_a_servo_fault_trips_the_run_naming_the_code():
     cfg = moteus_config()
     box = {}

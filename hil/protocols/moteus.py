@@ -126,7 +126,7 @@ _F4 = struct.Struct("<ffff")
 _F1 = struct.Struct("<f")
 _I1 = struct.Struct("<i")
 _REPLY = struct.Struct("<2xb2xfff2xbbB")  # the fixed reply to QUERY
-_REPLY_HEAD = ((0, 0x21), (1, 0x00), (3, 0x2F), (4, 0x01), (17, 0x23), (18, 0x0D))
+_HEAD0, _HEAD1, _HEAD2 = b"\x21\x00", b"\x2f\x01", b"\x23\x0d"  # at 0, 3 and 17
 REPLY_LEN = 22  # before padding
 
 
@@ -205,7 +205,10 @@ def encode_reply(r: Reply) -> bytes:
 def decode_reply(data: bytes | bytearray) -> Reply:
     """The answer to :data:`QUERY`: the fixed layout fast, anything else by the parser
     (a read error, another order); a register missing is a :class:`ProtocolError`."""
-    if len(data) >= REPLY_LEN and all(data[i] == b for i, b in _REPLY_HEAD):
+    if (
+        len(data) >= REPLY_LEN
+        and data[0:2] == _HEAD0 and data[3:5] == _HEAD1 and data[17:19] == _HEAD2
+    ):  # fmt: skip
         mode, p, v, t, volt, temp, fault = _REPLY.unpack_from(data)
         return Reply(
             mode, p, v, t, scaled(Reg.VOLTAGE, INT8, volt), scaled(Reg.TEMPERATURE, INT8, temp),
@@ -225,6 +228,20 @@ def decode_reply(data: bytes | bytearray) -> Reply:
         )  # fmt: skip
     except (KeyError, ValueError) as exc:
         raise ProtocolError(f"moteus reply: register {exc} missing or NaN") from None
+
+
+def command_torque(data: bytes | bytearray) -> float | None:
+    """The feed-forward torque (0x022, N m) of a position-mode command, None for any
+    other frame: what a bus recording says a servo was told."""
+    try:
+        writes = {reg: (typ, v) for kind, reg, typ, v in parse(data) if kind == "write"}
+    except ProtocolError:
+        return None
+    mode = writes.get(Reg.MODE)
+    if mode is None or scaled(Reg.MODE, *mode) != Mode.POSITION:
+        return None
+    ff = writes.get(Reg.COMMAND_FEEDFORWARD_TORQUE)
+    return 0.0 if ff is None else scaled(Reg.COMMAND_FEEDFORWARD_TORQUE, *ff)
 
 
 # --------------------------------------------------------------------------- the parser

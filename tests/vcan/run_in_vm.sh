@@ -114,6 +114,12 @@ setup_host_vcan0() {
         fi
         "${SUDO[@]}" ip link add dev vcan0 type vcan >/dev/null 2>&1 || return 1
     fi
+    # CAN FD frames (moteus) need mtu 72; classic frames still pass. A vcan's mtu changes
+    # only while it is down.
+    if [[ $(cat /sys/class/net/vcan0/mtu 2>/dev/null) != 72 ]]; then
+        "${SUDO[@]}" ip link set down vcan0 >/dev/null 2>&1 || true
+        "${SUDO[@]}" ip link set vcan0 mtu 72 >/dev/null 2>&1 || log "vcan0: cannot set mtu 72 (CAN FD tests will fail)"
+    fi
     "${SUDO[@]}" ip link set up vcan0 >/dev/null 2>&1 || return 1
     can_bind_vcan0
 }
@@ -202,6 +208,9 @@ if ! ip link show vcan0 >/dev/null 2>&1; then
         echo "[vcan-guest] ERROR: cannot create vcan0" >&2
         echo 3 > "$RUN_DIR/status"; exit 3
     fi
+fi
+if ! ip link set vcan0 mtu 72; then  # CAN FD (moteus); classic frames still pass
+    echo "[vcan-guest] WARNING: cannot set vcan0's mtu to 72: CAN FD tests will fail" >&2
 fi
 if ! ip link set up vcan0; then
     echo "[vcan-guest] ERROR: cannot bring vcan0 up" >&2
