@@ -13,7 +13,7 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import can
@@ -124,6 +124,28 @@ class BusNode(ABC):
             self.schedule_heartbeat(wall)
             return True
         return False
+
+    def _watchdogs(self) -> Iterable[tuple[float, Any]]:
+        """``(deadline, drive)`` of each drive whose watchdog runs (node time; NaN: none)."""
+        return ()
+
+    def _expire(self, drive: Any, deadline: float) -> None:
+        """``drive``'s watchdog expired at ``deadline``: what its firmware then does."""
+        raise NotImplementedError(f"{type(self).__name__} reports watchdogs: it must expire them")
+
+    def _advance_realtime(self) -> None:
+        """Integrate up to now; a watchdog that expired meanwhile cuts its torque at its
+        deadline, as a drive checking on its own clock would have, not when we look."""
+        now = self.now()
+        while True:
+            live = [(t, d) for t, d in self._watchdogs() if t == t]
+            deadline = min((t for t, _ in live), default=now)
+            self._integrate_to(min(now, deadline))
+            if deadline >= now:
+                return
+            for t, d in live:
+                if t <= deadline:
+                    self._expire(d, deadline)
 
     @abstractmethod
     def boot(self) -> None:

@@ -27,6 +27,7 @@ one period per cycle of the host (:mod:`hil.drives.mit`).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -113,19 +114,14 @@ class MitNode(BusNode):
         for i, m in enumerate(self.motors):
             self.plant.apply_joint(i, m.torque(q[i] - m.zero, dq[i]))
 
-    def _advance_realtime(self) -> None:
-        """Integrate to now; a motor whose CAN timeout falls before now is cut there."""
-        now = self.now()
-        while True:
-            live = [m for m in self.motors if m.motor_mode and not m.timed_out]
-            deadline = min((m.last_rx + self.watchdog_s for m in live), default=now)
-            self._integrate_to(min(now, deadline))
-            if deadline >= now:
-                return
-            for m in live:
-                if m.last_rx + self.watchdog_s <= deadline:
-                    self._time_out(m)
-            self._apply()
+    def _watchdogs(self) -> Iterable[tuple[float, Motor]]:
+        """A motor's CAN timeout, from its last frame."""
+        return ((m.last_rx + self.watchdog_s, m) for m in self.motors
+                if m.motor_mode and not m.timed_out)  # fmt: skip
+
+    def _expire(self, drive: Motor, deadline: float) -> None:
+        self._time_out(drive)
+        self._apply()
 
     def _time_out(self, m: Motor) -> None:
         m.timed_out = True

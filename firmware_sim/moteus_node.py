@@ -47,6 +47,7 @@ it all sample the same instant.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -182,19 +183,12 @@ class MoteusNode(BusNode):
         t = s.cmd.timeout
         return s.last_cmd + (self.watchdog_s if t == 0 else t)  # NaN: never
 
-    def _advance_realtime(self) -> None:
-        """Integrate to now; a servo whose watchdog expires before now is cut there."""
-        now = self.now()
-        while True:
-            live = [s for s in self.servos if s.mode == Mode.POSITION]
-            deadline = min((d for s in live if (d := self._deadline(s)) == d), default=now)
-            self._integrate_to(min(now, deadline))
-            if deadline >= now:
-                return
-            for s in live:
-                if self._deadline(s) <= deadline:
-                    self._time_out(s)
-            self._apply()
+    def _watchdogs(self) -> Iterable[tuple[float, Servo]]:
+        return ((self._deadline(s), s) for s in self.servos if s.mode == Mode.POSITION)
+
+    def _expire(self, drive: Servo, deadline: float) -> None:
+        self._time_out(drive)
+        self._apply()
 
     def _time_out(self, s: Servo) -> None:
         s.mode = Mode.TIMEOUT

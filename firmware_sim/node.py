@@ -12,7 +12,7 @@ the drives' watchdogs when the host vanishes.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -90,19 +90,11 @@ class SimNode(BusNode):
         self.gate: Any = None
 
     # ---------------------------------------------------------------- time
-    def _advance_realtime(self) -> None:
-        """Integrate up to now; a watchdog that expired meanwhile cuts its torque at its
-        deadline, as a drive checking on its own clock would have, not when we look."""
-        now = self.now()
-        while True:
-            expiring = [d for d in self.drives if d.state is DriveState.ENABLED]
-            deadline = min((d.deadline for d in expiring), default=now)
-            self._integrate_to(min(now, deadline))
-            if deadline >= now:
-                return
-            for d in expiring:
-                if d.deadline <= deadline:
-                    self._fault(d, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, deadline)
+    def _watchdogs(self) -> Iterable[tuple[float, Drive]]:
+        return ((d.deadline, d) for d in self.drives if d.state is DriveState.ENABLED)
+
+    def _expire(self, drive: Drive, deadline: float) -> None:
+        self._fault(drive, Event.WATCHDOG, FaultCode.WATCHDOG_TIMEOUT, deadline)
 
     # ---------------------------------------------------------------- frames out
     def _send(self, arb: int, data: bytes, slot: int | None = None) -> None:

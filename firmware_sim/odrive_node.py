@@ -21,6 +21,7 @@ after the first is one period; the first samples time 0.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -136,19 +137,13 @@ class OdriveNode(BusNode):
         a.state = AxisState.IDLE
         self.counters.watchdog_trips += 1
 
-    def _advance_realtime(self) -> None:
-        """Integrate to now; an axis whose watchdog expires before now is cut there."""
-        now = self.now()
-        while True:
-            live = [a for a in self.axes if a.state == AxisState.CLOSED_LOOP_CONTROL]
-            deadline = min((a.fed + self.watchdog_s for a in live), default=now)
-            self._integrate_to(min(now, deadline))
-            if deadline >= now:
-                return
-            for a in live:
-                if a.fed + self.watchdog_s <= deadline:
-                    self._trip(a)
-            self._apply()
+    def _watchdogs(self) -> Iterable[tuple[float, Axis]]:
+        return ((a.fed + self.watchdog_s, a) for a in self.axes
+                if a.state == AxisState.CLOSED_LOOP_CONTROL)  # fmt: skip
+
+    def _expire(self, drive: Axis, deadline: float) -> None:
+        self._trip(drive)
+        self._apply()
 
     def inject_fault(self, joint: int, error: int) -> None:
         """An axis error as the firmware raises it: the axis drops to IDLE."""
