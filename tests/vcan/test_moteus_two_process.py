@@ -14,16 +14,10 @@ from __future__ import annotations
 import itertools
 import math
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
-from test_two_process import _toml_value, cycles_line, fault_events, run_lockstep_rig, summary
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
+from test_two_process import cycles_line, fault_events, lockstep_config, run_lockstep_rig, summary
 
 pytestmark = pytest.mark.vcan
 
@@ -33,44 +27,15 @@ PAPER_S = 4.0
 HOST = 0
 
 
-def write_config(path: Path, duration_s: float) -> Path:
-    """``config/sim_moteus.toml`` on vcan0 (FD, no bitrate: a vcan has none), lockstep,
-    with a slow emulated guest's timeouts."""
-    data = tomllib.loads(BASE_CONFIG.read_text())
-    for key in ("robot", "controller"):
-        data["run"][key] = str((BASE_CONFIG.parent / data["run"][key]).resolve())
-    bus = data["bus"]
-    for key in ("bitrate", "data_bitrate"):
-        bus.pop(key, None)
-    bus.update({"interface": "socketcan", "channel": "vcan0", "fd": True})
-    sections: dict[str, dict[str, Any]] = {
-        "run": {
-            "duration_s": duration_s,
-            "lockstep_rx_timeout_s": 10.0,
-            "startup_timeout_s": 90.0,
-            "shutdown_timeout_s": 5.0,
-        },
-        "sim": {"silence_timeout_s": 60.0},
-        "log": {"dir": str(path.parent)},
-    }
-    for name, fields in sections.items():
-        data.setdefault(name, {}).update(fields)
-    lines = []
-    for name, fields in data.items():
-        lines.append(f"[{name}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in fields.items()]
-        lines.append("")
-    path.write_text("\n".join(lines))
-    return path
-
-
 @pytest.fixture(scope="module")
 def moteus_run(tmp_path_factory, module_candump):
     from hil.runconfig import load_run_config
     from hil.telemetry.mcap_io import read_log
 
     tmp = tmp_path_factory.mktemp("moteus")
-    cfg_path = write_config(tmp / "rig.toml", PAPER_S)
+    # vcan0 with mtu 72; the bitrates stay for the budget (a vcan ignores them)
+    bus = {"interface": "socketcan", "channel": "vcan0", "fd": True}
+    cfg_path = lockstep_config(tmp / "rig.toml", PAPER_S, BASE_CONFIG, bus=bus)
     out = tmp / "run.mcap"
     run, report, wall = run_lockstep_rig(tmp, cfg_path, out, module_candump)
     print(f"\n  moteus lockstep on vcan0 (FD), {wall:.1f} s from start to exit: {cycles_line(run)}")

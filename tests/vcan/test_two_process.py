@@ -49,12 +49,13 @@ def _toml_value(v: Any) -> str:
     raise TypeError(f"no TOML for {v!r}")
 
 
-def write_config(path: Path, **sections: dict[str, Any]) -> Path:
-    """``config/sim_vcan.toml`` with ``sections`` merged in, robot/controller made absolute."""
-    data = tomllib.loads(BASE_CONFIG.read_text())
+def write_config(path: Path, base: Path = BASE_CONFIG, **sections: dict[str, Any]) -> Path:
+    """``base`` (``config/sim_vcan.toml``) with ``sections`` merged in, robot/controller
+    made absolute."""
+    data = tomllib.loads(base.read_text())
     run = data["run"]
     for key in ("robot", "controller"):
-        run[key] = str((BASE_CONFIG.parent / run[key]).resolve())
+        run[key] = str((base.parent / run[key]).resolve())
     data.setdefault("log", {})["dir"] = str(path.parent)
     for name, fields in sections.items():
         data.setdefault(name, {}).update(fields)
@@ -316,12 +317,14 @@ LOCKSTEP = {
 }
 
 
-def lockstep_config(path: Path, duration_s: float, **extra: dict[str, Any]) -> Path:
+def lockstep_config(
+    path: Path, duration_s: float, base: Path = BASE_CONFIG, **extra: dict[str, Any]
+) -> Path:
     sections = {k: dict(v) for k, v in LOCKSTEP.items()}
     sections["run"]["duration_s"] = duration_s
     for k, v in extra.items():
         sections.setdefault(k, {}).update(v)
-    return write_config(path, **sections)
+    return write_config(path, base, **sections)
 
 
 # --------------------------------------------------------------------------- 1 + 3: lockstep
