@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import can
@@ -61,8 +62,34 @@ def _hint(cfg: BusConfig, exc: BaseException) -> str:
     return text
 
 
+#: where Linux shows a network interface's mtu (``/sys/class/net/NAME/mtu``)
+SYSFS_NET = Path("/sys/class/net")
+CANFD_MTU = 72  # linux/can.h: sizeof(struct canfd_frame)
+
+
+def fd_mtu_problem(cfg: BusConfig) -> str | None:
+    """Why a SocketCAN channel cannot carry the CAN FD frames ``cfg`` asks for, or None:
+    a classic interface (mtu 16) refuses each FD frame on send."""
+    if not cfg.fd or cfg.interface != "socketcan":
+        return None
+    try:
+        mtu = int((SYSFS_NET / cfg.channel / "mtu").read_text())
+    except (OSError, ValueError):
+        return None  # not a local interface we can see: python-can will say
+    if mtu >= CANFD_MTU:
+        return None
+    return (
+        f"channel {cfg.channel!r} carries classic CAN only (mtu {mtu}) but fd = true: "
+        f"ip link set {cfg.channel} down; ip link set {cfg.channel} mtu 72 (vcan), or "
+        f"... type can fd on dbitrate N (a CAN FD controller)"
+    )
+
+
 def open_bus(cfg: BusConfig, receive_own_messages: bool = False) -> can.BusABC:
     """Open the configured bus or raise :class:`BusError` naming interface, channel and fix."""
+    problem = fd_mtu_problem(cfg)
+    if problem is not None:
+        raise BusError(f"cannot open CAN interface {cfg.interface!r}: {problem}")
     if cfg.interface not in can.interfaces.VALID_INTERFACES:
         known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
         raise BusError(f"unknown CAN interface {cfg.interface!r} (python-can knows: {known})")

@@ -152,6 +152,24 @@ def test_a_moteus_group_on_a_classic_bus_is_refused_at_load(tmp_path):
         load_run_config(path)
 
 
+def test_an_fd_bus_on_a_classic_socketcan_channel_is_one_clear_error(tmp_path, monkeypatch):
+    """Linux shows each interface's mtu in sysfs: 16 is classic CAN, 72 CAN FD."""
+    from hil import bus as hil_bus
+    from hil.bus import BusConfig, open_bus
+    from hil.errors import BusError
+
+    for name, mtu in (("vcan7", 16), ("vcan8", 72)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "mtu").write_text(f"{mtu}\n")
+    monkeypatch.setattr(hil_bus, "SYSFS_NET", tmp_path)
+    cfg = BusConfig(interface="socketcan", channel="vcan7", fd=True)
+    with pytest.raises(BusError, match=r"'vcan7' carries classic CAN only \(mtu 16\).*mtu 72"):
+        open_bus(cfg)
+    fd72 = BusConfig(interface="socketcan", channel="vcan8", fd=True)
+    classic = BusConfig(interface="socketcan", channel="vcan7")
+    assert hil_bus.fd_mtu_problem(fd72) is None and hil_bus.fd_mtu_problem(classic) is None
+
+
 @pytest.mark.parametrize("interface", ["virtual", "hil_inproc"])
 def test_the_buses_carry_fd_frames(interface):
     """A 64-byte FD frame with bit rate switch arrives as sent, on both test buses."""
