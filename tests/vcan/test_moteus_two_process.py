@@ -70,9 +70,14 @@ def test_moteus_frames_on_the_wire_are_fd_and_their_torques_are_the_logs(moteus_
     commands = [f for f in frames if f.arbitration_id >> 8 == 0x80]
     replies = [f for f in frames if f.arbitration_id in (0x100, 0x200)]
     assert commands and replies
-    assert all(f.is_fd and f.is_extended_id and len(f.data) in (8, 12, 32) for f in commands)
-    assert all(f.is_fd and not f.is_extended_id and len(f.data) == 24 for f in replies)
-    assert all(f.fd_flags & 0x1 for f in commands + replies)  # CANFD_BRS
+    # query 6 bytes (a CAN FD length as it is), stop + query 9 (to 12), command + query 28
+    # (to 32), padded with NOP
+    bad = [f for f in commands if not (f.is_fd and f.is_extended_id and len(f.data) in (6, 12, 32))]
+    assert not bad, bad[:3]
+    bad = [f for f in replies if not (f.is_fd and not f.is_extended_id and len(f.data) == 24)]
+    assert not bad, bad[:3]
+    bad = [f for f in commands + replies if not f.fd_flags & 0x1]  # CANFD_BRS
+    assert not bad, bad[:3]
     tr = to_trajectory(moteus_run["log"])
     ratio, sign = cfg.transmission.ratio, cfg.transmission.direction
     for j, servo in enumerate(cfg.moteus.node_ids):
