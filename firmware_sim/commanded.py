@@ -10,6 +10,7 @@ cuts every armed motor (the host vanished).
 from __future__ import annotations
 
 from abc import abstractmethod
+from collections.abc import Iterable
 from typing import Any
 
 from .bus_node import BusNode, TimeMode
@@ -24,7 +25,8 @@ def impedance(
 
 
 class CommandedNode(BusNode):
-    timeout_s: float
+    """The CAN timeout (``watchdog_s``) of each armed motor, as :class:`BusNode` watchdogs."""
+
     motors: list[Any]  # each with ``last_rx`` (node time) and ``timed_out``
 
     @abstractmethod
@@ -43,25 +45,15 @@ class CommandedNode(BusNode):
         for m in self.motors:
             m.last_rx = self.now()
 
-    def _advance_realtime(self) -> None:
-        """Integrate to now; a motor whose CAN timeout falls before now is cut there."""
-        now = self.now()
-        while True:
-            live = [m for m in self.motors if self._armed(m)]
-            deadline = min((m.last_rx + self.timeout_s for m in live), default=now)
-            self._integrate_to(min(now, deadline))
-            if deadline >= now:
-                return
-            for m in live:
-                if m.last_rx + self.timeout_s <= deadline:
-                    self._time_out(m)
-            self._apply()
+    def _watchdogs(self) -> Iterable[tuple[float, Any]]:
+        return ((m.last_rx + self.watchdog_s, m) for m in self.motors if self._armed(m))
+
+    def _expire(self, drive: Any, deadline: float) -> None:
+        self._time_out(drive)
+        self._apply()
 
     def timers(self, wall: float, received: bool) -> None:
-        if received:
-            self._wall_last_rx = wall
-        elif self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s:
-            # The host vanished: lockstep time stands still, wall time does not.
+        if self.host_silent(wall, received):
             for m in self.motors:
                 if self._armed(m):
                     self._time_out(m)
@@ -70,4 +62,4 @@ class CommandedNode(BusNode):
             self._advance_realtime()
 
     def poll_s(self) -> float:
-        return min(0.05, self.timeout_s / 4)
+        return min(0.05, self.watchdog_s / 4)

@@ -92,14 +92,16 @@ class MitNode(CommandedNode):
         bus: can.BusABC,
         cfg: MitConfig,
         plant: Any,
-        timeout_s: float,
+        watchdog_s: float,
         period_s: float,
         mode: TimeMode,
         silence_timeout_s: float,
+        heartbeat_period_s: float = 0.1,  # the protocol has no heartbeat
     ) -> None:
-        super().__init__(bus, plant, period_s, mode, silence_timeout_s)
+        super().__init__(
+            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
+        )
         self.cfg = cfg
-        self.timeout_s = timeout_s
         self.motors = [
             Motor(n, Codec(MODELS[m]), b)
             for n, m, b in zip(cfg.node_ids, cfg.models, plant.torque_bounds)
@@ -190,15 +192,5 @@ class MitNode(CommandedNode):
 
 
 def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) -> MitNode:
-    """The simulated motors of one group (``DriveProfile.sim_node``); the CAN timeout is
-    ``[sim] watchdog_timeout_s``."""
-    sim = ctx.cfg.sim
-    return MitNode(
-        bus,
-        ctx.section,
-        plant,
-        timeout_s=sim.watchdog_timeout_s,
-        period_s=ctx.cfg.run.period_s,
-        mode=TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
-        silence_timeout_s=sim.silence_timeout_s,
-    )
+    """The simulated motors of one group; the CAN timeout is ``[sim] watchdog_timeout_s``."""
+    return MitNode.from_sim(ctx, bus, plant, lockstep, ctx.section)

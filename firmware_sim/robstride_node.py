@@ -101,15 +101,17 @@ class RobstrideNode(CommandedNode):
         bus: can.BusABC,
         cfg: RobstrideConfig,
         plant: Any,
-        timeout_s: float,
+        watchdog_s: float,
         period_s: float,
         mode: TimeMode,
         silence_timeout_s: float,
+        heartbeat_period_s: float = 0.1,  # the protocol has no heartbeat
         fault_temp_c: float = 145.0,
     ) -> None:
-        super().__init__(bus, plant, period_s, mode, silence_timeout_s)
+        super().__init__(
+            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
+        )
         self.cfg = cfg
-        self.timeout_s = timeout_s
         self.fault_temp_c = fault_temp_c
         self.motors = [
             Motor(n, Codec(MODELS[m]), b, cfg.host_id)
@@ -236,13 +238,4 @@ class RobstrideNode(CommandedNode):
 
 def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) -> RobstrideNode:
     """The simulated motors of one group; the CAN timeout is ``[sim] watchdog_timeout_s``."""
-    sim = ctx.cfg.sim
-    return RobstrideNode(
-        bus,
-        ctx.section,
-        plant,
-        timeout_s=sim.watchdog_timeout_s,
-        period_s=ctx.cfg.run.period_s,
-        mode=TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
-        silence_timeout_s=sim.silence_timeout_s,
-    )
+    return RobstrideNode.from_sim(ctx, bus, plant, lockstep, ctx.section)
