@@ -3,7 +3,9 @@
 A node either serves the bus from its own thread (:meth:`BusNode.run`: real time,
 or lockstep across threads or processes) or is attached inline to a
 ``hil_inproc`` bus (:meth:`BusNode.attach_inline`: lockstep in one thread). Both
-call the protocol's :meth:`handle` for each frame and :meth:`timers` after it.
+call the protocol's :meth:`handle` for each frame and :meth:`timers` after it,
+told whether the frame was the host's (:meth:`_from_host`): only those show that a
+lockstep host is alive, not the frames of other devices on the bus.
 """
 
 from __future__ import annotations
@@ -104,7 +106,7 @@ class BusNode(ABC):
             self.plant.advance(dt, math.ceil(dt * self.plant.substeps / self.period_s - 1e-9))
 
     def host_silent(self, wall: float, received: bool) -> bool:
-        """Note a frame's arrival; True once a lockstep host has sent nothing for
+        """Note a host frame's arrival; True once a lockstep host has sent nothing for
         ``silence_timeout_s`` of wall time (it vanished: lockstep time stands still, wall
         time does not), the twin's cue to act as its watchdog would."""
         if received:
@@ -155,9 +157,16 @@ class BusNode(ABC):
     def handle(self, msg: can.Message) -> None:
         """One received frame."""
 
+    def _from_host(self, msg: can.Message) -> bool:
+        """Whether ``msg`` is one the host sends to these drives: another twin's heartbeats
+        or replies on a shared bus go on when the host is gone. Without this a twin takes
+        every frame for the host's."""
+        return True
+
     @abstractmethod
     def timers(self, wall: float, received: bool) -> None:
-        """Watchdogs and heartbeats, after each frame (``received``) or receive timeout."""
+        """Watchdogs and heartbeats, after each frame or receive timeout; ``received``: the
+        frame was the host's (:meth:`_from_host`)."""
 
     @abstractmethod
     def poll_s(self) -> float:
@@ -178,7 +187,7 @@ class BusNode(ABC):
                 continue
             if msg is not None:
                 self.handle(msg)
-            self.timers(time.monotonic(), msg is not None)
+            self.timers(time.monotonic(), msg is not None and self._from_host(msg))
 
     def attach_inline(self) -> None:
         """Serve frames in the sender's thread (lockstep on ``hil_inproc``): no thread at all."""
@@ -187,7 +196,7 @@ class BusNode(ABC):
 
         def on_frame(msg: can.Message) -> None:
             self.handle(msg)
-            self.timers(time.monotonic(), True)
+            self.timers(time.monotonic(), self._from_host(msg))
 
         bus.handler = on_frame
 

@@ -1019,6 +1019,12 @@ class Cia402SimNode(BusNode):
         d.max_permille = 1000
         d.abort_option, d.quick_stop_option = 1, 2
 
+    def _from_host(self, msg: can.Message) -> bool:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return False
+        arb = msg.arbitration_id
+        return arb in (SYNC_ID, 0) or arb in self._by_rpdo or arb in self._by_sdo  # NMT: 0
+
     def handle(self, msg: can.Message) -> None:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.counters.foreign_frames += 1
@@ -1052,9 +1058,7 @@ class Cia402SimNode(BusNode):
     # ---------------------------------------------------------------- main loop
     def timers(self, wall: float, received: bool) -> None:
         lockstep = self.mode is TimeMode.LOCKSTEP
-        if received:
-            self._wall_last_rx = wall
-        elif lockstep and wall - self._wall_last_rx > self.silence_timeout_s:
+        if self.host_silent(wall, received):
             for d in self.drives:  # the lockstep stand-in for the RPDO deadline, on wall time
                 if d.state is S.OPERATION_ENABLED:
                     self._lost(d, EMCY_RPDO_TIMEOUT, self.now())

@@ -142,6 +142,10 @@ class MitNode(CommandedNode):
             m.motor_mode = False
             self._apply()
 
+    def _from_host(self, msg: can.Message) -> bool:
+        own = msg.arbitration_id in self._joint_of
+        return own and not (msg.is_extended_id or msg.is_error_frame)
+
     def handle(self, msg: can.Message) -> None:
         node = msg.arbitration_id
         if msg.is_extended_id or msg.is_error_frame or node not in self._joint_of:

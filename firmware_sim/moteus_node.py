@@ -209,6 +209,13 @@ class MoteusNode(BusNode):
         for s in self.servos:
             s.last_cmd = self.now()
 
+    def _from_host(self, msg: can.Message) -> bool:
+        src, dst, _ = split_id(msg.arbitration_id)
+        return (
+            src == self.cfg.source_id and dst in self._joint_of and not msg.arbitration_id >> 16
+            and not (msg.is_error_frame or msg.is_remote_frame)
+        )  # fmt: skip
+
     def handle(self, msg: can.Message) -> None:
         src, dst, want_reply = split_id(msg.arbitration_id)
         i = self._joint_of.get(dst)

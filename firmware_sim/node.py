@@ -56,6 +56,7 @@ class NodeCounters:
 
 
 _ENABLED = DriveState.ENABLED
+_HOST_KINDS = (FrameKind.SYNC, FrameKind.TORQUE, FrameKind.COMMAND, FrameKind.LIMIT)  # the host's
 
 
 class SimNode(BusNode):
@@ -276,6 +277,15 @@ class SimNode(BusNode):
         if changed:
             self._apply_torques()
         self.send_heartbeats()  # always answer a command, so the host sees the outcome
+
+    def _from_host(self, msg: can.Message) -> bool:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return False
+        try:
+            kind, _ = self.codec.node_of(msg.arbitration_id)
+        except ProtocolError:
+            return False
+        return kind in _HOST_KINDS
 
     def handle(self, msg: can.Message) -> None:
         if self.gate is not None and not self.gate.admit(msg):

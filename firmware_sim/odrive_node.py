@@ -30,6 +30,7 @@ import can
 from hil.errors import ProtocolError
 from hil.plugins import DriveContext
 from hil.protocols.odrive import (
+    HOST_CMDS,
     WATCHDOG_TIMER_EXPIRED,
     AxisState,
     Cmd,
@@ -156,6 +157,12 @@ class OdriveNode(BusNode):
     # ------------------------------------------------------------------ frames
     def boot(self) -> None:
         self._heartbeats()
+
+    def _from_host(self, msg: can.Message) -> bool:
+        if msg.is_extended_id or msg.is_error_frame:
+            return False
+        node, cmd = split_id(msg.arbitration_id)
+        return node in self._joint_of and (msg.is_remote_frame or cmd in HOST_CMDS)
 
     def handle(self, msg: can.Message) -> None:
         if msg.is_extended_id or msg.is_error_frame:

@@ -58,6 +58,7 @@ from .bus_node import TimeMode
 from .commanded import CommandedNode, impedance
 
 _ZERO_CMD = Command(0.0, 0.0, 0.0, 0.0, 0.0)
+_HOST_KINDS = (CONTROL, ENABLE, STOP, SET_ZERO, GET_ID)  # what a motor obeys: the host's
 #: The fault word bit of a type-21 frame for each feedback fault bit it stands for.
 _WORD_OF_BIT = {0: 1 << 2, 1: 1 << 1, 2: 1 << 0, 3: 1 << 7, 4: 1 << 14, 5: 1 << 7}
 
@@ -160,6 +161,12 @@ class RobstrideNode(CommandedNode):
             self.inject_fault(joint, FAULT_OVER_TEMPERATURE)
 
     # ------------------------------------------------------------------ frames
+    def _from_host(self, msg: can.Message) -> bool:
+        if msg.is_error_frame or not msg.is_extended_id:
+            return False
+        kind, _, target = split_id(msg.arbitration_id)
+        return target in self._joint_of and kind in _HOST_KINDS
+
     def handle(self, msg: can.Message) -> None:
         if msg.is_error_frame or not msg.is_extended_id:
             self.counters.foreign_frames += 1
@@ -172,7 +179,7 @@ class RobstrideNode(CommandedNode):
         if msg.is_remote_frame or len(msg.data) != 8:
             self.counters.bad_frames += 1
             return
-        if kind not in (CONTROL, ENABLE, STOP, SET_ZERO, GET_ID):
+        if kind not in _HOST_KINDS:
             self.counters.bad_frames += 1
             return
         self.counters.frames += 1
