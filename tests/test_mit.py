@@ -17,7 +17,7 @@ import can
 import numpy as np
 import pytest
 from can_helpers import ROOT, inject_at, rig_config, run_recorded, until, wire_reference
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.bus_node import TimeMode
@@ -155,13 +155,20 @@ def test_a_sent_torque_never_exceeds_the_request_nor_tau_max(model, share, frac)
     kp=st.floats(0.0, 500.0),
     kd=st.floats(0.0, 5.0),
 )
+@example(p=0.0, v=-43.748, kp=0.0, kd=0.0)
+@example(p=0.0, v=-43.7484755, kp=0.0, kd=0.0)  # rounds up to a code's float32 value
 def test_command_round_trip_truncates_by_less_than_one_step(p, v, kp, kd):
+    """Truncation loses less than one step, give or take the float32 rounding of the
+    request and of the firmware's arithmetic (``float_to_uint`` takes a C ``float``): a
+    request just below a code's value rounds to it in float32 yet truncates to the code
+    below. The bound is in float64 (Python floats), against the field's float32 unit."""
     c = Codec(MODELS["AK80-9"])
     got = c.decode_command(c.encode_command(Command(p, v, kp, kd, 0.0)))
     for x, y, span, bits in ((p, got.p, 25, 16), (v, got.v, 100, 12), (kp, got.kp, 500, 12),
                              (kd, got.kd, 5, 12)):  # fmt: skip
         step = span / ((1 << bits) - 1)
-        assert -1e-5 * span <= x - y <= step * (1 + 1e-5)
+        ulp = 2 * float(np.spacing(np.float32(span)))  # two float32 units at the span
+        assert -ulp <= float(x) - float(y) <= step + ulp, (x, y, step)
 
 
 def test_config_table_refuses_nonsense():
