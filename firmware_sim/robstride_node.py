@@ -43,6 +43,7 @@ from hil.protocols.robstride import (
     MODE_RESET,
     MODE_RUN,
     MODELS,
+    MODES,
     SET_ZERO,
     STOP,
     Codec,
@@ -88,8 +89,17 @@ class Motor:
         self.temp_c = 30.0
         self.last_rx = 0.0
         self.timed_out = False
+        self.torque = 0.0  # what it applies now (N m at the motor)
 
-    def torque(self, p: float, v: float) -> float:
+    @property
+    def state(self) -> str:
+        """For reports (``hil sim``): FAULT, TIMED_OUT (its CAN timeout dropped it to
+        reset), else the mode: RESET, CALIBRATION or RUN."""
+        if self.faults:
+            return "FAULT"
+        return "TIMED_OUT" if self.timed_out else MODES[self.mode].upper()
+
+    def output(self, p: float, v: float) -> float:
         if self.mode != MODE_RUN:
             return 0.0
         c = self.cmd
@@ -128,7 +138,8 @@ class RobstrideNode(CommandedNode):
     def _apply(self) -> None:
         q, dq = self.plant.q, self.plant.dq
         for i, m in enumerate(self.motors):
-            self.plant.apply_joint(i, m.torque(q[i] - m.zero, dq[i]))
+            m.torque = m.output(q[i] - m.zero, dq[i])
+            self.plant.apply_joint(i, m.torque)
 
     def _armed(self, m: Motor) -> bool:
         return m.mode == MODE_RUN and not m.timed_out

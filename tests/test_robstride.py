@@ -9,6 +9,7 @@ not by the codec under test.
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import shutil
 import time
@@ -23,6 +24,7 @@ from hypothesis import strategies as st
 from firmware_sim.bus_node import TimeMode
 from firmware_sim.robstride_node import RobstrideNode
 from hil.budget import FrameSpec, cycle_time_s, frame_time_s
+from hil.cli import _sim_report
 from hil.config import load_section
 from hil.drives import robstride as rs_profile
 from hil.drives.robstride import RobstrideIO
@@ -458,6 +460,11 @@ def test_a_silent_host_stops_the_lockstep_motors():
         assert all(m.mode == MODE_RUN for m in node.motors)
         assert until(lambda: node.counters.timeouts == 2, 2.0)
         assert all(m.mode == MODE_RESET for m in node.motors) and node.plant.tau == [0.0, 0.0]
+        # hil sim's final report (the vcan stage reads it) names the states and torques
+        report = json.loads(_sim_report(node))
+        assert [(d["state"], d["torque"]) for d in report["drives"]] == [("TIMED_OUT", 0.0)] * 2
+        io.disable(1.0)
+        assert [d["state"] for d in json.loads(_sim_report(node))["drives"]] == ["RESET"] * 2
     finally:
         node.stop()
         thread.join(2)
