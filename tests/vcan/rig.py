@@ -391,6 +391,15 @@ def start_holding_torque(
     pytest.skip("in 3 starts the guest's loop latched a fault before it could be killed")
 
 
+def assert_toward_zero(sent: float, want: float, step: float, floor: float, what: Any) -> None:
+    """``sent``, a torque field's value for the loop's ``want``: toward zero, never beyond
+    it (where a code allows: ``floor`` is the smallest magnitude a code carries), by less
+    than one code ``step``, with its sign."""
+    assert abs(sent) <= max(abs(want), floor) + 1e-9, (what, sent, want)
+    assert abs(want) - abs(sent) < step, (what, sent, want)
+    assert sent * want >= 0 or abs(want) < floor, (what, sent, want)
+
+
 def bus_order(frames: list[Any]) -> tuple[list[tuple[float, int, Any]], int]:
     """candump's frames (``CandumpFrame``) as ``(timestamp, id, data)`` (data None: an RTR)
     in the order they were sent, and how many of them the log holds out of that order.

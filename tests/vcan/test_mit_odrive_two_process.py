@@ -24,6 +24,7 @@ from rig import (
     VCAN_BUS,
     BusWatch,
     assert_ran_every_cycle,
+    assert_toward_zero,
     bus_order,
     load_cfg,
     merged,
@@ -143,11 +144,7 @@ def test_candump_decoded_by_each_profiles_codec_is_what_the_log_says(polled_run)
     floor = codec.torque_floor  # the smallest |torque| a code carries
     for k, (_, c) in enumerate(sent[2:-1]):
         assert c.kp == 0.0 and c.kd == 0.0, (k, c)
-        want_k = direction[1] * logged_tau[k][1] / ratio[1]
-        # toward zero, never beyond what the loop asked (where a code allows it)
-        assert abs(c.t_ff) <= max(abs(want_k), floor) + 1e-9, (k, c.t_ff, want_k)
-        assert abs(want_k) - abs(c.t_ff) < step, (k, c.t_ff, want_k)
-        assert c.t_ff * want_k >= 0 or abs(want_k) < floor, (k, c.t_ff, want_k)
+        assert_toward_zero(c.t_ff, direction[1] * logged_tau[k][1] / ratio[1], step, floor, k)
     assert any(abs(c.t_ff) > 1.0 for _, c in sent[2:-1])
     measured = [r.p for _, r in replies[1 : steps + 1]]
     assert all(abs(p) < codec.model.p_max for p in measured)  # no wrap in this run

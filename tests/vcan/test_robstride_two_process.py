@@ -22,6 +22,7 @@ from rig import (
     VCAN_BUS,
     BusWatch,
     assert_ran_every_cycle,
+    assert_toward_zero,
     bus_order,
     load_cfg,
     merged,
@@ -112,9 +113,7 @@ def test_candump_decoded_by_the_codec_is_what_the_log_says(lockstep_run):
         for k, c in enumerate(cmds):
             assert c.kp == 0.0 and c.kd == 0.0, (motor, k, c)
             want = direction[j] * logged_tau[k][j] / ratio[j]
-            assert abs(c.t) <= max(abs(want), floor) + 1e-9, (motor, k, c.t, want)
-            assert abs(want) - abs(c.t) < step, (motor, k, c.t, want)
-            assert c.t * want >= 0 or abs(want) < floor, (motor, k, c.t, want)
+            assert_toward_zero(c.t, want, step, floor, (motor, k))
         assert any(abs(c.t) > 1.0 for c in cmds), motor  # real torques, not zeros
         replies = [f for _, f in feedback[motor]]
         measured = replies[1 : steps + 1]
