@@ -78,8 +78,8 @@ class Transmission:
         self.offset = [math.radians(o) for o in vec(cfg.offset_deg, 0.0)]
         self.kt = vec(cfg.torque_constant, 0.0)
         self.wrap = vec(cfg.motor_wrap_rad, 0.0)
-        # the motor→joint torque factor, and its inverse, per joint
-        self._tau_m = [
+        #: what a joint torque is multiplied by for its drive's command, per joint
+        self.command_factor = [
             d / r / (k if k else 1.0) for d, r, k in zip(self.direction, self.ratio, self.kt)
         ]
         self._turns = [0] * n  # wraps counted per joint (unwrapping)
@@ -112,7 +112,7 @@ class Transmission:
 
     def motor_command(self, j: int, tau_joint: float) -> float:
         """What the drive is sent for joint torque ``tau_joint`` (torque, or current)."""
-        return tau_joint * self._tau_m[j]
+        return tau_joint * self.command_factor[j]
 
     def motor_limit(self, j: int, tau_joint: float) -> float:
         """A joint-space torque bound in the drive's units (for its own limit)."""
@@ -129,4 +129,4 @@ class Transmission:
 
     def joint_torque(self, j: int, command: float) -> float:
         """The joint torque a drive's command produces (inverse of :meth:`motor_command`)."""
-        return command / self._tau_m[j]
+        return command / self.command_factor[j]

@@ -10,6 +10,7 @@ from can_helpers import WireTap, demo_config, run_recorded
 from hypothesis import given
 from hypothesis import strategies as st
 
+from hil.drives.base import JointIO
 from hil.transmission import Transmission, TransmissionConfig
 
 GEARED = {
@@ -81,3 +82,72 @@ def test_a_geared_rig_regulates_in_joint_space_and_the_wire_carries_motor_torque
         assert tau_m == pytest.approx(expect, abs=lsb)
         checked += 1
     assert checked > 1000
+
+
+class _Member(JointIO):
+    """A profile's joint I/O without frames: what a CompositeIO reads of its members."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__(None, n)  # type: ignore[arg-type]
+        self.sent: list[float] = []
+
+    def startup(self, timeout_s: float, enable: bool) -> None: ...
+    def begin_cycle(self, cycle: int) -> None: ...
+    def _dispatch(self, msg: object) -> None: ...
+    def enable(self, timeout_s: float) -> None: ...
+    def disable(self, timeout_s: float) -> None: ...
+    def reset(self, timeout_s: float) -> None: ...
+
+    def collect(self, cycle: int, timeout_s: float) -> bool:
+        self._n_fresh = sum(self.fresh)
+        return self._n_fresh == self.n
+
+    def send_torques(self, tau, cycle: int) -> None:
+        self.sent = list(tau)
+
+
+@pytest.mark.parametrize("wrap", [False, True])
+@pytest.mark.parametrize("geared", [False, True])
+def test_a_composite_maps_unevenly_spread_joints_both_ways(geared, wrap):
+    """Joints 1, 3, 4 on one member and 2 on another (not one slice): each reading lands
+    on its joint through d·m/r + offset, each torque goes out as d·τ/(r·k_t), the members'
+    states and counters come through."""
+    from hil.drives.composite import CompositeIO
+    from hil.protocols.state import DriveState
+
+    cfg = TransmissionConfig(
+        (5.0, 2.0, 9.0, 1.5) if geared else (),
+        (-1, 1, -1, 1) if geared else (),
+        (10.0, 0.0, -20.0, 5.0) if geared else (),
+        (0.0, 0.1, 0.0, 0.0) if geared else (),
+        (math.pi, 0.0, 0.0, 0.0) if wrap else (),
+    )
+    a, b = _Member(3), _Member(1)
+    io = CompositeIO([(a, (0, 2, 3)), (b, (1,))], 4, Transmission(cfg, 4))
+    a.q[:] = [0.3, -1.2, 2.5]
+    b.q[:] = [0.7]
+    a.fresh[:] = [True, False, True]
+    b.fresh[:] = [True]
+    a.drive_state[:] = [DriveState.ENABLED, DriveState.FAULT, DriveState.ENABLED]
+    b.drive_state[:] = [DriveState.DISABLED]
+    a.counters.rx_frames, b.counters.rx_frames, b.counters.bad_frames = 7, 5, 2
+    io.collect(0, 0.0)
+    r = cfg.ratio or (1.0,) * 4
+    d = cfg.direction or (1,) * 4
+    off = [math.radians(o) for o in (cfg.offset_deg or (0.0,) * 4)]
+    kt = cfg.torque_constant or (0.0,) * 4
+    motor = {0: 0.3, 2: -1.2, 3: 2.5, 1: 0.7}
+    for j, m in motor.items():
+        assert io.q[j] == pytest.approx(d[j] * m / r[j] + off[j], abs=1e-15)
+    assert io.fresh == [True, True, False, True]
+    assert io.drive_state == [DriveState.ENABLED, DriveState.DISABLED, DriveState.FAULT,
+                              DriveState.ENABLED]  # fmt: skip
+    assert (io.counters.rx_frames, io.counters.bad_frames) == (12, 2)
+    tau = [4.0, -3.0, 2.0, -1.0]
+    io.send_torques(tau, 0)
+
+    def command(j: int) -> float:
+        return d[j] * tau[j] / r[j] / (kt[j] or 1.0)
+
+    assert a.sent == pytest.approx([command(0), command(2), command(3)], rel=1e-15)
+    assert b.sent == pytest.approx([command(1)], rel=1e-15)

@@ -279,6 +279,51 @@ def test_fast_torque_matches_generic(node: int, torque: float, cycle: int) -> No
 
 
 @FAST
+@given(
+    node=st.sampled_from(DEFAULT.node_ids),
+    torque=st.floats(-1e4, 1e4),
+    cycle=st.integers(-(1 << 40), 1 << 40),
+)
+def test_torque_packed_into_a_frame_is_the_encoded_payload(
+    node: int, torque: float, cycle: int
+) -> None:
+    buf = bytearray(b"\xaa" * 8)  # the last cycle's bytes, overwritten whole
+    CODEC.pack_torque_into(buf, torque, cycle)
+    assert bytes(buf) == CODEC.encode_torque(node, torque, cycle)
+
+
+def test_torque_packed_into_a_frame_refuses_non_finite() -> None:
+    buf = bytearray(8)
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(ProtocolError, match="non-finite torque"):
+            CODEC.pack_torque_into(buf, bad, 0)
+    assert buf == bytearray(8)
+
+
+@FAST
+@given(payload=st.binary(min_size=0, max_size=9))
+def test_fast_heartbeat_matches_generic(payload: bytes) -> None:
+    """Same state and code as :meth:`Codec.decode`, or the same error, word for word."""
+    arb = CODEC.heartbeat_id(1)
+    try:
+        msg = CODEC.decode(arb, payload)
+    except ProtocolError as exc:
+        with pytest.raises(ProtocolError) as fast:
+            CODEC.decode_heartbeat_fast(arb, payload)
+        assert str(fast.value) == str(exc)
+    else:
+        assert isinstance(msg, Heartbeat)
+        assert CODEC.decode_heartbeat_fast(arb, payload) == (msg.state, int(msg.fault))
+
+
+def test_fast_heartbeat_reads_every_state_and_code() -> None:
+    for state in DriveState:
+        for code in FaultCode:
+            arb, payload = CODEC.encode(Heartbeat(1, state, code, 200))
+            assert CODEC.decode_heartbeat_fast(arb, payload) == (state, int(code))
+
+
+@FAST
 @given(cycle=st.integers(-(1 << 40), 1 << 40))
 def test_sync_counter_wraps(cycle: int) -> None:
     assert CODEC.decode(DEFAULT.sync_id, CODEC.encode_sync(cycle)) == Sync(cycle & 0xFFFFFFFF)

@@ -30,34 +30,81 @@ class CompositeIO(JointIO):
     ) -> None:
         super().__init__(members[0][0].bus, n)
         self.members = list(members)
-        self.tr = transmission or Transmission(TransmissionConfig(), n)
+        self.tr = tr = transmission or Transmission(TransmissionConfig(), n)
         self._tau = [[0.0] * len(joints) for _, joints in self.members]
+        # Per cycle every joint's reading is copied and every torque converted: the index
+        # maps are built once, a member whose joints are evenly spaced is one slice, and
+        # joints whose motors do not wrap are converted without the unwrapping.
+        self._plan = [
+            (io, joints, _slice_of(tuple(joints)), tuple(enumerate(joints)))
+            for io, joints in members
+        ]
+        self._linear = not any(tr.wrap)
+        self._identity = self._linear and all(
+            r == 1.0 and d == 1.0 and o == 0.0 and f == 1.0
+            for r, d, o, f in zip(tr.ratio, tr.direction, tr.offset, tr.command_factor)
+        )
+        self._pos_scale = [d / r for d, r in zip(tr.direction, tr.ratio)]
         nan = float("nan")  # a joint whose profile does not measure it
         ios = [io for io, _ in self.members]
         self.dq = [nan] * n if any(io.dq is not None for io in ios) else None
         self.tau_meas = [nan] * n if any(io.tau_meas is not None for io in ios) else None
         self.temp_c = [nan] * n if any(io.temp_c is not None for io in ios) else None
 
+    @property
+    def counters(self) -> IOCounters:
+        """The members' counters, summed when read (the summary, a status line), not per
+        cycle."""
+        return _sum(io.counters for io, _ in self.members)
+
+    @counters.setter
+    def counters(self, value: IOCounters) -> None:
+        """JointIO's own counters: a composite has none of its own to count in."""
+
     def _gather(self) -> None:
         """Copy the members' per-joint state, events and faults into the rig's view."""
         n_fresh = 0
-        for io, joints in self.members:
-            for i, j in enumerate(joints):
-                self.q[j] = self.tr.joint_position(j, io.q[i])
-                self.fresh[j] = io.fresh[i]
-                self.drive_state[j] = io.drive_state[i]
-                self.heard[j] = io.heard[i]
-            self._gather_feedback(io, joints)
+        bus_off = False
+        q, identity, linear = self.q, self._identity, self._linear
+        scale, offset, tr = self._pos_scale, self.tr.offset, self.tr
+        for io, joints, sl, pairs in self._plan:
+            if sl is not None:
+                self.fresh[sl] = io.fresh
+                self.drive_state[sl] = io.drive_state
+                self.heard[sl] = io.heard
+                if identity:
+                    q[sl] = io.q
+            else:
+                fresh, state, heard = io.fresh, io.drive_state, io.heard
+                for i, j in pairs:
+                    self.fresh[j] = fresh[i]
+                    self.drive_state[j] = state[i]
+                    self.heard[j] = heard[i]
+                if identity:
+                    mq = io.q
+                    for i, j in pairs:
+                        q[j] = mq[i]
+            if not identity:
+                mq = io.q
+                if linear:
+                    for i, j in pairs:
+                        q[j] = scale[j] * mq[i] + offset[j]
+                else:
+                    for i, j in pairs:
+                        q[j] = tr.joint_position(j, mq[i])
+            if self.dq is not None or self.tau_meas is not None or self.temp_c is not None:
+                self._gather_feedback(io, joints)
             n_fresh += io._n_fresh
-            while io.events:
-                self.events.append(io.events.popleft())
+            events = io.events
+            while events:
+                self.events.append(events.popleft())
             if self.drive_fault is None and io.drive_fault is not None:
                 self.drive_fault = io.drive_fault
             if self.bus_fault is None and io.bus_fault is not None:
                 self.bus_fault = io.bus_fault
+            bus_off = bus_off or io.bus_off
         self._n_fresh = n_fresh
-        self.bus_off = any([io.bus_off for io, _ in self.members])
-        self.counters = _sum(io.counters for io, _ in self.members)
+        self.bus_off = bus_off
 
     def _gather_feedback(self, io: JointIO, joints: tuple[int, ...]) -> None:
         """Velocity, torque and temperature in joint space, where the member measures them."""
@@ -102,9 +149,15 @@ class CompositeIO(JointIO):
         return ok
 
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:
-        for (io, joints), sub in zip(self.members, self._tau):
-            for i, j in enumerate(joints):
-                sub[i] = self.tr.motor_command(j, tau[j])
+        factor = self.tr.command_factor
+        identity = self._identity
+        for (io, _, _, pairs), sub in zip(self._plan, self._tau):
+            if identity:
+                for i, j in pairs:
+                    sub[i] = tau[j]
+            else:
+                for i, j in pairs:
+                    sub[i] = tau[j] * factor[j]
             io.send_torques(sub, cycle)
 
     def enable(self, timeout_s: float) -> None:
@@ -131,6 +184,16 @@ class CompositeIO(JointIO):
     def close(self) -> None:
         for io, _ in self.members:
             io.close()
+
+
+def _slice_of(joints: tuple[int, ...]) -> slice | None:
+    """``joints`` as a slice of the rig's joints where they are evenly spaced, else None."""
+    if not joints:
+        return None
+    step = joints[1] - joints[0] if len(joints) > 1 else 1
+    if step > 0 and joints == tuple(range(joints[0], joints[-1] + 1, step)):
+        return slice(joints[0], joints[-1] + 1, step)
+    return None
 
 
 _COUNTS = tuple(f.name for f in dataclasses.fields(IOCounters) if f.name != "extra")

@@ -32,7 +32,6 @@ from ..protocols.default import (
     Emergency,
     FaultCode,
     FrameKind,
-    Heartbeat,
     SetpointAck,
     TorqueLimit,
     TorqueLimitAck,
@@ -88,7 +87,7 @@ class HilProtocolIO(JointIO):
         # One preallocated Message per frame sent every cycle; only .data changes.
         self._sync = can.Message(arbitration_id=codec.cfg.sync_id, is_extended_id=False, dlc=4)
         self._torque = [
-            can.Message(arbitration_id=codec.torque_id(n), is_extended_id=False, dlc=8)
+            can.Message(arbitration_id=codec.torque_id(n), is_extended_id=False, data=bytes(8))
             for n in self.nodes
         ]
 
@@ -128,9 +127,8 @@ class HilProtocolIO(JointIO):
             if kind is FrameKind.STATE:
                 self._on_state(node, msg.data)
             elif kind is FrameKind.HEARTBEAT:
-                hb = self.codec.decode(msg.arbitration_id, msg.data)
-                assert isinstance(hb, Heartbeat)
-                self.report_drive_state(self._joint_of[node], node, hb.state, int(hb.fault))
+                state, fault = self.codec.decode_heartbeat_fast(msg.arbitration_id, msg.data)
+                self.report_drive_state(self._joint_of[node], node, state, fault)
             elif kind is FrameKind.EMCY:
                 em = self.codec.decode(msg.arbitration_id, msg.data)
                 assert isinstance(em, Emergency)
@@ -244,9 +242,9 @@ class HilProtocolIO(JointIO):
         self._sync_sent = self.send(self._sync)
 
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:
-        enc, send = self.codec.encode_torque, self.send
-        for m, node, t in zip(self._torque, self.nodes, tau):
-            m.data = bytearray(enc(node, t, cycle))
+        pack, send = self.codec.pack_torque_into, self.send
+        for m, t in zip(self._torque, tau):
+            pack(m.data, t, cycle)  # a bus copies or writes out what it is sent, at once
             send(m)
         self._sent_cycle = cycle
 

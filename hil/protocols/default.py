@@ -436,6 +436,7 @@ LAYOUTS: dict[FrameKind, Layout] = {
 
 _LAYOUT_OF_TYPE: dict[object, Layout] = {layout.message: layout for layout in LAYOUTS.values()}
 _DRIVE_STATE_OF: dict[int, DriveState] = {int(s): s for s in DriveState}
+_FAULT_VALUES = frozenset(int(c) for c in FaultCode)
 
 
 # --------------------------------------------------------------------------- config
@@ -565,6 +566,8 @@ class Codec:
         self._counts_per_rad = cfg.counts_per_rev / (2 * math.pi)
         self._pack_sync = LAYOUTS[FrameKind.SYNC].packer.pack
         self._pack_torque = LAYOUTS[FrameKind.TORQUE].packer.pack
+        self._pack_torque_into = LAYOUTS[FrameKind.TORQUE].packer.pack_into
+        self._unpack_heartbeat = LAYOUTS[FrameKind.HEARTBEAT].packer.unpack
         self._unpack_state = LAYOUTS[FrameKind.STATE].packer.unpack
         self._pack_state = LAYOUTS[FrameKind.STATE].packer.pack
         self._unpack_torque = LAYOUTS[FrameKind.TORQUE].packer.unpack
@@ -645,6 +648,29 @@ class Codec:
         if node not in self._nodes:
             raise ProtocolError(f"TORQUE_CMD: node {node} not configured")
         return self._pack_torque(self.torque_to_raw(torque_nm), cycle & 0xFFFF, 0)
+
+    def pack_torque_into(self, buf: bytearray, torque_nm: float, cycle: int) -> None:
+        """:meth:`encode_torque`'s payload written into a frame's own 8 bytes (the frames
+        sent every cycle are preallocated; the node is the frame's)."""
+        if not math.isfinite(torque_nm):
+            raise ProtocolError(f"cannot send non-finite torque {torque_nm!r}")
+        raw = raw_toward_zero(torque_nm, self._lsb, TORQUE_RAW_MAX)
+        self._pack_torque_into(buf, 0, raw, cycle & 0xFFFF, 0)
+
+    def decode_heartbeat_fast(self, arbitration_id: int, data: Buffer) -> tuple[DriveState, int]:
+        """``(state, fault code)`` of a HEARTBEAT routed by :meth:`node_of`: each drive's
+        heartbeats reach the loop every period of theirs, and the general :meth:`decode`
+        costs several times this. A payload it cannot take goes to :meth:`decode`, which
+        says what is wrong."""
+        try:
+            state, fault, _ = self._unpack_heartbeat(data)
+            if fault in _FAULT_VALUES:
+                return _DRIVE_STATE_OF[state], fault
+        except (struct.error, KeyError):
+            pass
+        hb = self.decode(arbitration_id, data)
+        assert isinstance(hb, Heartbeat)
+        return hb.state, int(hb.fault)
 
     def decode_state_fast(self, data: Buffer) -> tuple[int, int, DriveState, int]:
         """``(counts, cycle, state, flags)`` of a STATE payload routed by :meth:`node_of`."""
