@@ -258,7 +258,7 @@ def assert_ran_every_cycle(result: dict[str, Any], duration_s: float) -> int:
 # --------------------------------------------------------------------------- the bus, live
 
 
-_LINE = re.compile(r"^\((\d+\.\d+)\) \S+ ([0-9A-F]{3})#(R|[0-9A-F]*)$")
+_LINE = re.compile(r"^\((\d+\.\d+)\) \S+ ([0-9A-F]{3}|[0-9A-F]{8})#(R|[0-9A-F]*)$")
 
 
 def default_sync(arb: int, data: bytes) -> int | None:
@@ -267,8 +267,8 @@ def default_sync(arb: int, data: bytes) -> int | None:
 
 
 class BusWatch:
-    """Reads the frames candump has logged so far, incrementally (standard ids only; an RTR
-    has no data)."""
+    """Reads the frames candump has logged so far, incrementally (classic CAN frames, 11- or
+    29-bit ids; an RTR has no data)."""
 
     def __init__(self, path: Path, sync: Callable[[int, bytes], int | None] = default_sync):
         self.path = path

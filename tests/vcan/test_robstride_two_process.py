@@ -4,23 +4,32 @@ ids.
 
 candump is decoded with the private protocol's codec (hil/protocols/robstride.py, checked
 against the vendor's formulas in tests/test_robstride.py) and the ``[transmission]`` table
-(joint 2 mounted reversed), and compared with the run's log. (No SIGKILL of the loop in
-real time here: it would double the module's time in the guest; tests/test_robstride.py
-covers the motors' CAN timeout in one process.)
+(joint 2 mounted reversed), and compared with the run's log; a SIGKILL of the loop in real
+time shows each motor's own CAN timeout (``[sim] watchdog_timeout_s``).
 """
 
 from __future__ import annotations
 
+import signal
+import time
+
 import pytest
 from rig import (
     CONFIG,
+    KILL_WATCHDOG_S,
+    KILLABLE,
     LOCKSTEP,
     VCAN_BUS,
+    BusWatch,
     assert_ran_every_cycle,
     assert_toward_zero,
     bus_order,
+    load_cfg,
     merged,
+    realtime_sections,
     record_lockstep_run,
+    start_holding_torque,
+    stop_sims,
     summary,
     write_config,
 )
@@ -115,3 +124,43 @@ def test_candump_decoded_by_the_codec_is_what_the_log_says(lockstep_run):
         applied = [f.t for f in replies[2 : steps + 2]]
         assert max(abs(a - c.t) for a, c in zip(applied, cmds)) <= step, motor
     print(f"\n  candump: {len(frames)} frames, {moved} out of send order in the log")
+
+
+def test_sigkill_of_the_loop_times_the_motors_out(hil, tmp_path, candump):
+    """The motors' CAN timeout drops them to reset mode, torque off, and reports nothing
+    (a motor answers, never speaks first): the bus shows torque up to the kill and silence
+    after it, hil sim's report each motor timed out."""
+    from hil.protocols.robstride import CONTROL, split_id
+
+    cfg_path = rig_config(tmp_path / "rig.toml", realtime_sections(BASE_CONFIG), KILLABLE)
+    cfg = load_cfg(cfg_path)
+    codecs = _codecs(cfg)
+    ratio = dict(zip(codecs, cfg.transmission.ratio))
+
+    def torque_of(arb: int, data: bytes) -> float | None:  # joint torque
+        kind, _, motor = split_id(arb)
+        if kind == CONTROL and motor in codecs:
+            return codecs[motor].decode_command(arb, data).t * ratio[motor]
+        return None
+
+    watch = BusWatch(candump.path)
+    sim, run = start_holding_torque(hil, cfg_path, watch, torque_of, tmp_path)
+    run.kill(signal.SIGKILL)
+    t_kill = time.time()  # candump's timestamps are wall-clock time too
+    assert run.wait() == -signal.SIGKILL
+    time.sleep(KILL_WATCHDOG_S + 1.0)  # past the timeout, with the guest's slack
+    (report,) = stop_sims(sim)
+    candump.stop()
+    frames, _ = bus_order(candump.frames())
+    sent, feedback = _by_motor(frames, cfg)
+    for motor in codecs:
+        cmds = [(t, c) for t, c in sent[motor] if not isinstance(c, str)]
+        assert cmds and cmds[-1][0] <= t_kill + 0.05, motor  # nothing drove it after the kill
+        assert not isinstance(sent[motor][-1][1], str)  # no stop frame: a real kill
+        assert len(feedback[motor]) <= len(sent[motor])  # it answers, never speaks first
+        assert abs(feedback[motor][-1][1].t) > 0.01, motor  # it held torque before the kill
+        print(f"\n  motor {motor}: last command {cmds[-1][1].t:+.3f} N m, "
+              f"{t_kill - cmds[-1][0]:.3f} s before the kill")  # fmt: skip
+    assert report["counters"]["timeouts"] == 2, report
+    assert [(d["state"], d["torque"]) for d in report["drives"]] == [("TIMED_OUT", 0.0)] * 2
+    assert report["tau"] == [0.0, 0.0]
