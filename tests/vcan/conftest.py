@@ -24,10 +24,10 @@ import socket
 import struct
 import subprocess
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from rig import CandumpFrame, parse_candump_line
 
 VCAN_CHANNEL = "vcan0"
 HERE = Path(__file__).resolve().parent
@@ -89,54 +89,15 @@ def _require_tool(name: str) -> str:
     return path
 
 
-@dataclass(frozen=True)
-class CandumpFrame:
-    timestamp: float
-    channel: str
-    arbitration_id: int
-    is_extended_id: bool
-    data: bytes
-    is_remote_frame: bool = False
-    is_fd: bool = False
-    fd_flags: int = 0
-
-
 def parse_candump_log(path: Path | str) -> list[CandumpFrame]:
-    """Parse a ``candump -L`` log: ``(1700000000.123456) vcan0 123#DEADBEEF``."""
+    """Parse a ``candump -L`` log (:func:`rig.parse_candump_line`, a line each)."""
     frames = []
     for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
-        line = line.strip()
-        if not line:
-            continue
-        if "DROPCOUNT" in line:
-            raise AssertionError(f"{path}:{lineno}: candump lost frames: {line}")
-        try:
-            stamp, channel, frame = line.split()
-            can_id, sep, payload = frame.partition("#")
-            if not sep or not stamp.startswith("(") or not stamp.endswith(")"):
-                raise ValueError("not a candump -L line")
-            is_fd = payload.startswith("#")
-            fd_flags = 0
-            remote = False
-            if is_fd:
-                fd_flags = int(payload[1], 16)
-                payload = payload[2:]
-            elif payload.startswith("R"):
-                remote, payload = True, ""
-            frames.append(
-                CandumpFrame(
-                    timestamp=float(stamp[1:-1]),
-                    channel=channel,
-                    arbitration_id=int(can_id, 16),
-                    is_extended_id=len(can_id) == 8,
-                    data=bytes.fromhex(payload),
-                    is_remote_frame=remote,
-                    is_fd=is_fd,
-                    fd_flags=fd_flags,
-                )
-            )
-        except (ValueError, IndexError) as exc:
-            raise ValueError(f"{path}:{lineno}: cannot parse {line!r}: {exc}") from None
+        if line.strip():
+            try:
+                frames.append(parse_candump_line(line))
+            except (ValueError, AssertionError) as exc:
+                raise type(exc)(f"{path}:{lineno}: {exc}") from None
     return frames
 
 

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -258,7 +259,48 @@ def assert_ran_every_cycle(result: dict[str, Any], duration_s: float) -> int:
 # --------------------------------------------------------------------------- the bus, live
 
 
-_LINE = re.compile(r"^\((\d+\.\d+)\) \S+ ([0-9A-F]{3}|[0-9A-F]{8})#(R|[0-9A-F]*)$")
+@dataclass(frozen=True)
+class CandumpFrame:
+    timestamp: float
+    channel: str
+    arbitration_id: int
+    is_extended_id: bool
+    data: bytes
+    is_remote_frame: bool = False
+    is_fd: bool = False
+    fd_flags: int = 0  # CAN FD: CANFD_BRS 0x1, CANFD_ESI 0x2
+
+
+def parse_candump_line(line: str) -> CandumpFrame:
+    """One line of ``candump -L``: ``(1700000000.123456) vcan0 123#DEADBEEF``, an RTR
+    ``123#R``, a CAN FD frame ``00008001##1<data>`` (the digit after ``##``: its flags)."""
+    if "DROPCOUNT" in line:
+        raise AssertionError(f"candump lost frames: {line}")
+    try:
+        stamp, channel, frame = line.split()
+        can_id, sep, payload = frame.partition("#")
+        if not sep or not stamp.startswith("(") or not stamp.endswith(")"):
+            raise ValueError("not a candump -L line")
+        is_fd = payload.startswith("#")
+        fd_flags = 0
+        remote = False
+        if is_fd:
+            fd_flags = int(payload[1], 16)
+            payload = payload[2:]
+        elif payload.startswith("R"):
+            remote, payload = True, ""
+        return CandumpFrame(
+            timestamp=float(stamp[1:-1]),
+            channel=channel,
+            arbitration_id=int(can_id, 16),
+            is_extended_id=len(can_id) == 8,
+            data=bytes.fromhex(payload),
+            is_remote_frame=remote,
+            is_fd=is_fd,
+            fd_flags=fd_flags,
+        )
+    except (ValueError, IndexError) as exc:
+        raise ValueError(f"cannot parse {line!r}: {exc}") from None
 
 
 def default_sync(arb: int, data: bytes) -> int | None:
@@ -267,8 +309,9 @@ def default_sync(arb: int, data: bytes) -> int | None:
 
 
 class BusWatch:
-    """Reads the frames candump has logged so far, incrementally (classic CAN frames, 11- or
-    29-bit ids; an RTR has no data)."""
+    """Reads the frames candump has logged so far, incrementally, as ``(timestamp, id,
+    data)`` (:func:`parse_candump_line`: classic and CAN FD frames, 11- or 29-bit ids; an
+    RTR has no data)."""
 
     def __init__(self, path: Path, sync: Callable[[int, bytes], int | None] = default_sync):
         self.path = path
@@ -284,12 +327,10 @@ class BusWatch:
         self._pos += end
         frames = []
         for line in chunk[:end].decode().splitlines():
-            m = _LINE.match(line)
-            if m:
-                payload = m.group(3)
-                arb, data = int(m.group(2), 16), b"" if payload == "R" else bytes.fromhex(payload)
-                frames.append((float(m.group(1)), arb, data))
-                counter = self._sync(arb, data)
+            if line.strip():
+                f = parse_candump_line(line)
+                frames.append((f.timestamp, f.arbitration_id, f.data))
+                counter = self._sync(f.arbitration_id, f.data)
                 if counter is not None:
                     self.last_sync = counter
         return frames
@@ -389,6 +430,27 @@ def start_holding_torque(
         run.wait()
         stop_sims(sim)
     pytest.skip("in 3 starts the guest's loop latched a fault before it could be killed")
+
+
+def sigkill_past_the_timeout(
+    start: Start,
+    cfg_path: Path,
+    candump: Any,
+    torque_of: Callable[[int, bytes], float | None],
+    tmp: Path,
+) -> tuple[float, list[dict[str, Any]], list[tuple[float, int, Any]]]:
+    """:func:`start_holding_torque`, a SIGKILL of hil run, and once the twins' timeout
+    (``KILL_WATCHDOG_S``) is over hil sim and ``candump`` stopped: the kill's wall-clock
+    time (candump's timestamps are wall-clock time too), hil sim's final reports and the
+    frames in send order (:func:`bus_order`)."""
+    sim, run = start_holding_torque(start, cfg_path, BusWatch(candump.path), torque_of, tmp)
+    run.kill(signal.SIGKILL)
+    t_kill = time.time()
+    assert run.wait() == -signal.SIGKILL
+    time.sleep(KILL_WATCHDOG_S + 1.0)  # past the timeout, with the guest's slack
+    reports = stop_sims(sim)
+    candump.stop()
+    return t_kill, reports, bus_order(candump.frames())[0]
 
 
 def assert_toward_zero(sent: float, want: float, step: float, floor: float, what: Any) -> None:

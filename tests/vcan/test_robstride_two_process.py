@@ -10,17 +10,12 @@ time shows each motor's own CAN timeout (``[sim] watchdog_timeout_s``).
 
 from __future__ import annotations
 
-import signal
-import time
-
 import pytest
 from rig import (
     CONFIG,
-    KILL_WATCHDOG_S,
     KILLABLE,
     LOCKSTEP,
     VCAN_BUS,
-    BusWatch,
     assert_ran_every_cycle,
     assert_toward_zero,
     bus_order,
@@ -28,8 +23,7 @@ from rig import (
     merged,
     realtime_sections,
     record_lockstep_run,
-    start_holding_torque,
-    stop_sims,
+    sigkill_past_the_timeout,
     summary,
     write_config,
 )
@@ -143,15 +137,9 @@ def test_sigkill_of_the_loop_times_the_motors_out(hil, tmp_path, candump):
             return codecs[motor].decode_command(arb, data).t * ratio[motor]
         return None
 
-    watch = BusWatch(candump.path)
-    sim, run = start_holding_torque(hil, cfg_path, watch, torque_of, tmp_path)
-    run.kill(signal.SIGKILL)
-    t_kill = time.time()  # candump's timestamps are wall-clock time too
-    assert run.wait() == -signal.SIGKILL
-    time.sleep(KILL_WATCHDOG_S + 1.0)  # past the timeout, with the guest's slack
-    (report,) = stop_sims(sim)
-    candump.stop()
-    frames, _ = bus_order(candump.frames())
+    t_kill, (report,), frames = sigkill_past_the_timeout(
+        hil, cfg_path, candump, torque_of, tmp_path
+    )
     sent, feedback = _by_motor(frames, cfg)
     for motor in codecs:
         cmds = [(t, c) for t, c in sent[motor] if not isinstance(c, str)]
