@@ -291,7 +291,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if not args.no_host:
             host_only.append(run_host(cfg, "hil", 2, 1, args.rate, seg_s, stub=True))
             for key, runs in matrix.items():
-                runs.append(run_host(cfg, *key, args.rate, host_s))
+                runs.append(run_host(cfg, *key, args.rate, host_s, stub=True))
     bare = summarize(bare_segs)
     stacks = {name: summarize(segs) for name, segs in stack_segs.items()}
     main = stacks.get("on") or stacks["off"]

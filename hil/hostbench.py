@@ -1,17 +1,19 @@
 """The host's own cycle, timed apart from the simulated drives (``hil bench``'s host rows).
 
-A bench-only synthetic rig of ``n`` joints on one or two ``hil_inproc`` buses: the real
-drive profiles' joint I/O (default protocol, CiA 402) and their simulated drives served
-inline, a PD controller of width ``n`` and :class:`ChainPlant` (``n`` decoupled damped
-inertias, one explicit step per frame), run by the real :class:`~hil.loop.ControlLoop`
-with a record ring. Per cycle the loop times SYNC out, collect, controller, clamp,
-encode, send and record, less the time spent inside the inline drives' handlers
-(:func:`hil.inproc.handler_seconds`): what a real rig's host would pay. The paper's arm
-and controller are 2-DOF; at 6 and 7 joints this rig stands in for a real arm's host path.
+A bench-only synthetic rig of ``n`` joints on one or two ``hil_inproc`` buses: every
+shipped drive profile's real joint I/O, a PD controller of width ``n`` and
+:class:`ChainPlant` (``n`` decoupled damped inertias, one explicit step per frame), run by
+the real :class:`~hil.loop.ControlLoop` with a record ring. The profile's simulated drives
+answer for a warm-up, then a :class:`ReplayStub` replays their answers: on a real rig the
+drives are other machines, and simulated ones in the loop's thread would also fill its
+caches with their work. Per cycle the loop times SYNC or commands out, collect,
+controller, clamp, encode, send and record, less the time spent inside the replay
+(:func:`hil.inproc.handler_seconds`): what a real rig's host pays, but for the bus's own
+cost per frame (``hil_inproc`` here; a system call each on SocketCAN). The paper's arm and
+controller are 2-DOF; at 6 and 7 joints this rig stands in for a real arm's host path.
 
-The same rig with :class:`ReplayStub` drives is the host-only run: their answers are
-prepared ahead, so the loop's thread does next to nothing but the host's work and its
-missed slots compare with the bare loop's as a real rig's would.
+The same rig at the bench's full duration is the host-only run: its missed slots compare
+with the bare loop's as a real rig's would.
 """
 
 from __future__ import annotations
@@ -34,7 +36,6 @@ from .drives.composite import CompositeIO
 from .inproc import copy_message, handler_seconds
 from .loop import ControlLoop, LoopTiming, percentiles
 from .plugins import DriveContext, drive_profiles
-from .protocols.cia402 import Cia402Config
 from .protocols.default import ACK_CYCLE_MASK, LAYOUTS, FrameKind
 from .realtime import GcPause, apply_thread
 from .record import RecordLayout, RecordRing
@@ -116,21 +117,33 @@ class BenchPd(Controller):
         return u
 
 
+#: Each profile's models and ids for the synthetic rig: motors whose torque field carries
+#: :data:`TAU_MAX` (an AK80-9's ±18 N m, an RS01's ±17 N m), ids from 1 (ODrive's from 0).
+_MODEL = {"mit": "AK80-9", "robstride": "RS01"}
+#: The id bits that name what a frame asks, where the rest carries data: a Robstride
+#: operation-control id holds the torque between its type and its motor.
+_ANSWER_MASK = {"robstride": 0x1F0000FF}
+#: Profiles whose twins need a CAN FD bus (moteus: 5 Mbit/s data phase for the wire time).
+_FD_DATA_BITRATE = {"moteus": 5_000_000}
+
+
 def synthetic_contexts(
     cfg: RunConfig, profile: str, n: int, buses: int
 ) -> list[tuple[DriveContext, list[int]]]:
     """The drive groups of ``n`` joints split over ``buses`` buses, node ids 1.. on each."""
+    prof = drive_profiles.get(profile)
     per = [list(range(k, n, buses)) for k in range(buses)]
     out = []
     for joints in per:
-        ids = tuple(range(1, len(joints) + 1))
-        section: Any
-        if profile == "cia402":
-            base = cfg.sections.get("cia402") or Cia402Config()
-            section = dataclasses.replace(base, node_ids=ids, rated_torque_nm=())
-        else:
-            section = dataclasses.replace(cfg.sections["protocol"], node_ids=ids)
         k = len(joints)
+        first = 0 if profile == "odrive" else 1
+        fields: dict[str, Any] = {"node_ids": tuple(range(first, first + k))}
+        if profile == "cia402":
+            fields["rated_torque_nm"] = ()
+        if profile in _MODEL:
+            fields["models"] = (_MODEL[profile],) * k
+        base = cfg.sections.get(prof.section) or prof.config()
+        section = dataclasses.replace(base, **fields)
         ctx = DriveContext(cfg, section, tuple(joints), (TAU_MAX,) * k, (TAU_MAX,) * k)
         out.append((ctx, joints))
     return out
@@ -138,10 +151,11 @@ def synthetic_contexts(
 
 def wire_us(cfg: RunConfig, profile: str, n: int, buses: int) -> float:
     """The busiest bus's worst-case wire time per cycle at :data:`WIRE_BITRATE` (µs)."""
-    prof = drive_profiles.get("hil" if profile == "hil" else profile)
+    prof = drive_profiles.get(profile)
     assert prof.frames is not None
+    data = _FD_DATA_BITRATE.get(profile)
     return 1e6 * max(
-        cycle_time_s(prof.frames(ctx), WIRE_BITRATE, None)
+        cycle_time_s(prof.frames(ctx), WIRE_BITRATE, data)
         for ctx, _ in synthetic_contexts(cfg, profile, n, buses)
     )
 
@@ -166,7 +180,9 @@ def _per_cycle(out: array) -> Any:
     return clock
 
 
-WARMUP_S = 0.3  # how long the simulated drives answer before a stub replays them
+#: How long the simulated drives answer before a stub replays them, in their heartbeat
+#: periods ([sim] heartbeat_period_s): every periodic frame is seen at least once.
+WARMUP_PERIODS = 1.5
 
 
 class ReplayStub:
@@ -181,12 +197,14 @@ class ReplayStub:
     path still excludes it, and the bench reports it as the drives' share.
     """
 
-    def __init__(self, bus: Any, patch: Any) -> None:
+    def __init__(self, bus: Any, patch: Any, mask: int = 0x1FFFFFFF) -> None:
         self.bus = bus
         self.patch = patch
+        self.mask = mask  # the bits of a frame's id that say which answer it draws
         self.seen: dict[int, list[list[Any]]] = {}  # per frame id: what each one drew
         self._send = bus.send
         inner = bus.handler
+        mask = self.mask
 
         def recording(msg: Any) -> None:
             sent: list[Any] = []
@@ -200,7 +218,7 @@ class ReplayStub:
                 inner(msg)
             finally:
                 bus.send = self._send
-            self.seen.setdefault(msg.arbitration_id, []).append(sent)
+            self.seen.setdefault(msg.arbitration_id & mask, []).append(sent)
             patch(msg, [])  # the patch follows the frames' sequence from the start
 
         bus.handler = recording
@@ -221,8 +239,10 @@ class ReplayStub:
         due = [time.monotonic()]
         none: list[Any] = []
 
+        mask = self.mask
+
         def on_frame(msg: Any) -> None:
-            replies = answers.get(msg.arbitration_id, none)
+            replies = answers.get(msg.arbitration_id & mask, none)
             if replies:
                 patch(msg, replies)
                 for m in replies:
@@ -312,7 +332,12 @@ def run_host(
     try:
         members: list[tuple[JointIO, tuple[int, ...]]] = []
         for k, (ctx, joints) in enumerate(synthetic_contexts(cfg, profile, n, buses)):
-            bc = dataclasses.replace(cfg.bus, interface="hil_inproc", channel=f"{tag}-{k}")
+            bc = dataclasses.replace(
+                cfg.bus,
+                interface="hil_inproc",
+                channel=f"{tag}-{k}",
+                fd=profile in _FD_DATA_BITRATE,
+            )
             hb, sb = open_bus(bc), open_bus(bc)
             host_buses.append(hb)
             sim_buses.append(sb)
@@ -329,11 +354,11 @@ def run_host(
         io.enable(cfg.run.startup_timeout_s)
         if stub:
             stubs = [
-                ReplayStub(sb, cycle_patch(profile, ctx))
+                ReplayStub(sb, cycle_patch(profile, ctx), _ANSWER_MASK.get(profile, 0x1FFFFFFF))
                 for sb, (ctx, _) in zip(sim_buses, synthetic_contexts(cfg, profile, n, buses))
             ]
             # Long enough for every periodic frame (heartbeats) to be seen at least once.
-            k, end = 0, time.monotonic() + WARMUP_S
+            k, end = 0, time.monotonic() + WARMUP_PERIODS * cfg.sim.heartbeat_period_s
             while time.monotonic() < end:
                 io.begin_cycle(k)
                 io.collect(k, 0.1)
@@ -351,7 +376,12 @@ def run_host(
         slots = round(duration_s * rate_hz)
         history = slots + 16
         ring = RecordRing(RecordLayout(n, ctrl.p, ctrl.state_layout()), capacity=history)
-        timing = LoopTiming(period_s=period, rx_deadline_fraction=cfg.run.rx_deadline_fraction)
+        # A replay answers no disable, and the bench needs none confirmed: a short wait.
+        timing = LoopTiming(
+            period_s=period,
+            rx_deadline_fraction=cfg.run.rx_deadline_fraction,
+            shutdown_timeout_s=0.02,
+        )
         loop = ControlLoop(
             ctrl,
             io,
@@ -406,8 +436,10 @@ def run_host(
             ring.close()
 
 
+#: The profiles of the host-path table: every shipped one.
+PROFILES = ("hil", "cia402", "mit", "odrive", "moteus", "robstride")
 #: (profile, joints, buses) of the host-path table.
-MATRIX = tuple((p, n, b) for p in ("hil", "cia402") for n in (2, 6, 7) for b in (1, 2))
+MATRIX = tuple((p, n, b) for p in PROFILES for n in (2, 6, 7) for b in (1, 2))
 
 
 def cat(runs: Sequence[HostRun], name: str) -> array:
@@ -479,7 +511,7 @@ def host_cycle_json(table: dict[tuple[str, int, int], dict[str, Any]]) -> dict[s
     out: dict[str, Any] = {}
     for (profile, n, buses), h in table.items():
         entry = out.setdefault(profile, {}).setdefault(str(n), {"buses": {}})
-        figures = {"p50": h["p50"], "p99": h["p99"], "drive_p50": h["drive_us"]["p50"]}
+        figures = {"p50": h["p50"], "p99": h["p99"], "replay_p50": h["drive_us"]["p50"]}
         entry["buses"][str(buses)] = figures
         if buses == 1:
             entry.update(p50=h["p50"], p99=h["p99"])
@@ -489,11 +521,12 @@ def host_cycle_json(table: dict[tuple[str, int, int], dict[str, Any]]) -> dict[s
 def print_host(result: dict[str, Any], rate_hz: float) -> None:
     """The host-path table with both limits side by side."""
     print(
-        f"  host path per cycle (SYNC out .. record, less the inline drives), "
-        f"{result['host_s']:g} s each; wire time at {WIRE_BITRATE / 1e6:g} Mbit/s, worst case"
+        f"  host path per cycle (SYNC or commands out .. record; the drives' answers replayed, "
+        f"less the replay), {result['host_s']:g} s each; wire time at "
+        f"{WIRE_BITRATE / 1e6:g} Mbit/s, worst case"
     )
     print(
-        f"  {'profile':8} {'joints':>6} {'buses':>5} {'p50':>7} {'p99':>7} {'drives p50':>10}"
+        f"  {'profile':9} {'joints':>6} {'buses':>5} {'p50':>7} {'p99':>7} {'replay p50':>10}"
         f" {'wire/cycle':>10} {'CPU fits':>9} {'wire fits':>9}  binds"
     )
     hc = result["host_cycle_us"]
@@ -501,7 +534,7 @@ def print_host(result: dict[str, Any], rate_hz: float) -> None:
         h = hc[row["profile"]][str(row["joints"])]["buses"][str(row["buses"])]
         ok = "" if row["fits"] else f"  (not at {rate_hz:g} Hz)"
         print(
-            f"  {row['profile']:8} {row['joints']:6d} {row['buses']:5d} {h['p50']:7.1f} "
-            f"{h['p99']:7.1f} {h['drive_p50']:10.1f} {row['wire_us']:10.0f} "
+            f"  {row['profile']:9} {row['joints']:6d} {row['buses']:5d} {h['p50']:7.1f} "
+            f"{h['p99']:7.1f} {h['replay_p50']:10.1f} {row['wire_us']:10.0f} "
             f"{row['cpu_max_hz']:7.0f}Hz {row['wire_max_hz']:7.0f}Hz  {row['binds']}{ok}"
         )

@@ -7,8 +7,8 @@ behind the host's sends: one thread, no hand-offs, the same frames, codec and
 drive logic, deterministic and several times faster. Registered with
 python-can as interface ``hil_inproc``.
 
-The send path is on every control cycle, so it is kept lean: the peer list is
-a tuple rebuilt only when a bus opens or closes, a received copy is built slot
+The send path is on every control cycle, so it is kept lean: each bus's peer
+tuple is rebuilt only when a bus on its channel opens or closes, a received copy is built slot
 by slot instead of through ``Message.__init__`` (a quarter of the cost), and a
 queued receiver is notified only when it is actually waiting.
 """
@@ -40,6 +40,17 @@ def handler_seconds() -> float:
     outer one's span, counted once; inline nodes are one thread's (the loop's).
     """
     return _HANDLER_S[0]
+
+
+def _set_channel(channel: Any, buses: tuple[InProcBus, ...]) -> None:
+    """The channel's buses, each given the others (under ``_LOCK``): a send reads only its
+    own tuple."""
+    if buses:
+        _CHANNELS[channel] = buses
+    else:
+        _CHANNELS.pop(channel, None)
+    for bus in buses:
+        bus._peers = tuple(b for b in buses if b is not bus)
 
 
 def copy_message(msg: can.Message, timestamp: float, channel: Any, is_rx: bool) -> can.Message:
@@ -77,19 +88,18 @@ class InProcBus(can.BusABC):
         self._ready = threading.Condition()
         self._waiters = 0  # receivers about to wait, counted under the condition's lock
         self._open = True
+        self._peers: tuple[InProcBus, ...] = ()  # the channel's other buses
         with _LOCK:
-            _CHANNELS[channel] = (*_CHANNELS.get(channel, ()), self)
+            _set_channel(channel, (*_CHANNELS.get(channel, ()), self))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._open:
             raise can.CanOperationError("bus is shut down")
         ts = time.time()
         channel = self.channel_id
-        for bus in _CHANNELS.get(channel, ()):
-            if bus is self:
-                if self.receive_own_messages:
-                    bus._deliver(copy_message(msg, ts, channel, False))
-                continue
+        if self.receive_own_messages:
+            self._deliver(copy_message(msg, ts, channel, False))
+        for bus in self._peers:
             bus._deliver(copy_message(msg, ts, channel, True))
 
     def _deliver(self, msg: can.Message) -> None:
@@ -142,9 +152,9 @@ class InProcBus(can.BusABC):
         if self._open:
             self._open = False
             with _LOCK:
-                peers = tuple(b for b in _CHANNELS.get(self.channel_id, ()) if b is not self)
-                if peers:
-                    _CHANNELS[self.channel_id] = peers
-                else:
-                    _CHANNELS.pop(self.channel_id, None)
+                _set_channel(
+                    self.channel_id,
+                    tuple(b for b in _CHANNELS.get(self.channel_id, ()) if b is not self),
+                )
+                self._peers = ()
         super().shutdown()

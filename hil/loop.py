@@ -328,10 +328,12 @@ class ControlLoop:
                 io.q, all_fresh, io.missing_joints() if not all_fresh else "", slot, t_sample
             )
             if all_fresh:
+                q_now, q_last = io.q, self._q_last
                 if have_q:
+                    vel = self.velocity
                     for i in range(n):
-                        self.velocity[i] = (io.q[i] - self._q_last[i]) / Ts
-                self._q_last[:] = io.q
+                        vel[i] = (q_now[i] - q_last[i]) / Ts
+                q_last[:] = q_now
                 have_q = True
             safety.check_io(io, tm.dry_run)
             if safety.faulted:

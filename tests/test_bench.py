@@ -56,7 +56,7 @@ def test_bench_json_has_the_promised_keys():
     assert out["lockstep_rtf"] > 1.0  # faster than real time at all: a functional check
     assert set(out["stacks"]) == {"off", "on"}
     # The host path per profile and joint count (one bus at the top, both under "buses").
-    assert set(out["host_cycle_us"]) == {"hil", "cia402"}
+    assert set(out["host_cycle_us"]) == {"hil", "cia402", "mit", "odrive", "moteus", "robstride"}
     for per_n in out["host_cycle_us"].values():
         assert set(per_n) == {"2", "6", "7"}
         for h in per_n.values():
@@ -67,7 +67,7 @@ def test_bench_json_has_the_promised_keys():
     assert ho["bare_missed"] == out["bare_missed"] and ho["missed"] >= 0
     assert set(ho["jitter_us"]) == {"p50", "p99", "p999", "max"}
     # CPU beside wire: a row per configuration, naming the limit that binds.
-    assert len(out["limits"]) == 12
+    assert len(out["limits"]) == 6 * 3 * 2
     for row in out["limits"]:
         assert row["binds"] == ("CPU" if row["cpu_max_hz"] < row["wire_max_hz"] else "wire")
         assert row["wire_us"] > 0
@@ -78,7 +78,7 @@ def test_bench_json_has_the_promised_keys():
 def test_bench_text_names_one_round_in_the_singular():
     r = subprocess.run(
         [sys.executable, "-m", "hil.cli", "bench", "--duration", "0.3", "--rounds", "1",
-         "--record", "off", "--no-cyclictest"],
+         "--record", "off", "--no-cyclictest", "--no-host"],
         capture_output=True, text=True, timeout=300, cwd=ROOT,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr

@@ -9,6 +9,7 @@ import can
 import pytest
 from can_helpers import ROOT
 
+from hil.hostbench import PROFILES
 from hil.inproc import handler_seconds
 from hil.runconfig import load_run_config
 
@@ -36,11 +37,12 @@ def test_handler_time_is_counted_apart_from_the_senders():
             b.shutdown()
 
 
-@pytest.mark.parametrize("profile", ["hil", "cia402"])
+@pytest.mark.parametrize("profile", PROFILES)
 def test_stub_drives_answer_every_cycle(profile):
-    # The host-only run replaces the simulated drives by replays of their answers; the
-    # host's checks (cycle echo and acknowledgement, statusword, heartbeat consumer) must
-    # accept them for a whole run on two buses, every cycle fresh.
+    # The host path table and the host-only run replace the simulated drives by replays
+    # of their answers; the host's checks (cycle echo and acknowledgement, statusword,
+    # heartbeat consumer, each motor's reply to its own command) must accept them for a
+    # whole run on two buses, every cycle fresh.
     from hil.hostbench import run_host
 
     cfg = load_run_config(ROOT / "config/demo.toml")

@@ -85,7 +85,9 @@ class HilProtocolIO(JointIO):
         self._ack_ok = -1  # the flags that acknowledge exactly that: checked first, cheaply
         self.counters.extra["duplicate_state"] = 0
         # One preallocated Message per frame sent every cycle; only .data changes.
-        self._sync = can.Message(arbitration_id=codec.cfg.sync_id, is_extended_id=False, dlc=4)
+        self._sync = can.Message(
+            arbitration_id=codec.cfg.sync_id, is_extended_id=False, data=bytes(4)
+        )
         self._torque = [
             can.Message(arbitration_id=codec.torque_id(n), is_extended_id=False, data=bytes(8))
             for n in self.nodes
@@ -238,7 +240,7 @@ class HilProtocolIO(JointIO):
         self._ack_ok = (exp & ACK_CYCLE_MASK) | self._applied if exp >= 0 else -1
         self._sent_cycle = -1
         self._cycle16 = c16
-        self._sync.data = bytearray(self.codec.encode_sync(cycle))
+        self.codec.pack_sync_into(self._sync.data, cycle)
         self._sync_sent = self.send(self._sync)
 
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:

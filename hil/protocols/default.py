@@ -566,6 +566,7 @@ class Codec:
         self._counts_per_rad = cfg.counts_per_rev / (2 * math.pi)
         self._pack_sync = LAYOUTS[FrameKind.SYNC].packer.pack
         self._pack_torque = LAYOUTS[FrameKind.TORQUE].packer.pack
+        self._pack_sync_into = LAYOUTS[FrameKind.SYNC].packer.pack_into
         self._pack_torque_into = LAYOUTS[FrameKind.TORQUE].packer.pack_into
         self._unpack_heartbeat = LAYOUTS[FrameKind.HEARTBEAT].packer.unpack
         self._unpack_state = LAYOUTS[FrameKind.STATE].packer.unpack
@@ -648,6 +649,10 @@ class Codec:
         if node not in self._nodes:
             raise ProtocolError(f"TORQUE_CMD: node {node} not configured")
         return self._pack_torque(self.torque_to_raw(torque_nm), cycle & 0xFFFF, 0)
+
+    def pack_sync_into(self, buf: bytearray, cycle: int) -> None:
+        """:meth:`encode_sync`'s payload written into the SYNC frame's own 4 bytes."""
+        self._pack_sync_into(buf, 0, cycle & 0xFFFFFFFF)
 
     def pack_torque_into(self, buf: bytearray, torque_nm: float, cycle: int) -> None:
         """:meth:`encode_torque`'s payload written into a frame's own 8 bytes (the frames

@@ -9,6 +9,7 @@ code allows it): a sent torque never exceeds ``T_i``.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from array import array
@@ -32,6 +33,17 @@ def uint_to_float(x: int, lo: float, hi: float, bits: int) -> float:
     return f32(f32(f32(f32(float(x)) * span) / f32(float((1 << bits) - 1))) + f32(lo))
 
 
+@functools.lru_cache(maxsize=64)
+def code_values(lo: float, hi: float, bits: int) -> array:
+    """Every code's :func:`uint_to_float`, computed once per field in numpy float32 (each
+    operation rounded as the firmware's C ``float``; 512 KiB for 16 bits): a reply's
+    fields are decoded every cycle for every motor, by look-up."""
+    f = np.float32
+    codes = np.arange(1 << bits, dtype=f)
+    values = codes * (f(hi) - f(lo)) / f((1 << bits) - 1) + f(lo)
+    return array("d", values.astype(np.float64).tobytes())
+
+
 def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
     """The firmware's encode: truncation, and no range check (the caller must give one)."""
     span = f32(f32(hi) - f32(lo))
@@ -41,8 +53,7 @@ def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
 class TorqueField:
     """A symmetric ``±t_max`` torque field of ``bits`` bits, as the firmware decodes it.
 
-    ``table`` holds every code's torque (computed in numpy float32, each operation rounded
-    as the firmware's C ``float``; 512 KiB for 16 bits), so the search costs lookups.
+    ``table`` holds every code's torque (:func:`code_values`), so the search costs lookups.
     """
 
     def __init__(self, t_max: float, bits: int, what: str) -> None:
@@ -52,10 +63,7 @@ class TorqueField:
         self.what = what
         self.zero_hi = 1 << (bits - 1)  # smallest positive code
         self.zero_lo = self.zero_hi - 1  # smallest-magnitude negative one
-        f = np.float32
-        codes = np.arange(self.top + 1, dtype=f)
-        values = codes * (f(t_max) - f(-t_max)) / f(self.top) + f(-t_max)
-        self.table = array("d", values.astype(np.float64).tobytes())
+        self.table = code_values(-t_max, t_max, bits)
         value: Callable[[int], float] = self.table.__getitem__
         self.value = value
         self.floor = max(abs(value(self.zero_lo)), value(self.zero_hi))

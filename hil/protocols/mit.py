@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 from ..config import require
 from ..errors import ProtocolError
-from .fixedpoint import TorqueField, float_to_uint, uint_to_float
+from .fixedpoint import TorqueField, code_values, float_to_uint, uint_to_float
 
 ENTER_MOTOR_MODE = bytes((0xFF,) * 7 + (0xFC,))
 EXIT_MOTOR_MODE = bytes((0xFF,) * 7 + (0xFD,))
@@ -136,6 +136,9 @@ class Codec:
         self.field = TorqueField(model.t_max, 12, "MIT command")
         #: every torque code's value as the firmware decodes it
         self.torques = self.field.table
+        m = self.model
+        self._positions = code_values(-m.p_max, m.p_max, 16)
+        self._velocities = code_values(-m.v_max, m.v_max, 12)
         self.zero_hi = self.field.zero_hi  # smallest positive torque code
         self.zero_lo = self.field.zero_lo  # smallest-magnitude negative one
         self.torque_floor = self.field.floor
@@ -191,14 +194,13 @@ class Codec:
     def decode_reply(self, data: bytes | bytearray, reply_bytes: int = 6) -> Reply:
         if len(data) != reply_bytes:
             raise ProtocolError(f"MIT reply: expected {reply_bytes} bytes, got {len(data)}")
-        m = self.model
         p = data[1] << 8 | data[2]
         v = data[3] << 4 | data[4] >> 4
         t = (data[4] & 0xF) << 8 | data[5]
         return Reply(
             data[0],
-            uint_to_float(p, -m.p_max, m.p_max, 16),
-            uint_to_float(v, -m.v_max, m.v_max, 12),
+            self._positions[p],
+            self._velocities[v],
             self.torques[t],
             data[6] if reply_bytes == 8 else None,
             data[7] if reply_bytes == 8 else 0,

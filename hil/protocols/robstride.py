@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 from ..config import require
 from ..errors import ProtocolError
-from .fixedpoint import TorqueField, float_to_uint, uint_to_float
+from .fixedpoint import TorqueField, code_values, float_to_uint, uint_to_float
 
 GET_ID, CONTROL, FEEDBACK, ENABLE, STOP, SET_ZERO, FAULT_FEEDBACK = 0, 1, 2, 3, 4, 6, 21
 MODE_RESET, MODE_CALIBRATION, MODE_RUN = 0, 1, 2
@@ -166,6 +166,10 @@ class Codec:
         self.field = TorqueField(model.t_max, 16, "Robstride operation control")
         self.torque_code = self.field.code
         self.torque_floor = self.field.floor
+        # a feedback frame's position, velocity and torque: every code's value (each cycle)
+        self._feedback_values = tuple(
+            code_values(-lim, lim, 16) for lim in (model.p_max, model.v_max, model.t_max)
+        )
 
     def _code(self, what: str, x: float, lo: float, hi: float) -> int:
         if not lo <= x <= hi:  # also NaN
@@ -218,20 +222,16 @@ class Codec:
     def decode_feedback(self, arb: int, data: bytes | bytearray) -> Feedback:
         if len(data) != 8:
             raise ProtocolError(f"Robstride feedback: expected 8 bytes, got {len(data)}")
-        m = self.model
         _, area2, host = split_id(arb)
-
-        def f(i: int, lim: float) -> float:
-            return uint_to_float(data[i] << 8 | data[i + 1], -lim, lim, 16)
-
+        p, v, t = self._feedback_values
         return Feedback(
             area2 & 0xFF,
             host,
             area2 >> 14 & 3,
             area2 >> 8 & 0x3F,
-            f(0, m.p_max),
-            f(2, m.v_max),
-            f(4, m.t_max),
+            p[data[0] << 8 | data[1]],
+            v[data[2] << 8 | data[3]],
+            t[data[4] << 8 | data[5]],
             (data[6] << 8 | data[7]) * 0.1,
         )
 
