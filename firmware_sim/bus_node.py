@@ -16,6 +16,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import can
@@ -33,6 +34,29 @@ class TimeMode(enum.Enum):
     LOCKSTEP = "lockstep"
 
 
+@dataclass(frozen=True)
+class NodeTiming:
+    """A twin's time base and timeouts, the same for every protocol: from ``[run]`` and
+    ``[sim]`` (:meth:`from_sim`), or by hand in tests."""
+
+    period_s: float
+    mode: TimeMode
+    silence_timeout_s: float = 1.0
+    watchdog_s: float = 0.02  # the drives' command watchdog (or CAN timeout)
+    heartbeat_period_s: float = 0.1
+
+    @classmethod
+    def from_sim(cls, ctx: DriveContext, lockstep: bool) -> NodeTiming:
+        sim = ctx.cfg.sim
+        return cls(
+            period_s=ctx.cfg.run.period_s,
+            mode=TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
+            silence_timeout_s=sim.silence_timeout_s,
+            watchdog_s=sim.watchdog_timeout_s,
+            heartbeat_period_s=sim.heartbeat_period_s,
+        )
+
+
 class BusNode(ABC):
     """Bus service and time base shared by the simulated drive nodes.
 
@@ -40,23 +64,14 @@ class BusNode(ABC):
     seconds since the node started, over which the plant is integrated.
     """
 
-    def __init__(
-        self,
-        bus: can.BusABC,
-        plant: Plant,
-        period_s: float,
-        mode: TimeMode,
-        silence_timeout_s: float,
-        watchdog_s: float = 0.02,
-        heartbeat_period_s: float = 0.1,
-    ) -> None:
+    def __init__(self, bus: can.BusABC, plant: Plant, timing: NodeTiming) -> None:
         self.bus = bus
         self.plant = plant
-        self.period_s = period_s
-        self.mode = mode
-        self.silence_timeout_s = silence_timeout_s
-        self.watchdog_s = watchdog_s
-        self.heartbeat_period_s = heartbeat_period_s
+        self.period_s = timing.period_s  # attributes of their own: read on every frame
+        self.mode = timing.mode
+        self.silence_timeout_s = timing.silence_timeout_s
+        self.watchdog_s = timing.watchdog_s
+        self.heartbeat_period_s = timing.heartbeat_period_s
         self._sim_time = 0.0
         self._wall_t0 = time.monotonic()
         self._wall_last_rx = self._wall_t0
@@ -71,18 +86,10 @@ class BusNode(ABC):
         *args: Any, **kw: Any,
     ) -> _N:  # fmt: skip
         """The twin of one drive group (``DriveProfile.sim_node``), timed by ``[run]`` and
-        ``[sim]``: a twin's constructor takes ``plant`` and these keywords; ``args`` and
-        ``kw`` are its own."""
-        sim = ctx.cfg.sim
-        timing: dict[str, Any] = {
-            "period_s": ctx.cfg.run.period_s,
-            "mode": TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
-            "watchdog_s": sim.watchdog_timeout_s,
-            "heartbeat_period_s": sim.heartbeat_period_s,
-            "silence_timeout_s": sim.silence_timeout_s,
-        }
+        ``[sim]``: a twin's constructor takes the keywords ``plant`` and ``timing`` (a
+        :class:`NodeTiming`); ``args`` and ``kw`` are its own."""
         make: Callable[..., _N] = cls  # each twin's own signature, not the base's
-        return make(bus, *args, plant=plant, **timing, **kw)
+        return make(bus, *args, plant=plant, timing=NodeTiming.from_sim(ctx, lockstep), **kw)
 
     def share_time(self, owner: BusNode) -> None:
         """Run on ``owner``'s wall-clock base: nodes sharing a plant share its time."""

@@ -132,7 +132,7 @@ from hil.protocols.cia402 import (
     restricted_can_id,
 )
 
-from .bus_node import BusNode, TimeMode
+from .bus_node import BusNode, NodeTiming, TimeMode
 from .node import NodeCounters
 from .plant import Plant
 
@@ -347,18 +347,12 @@ class Cia402SimNode(BusNode):
         cfg: Cia402Config,
         eds: Path,
         plant: Plant,
-        period_s: float,
-        mode: TimeMode,
+        timing: NodeTiming,
         rated_torque_nm: Sequence[float],
-        watchdog_s: float = 0.02,
-        heartbeat_period_s: float = 0.1,
-        silence_timeout_s: float = 1.0,
         encoder_counts_per_rev: int = 0,
         rpdo_actuation: RpdoActuation = "next_sync",
     ) -> None:
-        super().__init__(
-            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
-        )
+        super().__init__(bus, plant, timing)
         if rpdo_actuation not in ("next_sync", "on_receipt"):
             raise ValueError(f"rpdo_actuation must be next_sync or on_receipt: {rpdo_actuation!r}")
         self.cfg = cfg
@@ -373,10 +367,10 @@ class Cia402SimNode(BusNode):
         self._tau = [0.0] * plant.n
         self.network = _SimNetwork(self)
         self.drives: list[SimDrive] = []
-        hb_ms = struct.pack("<H", round(heartbeat_period_s * 1000))
+        hb_ms = struct.pack("<H", round(timing.heartbeat_period_s * 1000))
         for j, nid in enumerate(cfg.node_ids):
             od_node = LocalNode(nid, canopen.import_od(str(eds), nid))
-            d = SimDrive(j, nid, od_node, rated_torque_nm[j], watchdog_s)
+            d = SimDrive(j, nid, od_node, rated_torque_nm[j], timing.watchdog_s)
             od_node.data_store.setdefault(OD_HEARTBEAT_TIME, {})[0] = hb_ms
             od_node.add_read_callback(self._reader(d))
             od_node.add_write_callback(self._writer(d))

@@ -36,7 +36,7 @@ from hil.errors import ProtocolError
 from hil.plugins import DriveContext
 from hil.protocols.mit import MODELS, SPECIAL, Codec, Command, MitConfig, Reply
 
-from .bus_node import TimeMode
+from .bus_node import NodeTiming, TimeMode
 from .commanded import CommandedNode, impedance
 
 _ZERO_CMD = Command(0.0, 0.0, 0.0, 0.0, 0.0)
@@ -87,20 +87,8 @@ class Motor:
 
 
 class MitNode(CommandedNode):
-    def __init__(
-        self,
-        bus: can.BusABC,
-        cfg: MitConfig,
-        plant: Any,
-        watchdog_s: float,
-        period_s: float,
-        mode: TimeMode,
-        silence_timeout_s: float,
-        heartbeat_period_s: float = 0.1,  # the protocol has no heartbeat
-    ) -> None:
-        super().__init__(
-            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
-        )
+    def __init__(self, bus: can.BusABC, cfg: MitConfig, plant: Any, timing: NodeTiming) -> None:
+        super().__init__(bus, plant, timing)
         self.cfg = cfg
         self.motors = [
             Motor(n, Codec(MODELS[m]), b)

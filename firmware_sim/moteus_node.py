@@ -72,7 +72,7 @@ from hil.protocols.moteus import (
     varuint,
 )
 
-from .bus_node import BusNode, TimeMode
+from .bus_node import BusNode, NodeTiming, TimeMode
 
 _TURN = 2.0 * math.pi
 KP = 4.0  # N m / rev
@@ -151,20 +151,8 @@ class Servo:
 
 
 class MoteusNode(BusNode):
-    def __init__(
-        self,
-        bus: can.BusABC,
-        cfg: MoteusConfig,
-        plant: Any,
-        watchdog_s: float,
-        period_s: float,
-        mode: TimeMode,
-        silence_timeout_s: float,
-        heartbeat_period_s: float = 0.1,  # the protocol has no heartbeat
-    ) -> None:
-        super().__init__(
-            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
-        )
+    def __init__(self, bus: can.BusABC, cfg: MoteusConfig, plant: Any, timing: NodeTiming) -> None:
+        super().__init__(bus, plant, timing)
         self.cfg = cfg
         self.servos = [Servo(n, b) for n, b in zip(cfg.node_ids, plant.torque_bounds)]
         self.drives = self.servos  # SimNodeLike

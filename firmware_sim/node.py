@@ -31,7 +31,7 @@ from hil.protocols.default import (
     TorqueLimitAck,
 )
 
-from .bus_node import BusNode, TimeMode
+from .bus_node import BusNode, NodeTiming, TimeMode
 from .drive import COMMAND_EVENTS, Drive, Event, Setpoint
 from .plant import Plant
 
@@ -67,20 +67,14 @@ class SimNode(BusNode):
         bus: can.BusABC,
         codec: Codec,
         plant: Plant,
-        watchdog_s: float,
-        period_s: float,
-        mode: TimeMode,
-        heartbeat_period_s: float = 0.1,
-        silence_timeout_s: float = 1.0,
+        timing: NodeTiming,
         encoder_counts_per_rev: int = 0,
         actuation_delay: int = 0,
     ) -> None:
-        super().__init__(
-            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
-        )
+        super().__init__(bus, plant, timing)
         self.codec = codec
         nodes = codec.cfg.node_ids
-        self.drives = [Drive(n, t, watchdog_s) for n, t in zip(nodes, plant.torque_bounds)]
+        self.drives = [Drive(n, t, timing.watchdog_s) for n, t in zip(nodes, plant.torque_bounds)]
         self._by_node = {d.node: d for d in self.drives}
         self._joint_of = {d.node: i for i, d in enumerate(self.drives)}
         self._state_ids = [codec.state_id(n) for n in nodes]

@@ -47,7 +47,7 @@ from hil.protocols.odrive import (
     split_id,
 )
 
-from .bus_node import BusNode, TimeMode
+from .bus_node import BusNode, NodeTiming, TimeMode
 
 _TURN = 2.0 * math.pi
 
@@ -88,20 +88,8 @@ class Axis:
 
 
 class OdriveNode(BusNode):
-    def __init__(
-        self,
-        bus: can.BusABC,
-        cfg: OdriveConfig,
-        plant: Any,
-        watchdog_s: float,
-        period_s: float,
-        mode: TimeMode,
-        heartbeat_period_s: float,
-        silence_timeout_s: float,
-    ) -> None:
-        super().__init__(
-            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
-        )
+    def __init__(self, bus: can.BusABC, cfg: OdriveConfig, plant: Any, timing: NodeTiming) -> None:
+        super().__init__(bus, plant, timing)
         self.axes = [Axis(n, b) for n, b in zip(cfg.node_ids, plant.torque_bounds)]
         self.drives = self.axes
         self._joint_of = {a.node: i for i, a in enumerate(self.axes)}

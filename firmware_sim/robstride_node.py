@@ -55,7 +55,7 @@ from hil.protocols.robstride import (
     split_id,
 )
 
-from .bus_node import TimeMode
+from .bus_node import NodeTiming, TimeMode
 from .commanded import CommandedNode, impedance
 
 _ZERO_CMD = Command(0.0, 0.0, 0.0, 0.0, 0.0)
@@ -112,16 +112,10 @@ class RobstrideNode(CommandedNode):
         bus: can.BusABC,
         cfg: RobstrideConfig,
         plant: Any,
-        watchdog_s: float,
-        period_s: float,
-        mode: TimeMode,
-        silence_timeout_s: float,
-        heartbeat_period_s: float = 0.1,  # the protocol has no heartbeat
+        timing: NodeTiming,
         fault_temp_c: float = 145.0,
     ) -> None:
-        super().__init__(
-            bus, plant, period_s, mode, silence_timeout_s, watchdog_s, heartbeat_period_s
-        )
+        super().__init__(bus, plant, timing)
         self.cfg = cfg
         self.fault_temp_c = fault_temp_c
         self.motors = [

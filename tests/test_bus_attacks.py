@@ -20,7 +20,7 @@ from can_helpers import demo_config
 from fault_cases import watch_arm
 from test_drive import Host
 
-from firmware_sim.bus_node import TimeMode
+from firmware_sim.bus_node import NodeTiming, TimeMode
 from firmware_sim.node import SimNode
 from firmware_sim.plant import Arm2DofPlant
 from hil.drives.default import HilProtocolIO
@@ -340,7 +340,7 @@ def test_a_backwards_or_far_sync_does_not_integrate_the_lockstep_plant():
     plant = Arm2DofPlant(cfg.robot.plant, cfg.robot.torque_bounds)
     plant.reset([0.5, 0.2])
     bus = can.Bus(interface="virtual", channel=f"attack-{next(_CH)}")
-    node = SimNode(bus, CODEC, plant, 0.02, 0.0025, TimeMode.LOCKSTEP)
+    node = SimNode(bus, CODEC, plant, NodeTiming(0.0025, TimeMode.LOCKSTEP, watchdog_s=0.02))
     try:
         node.boot()
 

@@ -20,7 +20,7 @@ import pytest
 from can_helpers import DROPPY, ROOT, demo_config, reset_at, run_recorded
 from test_can_loop import reference
 
-from firmware_sim.bus_node import TimeMode
+from firmware_sim.bus_node import NodeTiming, TimeMode
 from firmware_sim.cia402_node import TRANSITIONS, Cia402SimNode, Cmd, decode_controlword
 from hil.config import load_section
 from hil.drives.cia402 import Cia402IO
@@ -356,8 +356,10 @@ class HandRig:
         self.plant = load_simulator().make_plant(cfg.robot)
         self.plant.reset([0.0, 0.0])
         sim_cfg = sim or cfg.cia402
-        kw = {"watchdog_s": 0.1, "heartbeat_period_s": 0.05, "silence_timeout_s": 0.3} | node_kw
-        self.node = Cia402SimNode(self.sim_bus, sim_cfg, EDS, self.plant, 0.0025, mode, rated, **kw)
+        timing = NodeTiming(
+            0.0025, mode, silence_timeout_s=0.3, watchdog_s=0.1, heartbeat_period_s=0.05
+        )
+        self.node = Cia402SimNode(self.sim_bus, sim_cfg, EDS, self.plant, timing, rated, **node_kw)
         self.thread = None
         if inline:
             self.node.attach_inline()

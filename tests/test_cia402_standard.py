@@ -17,7 +17,7 @@ import canopen
 import pytest
 from can_helpers import ROOT
 
-from firmware_sim.bus_node import TimeMode
+from firmware_sim.bus_node import NodeTiming, TimeMode
 from firmware_sim.cia402_node import Cia402SimNode
 from hil.plugins import load_simulator
 from hil.protocols.cia402 import Cia402Config, Cia402State
@@ -39,11 +39,10 @@ class Rig:
         self.sim_bus = can.Bus(interface="hil_inproc", channel=ch)
         self.plant = load_simulator().make_plant(load_run_config(CONFIG).robot)
         self.plant.reset([0.0, 0.0])
-        kw = {"watchdog_s": 0.1, "heartbeat_period_s": 0.1, "silence_timeout_s": 60.0} | node_kw
+        timing = NodeTiming(PERIOD, TimeMode.LOCKSTEP, 60.0, watchdog_s=0.1, heartbeat_period_s=0.1)
         self.node = Cia402SimNode(
-            self.sim_bus, Cia402Config(), EDS, self.plant, PERIOD, TimeMode.LOCKSTEP,
-            (50.0, 5.0), **kw,
-        )  # fmt: skip
+            self.sim_bus, Cia402Config(), EDS, self.plant, timing, (50.0, 5.0), **node_kw
+        )
         self.node.attach_inline()
         self.tap = can.Bus(interface="hil_inproc", channel=ch)  # the drives answer inline:
         self.frames: list[can.Message] = []  # what they sent is queued here when a call returns

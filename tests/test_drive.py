@@ -9,7 +9,7 @@ import can
 import pytest
 from can_helpers import demo_config
 
-from firmware_sim.bus_node import TimeMode
+from firmware_sim.bus_node import NodeTiming, TimeMode
 from firmware_sim.drive import TRANSITIONS, Drive, Event, Setpoint
 from firmware_sim.node import SimNode
 from firmware_sim.plant import Arm2DofPlant
@@ -81,16 +81,8 @@ class Host:
         self.plant = Arm2DofPlant(cfg.robot.plant, cfg.robot.torque_bounds)
         self.sim_bus = can.Bus(interface="virtual", channel=cfg.bus.channel)
         self.bus = can.Bus(interface="virtual", channel=cfg.bus.channel)
-        self.node = SimNode(
-            self.sim_bus,
-            self.codec,
-            self.plant,
-            watchdog_s,
-            0.0025,
-            mode,
-            heartbeat_period_s=0.05,
-            silence_timeout_s=silence_s,
-        )
+        timing = NodeTiming(0.0025, mode, silence_s, watchdog_s, heartbeat_period_s=0.05)
+        self.node = SimNode(self.sim_bus, self.codec, self.plant, timing)
         self.thread = self.node.start_thread()
         self.heard: list = []
 

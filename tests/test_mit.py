@@ -20,7 +20,7 @@ from can_helpers import ROOT, inject_at, rig_config, run_recorded, until, wire_r
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.bus_node import TimeMode
+from firmware_sim.bus_node import NodeTiming, TimeMode
 from firmware_sim.mit_node import MitNode
 from hil.budget import FrameSpec, cycle_time_s, frame_time_s
 from hil.config import load_section
@@ -315,7 +315,8 @@ def rig():
     other = can.Bus(interface="virtual", channel=ch)
     plant = load_simulator().make_plant(cfg.robot)
     plant.reset([0.0, 0.0])
-    node = MitNode(sim_bus, cfg.mit, plant, 0.2, cfg.run.period_s, TimeMode.REALTIME, 1.0)
+    timing = NodeTiming(cfg.run.period_s, TimeMode.REALTIME, 1.0, 0.2)
+    node = MitNode(sim_bus, cfg.mit, plant, timing)
     thread = node.start_thread()
     io = MitIO(host_bus, cfg.mit)
     yield io, node, other

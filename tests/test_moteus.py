@@ -16,7 +16,7 @@ from can_helpers import ROOT, inject_at, rig_config, run_recorded, until, wire_r
 from hypothesis import given
 from hypothesis import strategies as st
 
-from firmware_sim.bus_node import TimeMode
+from firmware_sim.bus_node import NodeTiming, TimeMode
 from firmware_sim.moteus_node import MoteusNode
 from hil.drives.moteus import MoteusIO
 from hil.errors import ConfigError, ProtocolError, StartupError
@@ -200,7 +200,8 @@ def rig():
     buses = [can.Bus(interface="virtual", channel=ch) for _ in range(3)]
     plant = load_simulator().make_plant(cfg.robot)
     plant.reset([0.0, 0.0])
-    node = MoteusNode(buses[1], cfg.moteus, plant, 0.1, cfg.run.period_s, TimeMode.REALTIME, 1.0)
+    timing = NodeTiming(cfg.run.period_s, TimeMode.REALTIME, 1.0, 0.1)
+    node = MoteusNode(buses[1], cfg.moteus, plant, timing)
     thread = node.start_thread()
     io = MoteusIO(buses[0], cfg.moteus, [15.0, 15.0])
     yield io, node, buses[2]

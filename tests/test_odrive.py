@@ -20,7 +20,7 @@ from can_helpers import ROOT, inject_at, rig_config, run_recorded, until, wire_r
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.bus_node import TimeMode
+from firmware_sim.bus_node import NodeTiming, TimeMode
 from firmware_sim.odrive_node import OdriveNode
 from hil.config import load_section
 from hil.drives.odrive import OdriveIO
@@ -164,7 +164,8 @@ def rig():
     buses = [can.Bus(interface="virtual", channel=ch) for _ in range(3)]
     plant = load_simulator().make_plant(cfg.robot)
     plant.reset([0.0, 0.0])
-    node = OdriveNode(buses[1], cfg.odrive, plant, 0.1, 0.0025, TimeMode.REALTIME, 0.02, 1.0)
+    timing = NodeTiming(0.0025, TimeMode.REALTIME, 1.0, 0.1, 0.02)
+    node = OdriveNode(buses[1], cfg.odrive, plant, timing)
     thread = node.start_thread()
     io = OdriveIO(buses[0], cfg.odrive)
     yield io, node, buses[2]

@@ -288,7 +288,7 @@ def test_minidrive_twin_is_as_strict_as_a_drive(ex):
     """Host and twin on a real in-process bus: what the drive must refuse, it refuses."""
     import can
 
-    from firmware_sim.bus_node import TimeMode
+    from firmware_sim.bus_node import NodeTiming, TimeMode
     from firmware_sim.plugin import PLUGIN as SIM
     from hil.config import load_robot
 
@@ -301,7 +301,9 @@ def test_minidrive_twin_is_as_strict_as_a_drive(ex):
     host_bus = can.Bus(interface="hil_inproc", channel=channel)
     sim_bus = can.Bus(interface="hil_inproc", channel=channel)
     period, watchdog = 0.0025, 0.02
-    node = md.MiniDriveNode(sim_bus, codec, plant, watchdog, period, TimeMode.LOCKSTEP, 0.1, 1.0)
+    node = md.MiniDriveNode(
+        sim_bus, codec, plant, NodeTiming(period, TimeMode.LOCKSTEP, 1.0, watchdog, 0.1)
+    )
     node.attach_inline()
     io = md.MiniDriveIO(host_bus, codec)
     try:

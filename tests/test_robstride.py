@@ -21,7 +21,7 @@ from can_helpers import ROOT, rig_config, run_recorded, until, wire_reference
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.bus_node import TimeMode
+from firmware_sim.bus_node import NodeTiming, TimeMode
 from firmware_sim.robstride_node import RobstrideNode
 from hil.budget import FrameSpec, cycle_time_s, frame_time_s
 from hil.cli import _sim_report
@@ -354,7 +354,8 @@ def rig():
     plant = load_simulator().make_plant(cfg.robot)
     plant.reset([0.0, 0.0])
     section = RobstrideConfig(node_ids=(1, 2), models=("RS04", "RS01"))
-    node = RobstrideNode(sim_bus, section, plant, 0.2, cfg.run.period_s, TimeMode.REALTIME, 1.0)
+    timing = NodeTiming(cfg.run.period_s, TimeMode.REALTIME, 1.0, 0.2)
+    node = RobstrideNode(sim_bus, section, plant, timing)
     thread = node.start_thread()
     io = RobstrideIO(host_bus, section)
     yield io, node, other
@@ -450,7 +451,8 @@ def test_a_silent_host_stops_the_lockstep_motors():
     plant = load_simulator().make_plant(cfg.robot)
     plant.reset([0.0, 0.0])
     section = RobstrideConfig(node_ids=(1, 2), models=("RS04", "RS01"))
-    node = RobstrideNode(sim_bus, section, plant, 0.25, cfg.run.period_s, TimeMode.LOCKSTEP, 0.3)
+    timing = NodeTiming(cfg.run.period_s, TimeMode.LOCKSTEP, 0.3, 0.25)
+    node = RobstrideNode(sim_bus, section, plant, timing)
     thread = node.start_thread()
     try:
         io = RobstrideIO(host_bus, section)

@@ -37,7 +37,7 @@ from typing import Any
 
 import can
 
-from firmware_sim.bus_node import BusNode, TimeMode
+from firmware_sim.bus_node import BusNode, NodeTiming, TimeMode
 from firmware_sim.drive import Drive, Event, Setpoint
 from firmware_sim.node import NodeCounters
 from hil.config import require
@@ -337,23 +337,12 @@ class MiniDriveNode(BusNode):
     machine (torque only while ENABLED, only from a set-point answering the latest SYNC,
     bounded by ``T_i``, a watchdog fed by nothing else), this protocol on the wire."""
 
-    def __init__(
-        self,
-        bus: can.BusABC,
-        codec: Codec,
-        plant: Any,
-        watchdog_s: float,
-        period_s: float,
-        mode: TimeMode,
-        status_period_s: float,
-        silence_timeout_s: float,
-    ) -> None:
-        super().__init__(bus, plant, period_s, mode, silence_timeout_s)
+    def __init__(self, bus: can.BusABC, codec: Codec, plant: Any, timing: NodeTiming) -> None:
+        super().__init__(bus, plant, timing)
         self.codec = codec
         nodes = codec.cfg.node_ids
-        self.drives = [Drive(n, t, watchdog_s) for n, t in zip(nodes, plant.torque_bounds)]
+        self.drives = [Drive(n, t, timing.watchdog_s) for n, t in zip(nodes, plant.torque_bounds)]
         self._joint_of = {d.node: i for i, d in enumerate(self.drives)}
-        self.status_period_s = status_period_s
         self.counters = NodeCounters()
         self._last_cycle: int | None = None
         self._status_due = 0.0  # node time of the next periodic STATUS ...
@@ -377,8 +366,8 @@ class MiniDriveNode(BusNode):
     def _status(self) -> None:
         # Rescheduled before sending: inline on hil_inproc, a send runs the other nodes'
         # handlers, whose frames run ours, whose timers must then find nothing due.
-        self._status_due = self.now() + self.status_period_s
-        self._status_wall = time.monotonic() + self.status_period_s
+        self._status_due = self.now() + self.heartbeat_period_s
+        self._status_wall = time.monotonic() + self.heartbeat_period_s
         self._counter = (self._counter + 1) & 0xFF
         for d in self.drives:
             data = self.codec.encode_status(Status(d.node, d.state, int(d.fault), self._counter))
@@ -481,7 +470,7 @@ class MiniDriveNode(BusNode):
             self._status()
 
     def poll_s(self) -> float:
-        return min(0.05, self.status_period_s / 2, self.drives[0].watchdog_s / 4)
+        return min(0.05, self.heartbeat_period_s / 2, self.drives[0].watchdog_s / 4)
 
 
 # --------------------------------------------------------------------------- the plug-in
@@ -492,18 +481,9 @@ def make_io(ctx: DriveContext, bus: can.BusABC) -> MiniDriveIO:
 
 
 def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) -> MiniDriveNode:
-    """The simulated drives of one group (``DriveProfile.sim_node``), timed by ``[sim]``."""
-    sim = ctx.cfg.sim
-    return MiniDriveNode(
-        bus,
-        Codec(ctx.section),
-        plant,
-        watchdog_s=sim.watchdog_timeout_s,
-        period_s=ctx.cfg.run.period_s,
-        mode=TimeMode.LOCKSTEP if lockstep else TimeMode.REALTIME,
-        status_period_s=sim.heartbeat_period_s,
-        silence_timeout_s=sim.silence_timeout_s,
-    )
+    """The simulated drives of one group (``DriveProfile.sim_node``), timed by ``[run]`` and
+    ``[sim]``."""
+    return MiniDriveNode.from_sim(ctx, bus, plant, lockstep, Codec(ctx.section))
 
 
 PROFILE = DriveProfile(
