@@ -47,14 +47,18 @@ from ..protocols.mit import (
 )
 from ..protocols.state import DriveState
 from .base import check_motor_torque
-from .polled import PolledIO
+from .polled import RequestIO
 
 _CMD, _ENTER, _EXIT, _ZERO = range(4)
 _KIND = {ENTER_MOTOR_MODE: _ENTER, EXIT_MOTOR_MODE: _EXIT, SET_ZERO: _ZERO}
 
 
-class MitIO(PolledIO):
+class MitIO(RequestIO[bytes]):
     """Host side of one group of MIT motors (see the module docstring for the cycle)."""
+
+    _unit, _reply_name, _enabled_mode, _fault_word = "motor", "MIT reply", "motor mode", "an error"
+    _rest_frame = _reset_frame = EXIT_MOTOR_MODE  # the protocol has no fault reset
+    _enable_frame = ENTER_MOTOR_MODE
 
     def __init__(self, bus: can.BusABC, cfg: MitConfig, joints: Sequence[int] | None = None):
         super().__init__(bus, len(cfg.node_ids), joints)
@@ -182,46 +186,14 @@ class MitIO(PolledIO):
         self.take_position(j, r.p)
 
     # ---------------------------------------------------------------- start-up and modes
-    def _states(self) -> str:
-        return ", ".join(
-            f"{self.label(i)} (motor {n}): {s.name if self.heard[i] else 'silent'}"
-            for i, (n, s) in enumerate(zip(self.nodes, self.drive_state))
+    def _state_text(self, j: int) -> str:
+        return self.drive_state[j].name
+
+    def _hint(self) -> str:
+        return (
+            f"is each motor powered, on this bus at the bitrate, with this CAN id, answering "
+            f"on master id {self.cfg.master_id}?"
         )
-
-    def _answered_all(self) -> bool:
-        return not any(self._pending)
-
-    def _exchange(self, data: bytes, timeout_s: float) -> bool:
-        self._all(data)
-        return self.wait_until(self._answered_all, timeout_s)
-
-    def startup(self, timeout_s: float, enable: bool) -> None:
-        """Rest mode first (exit motor mode, answered like any frame): every motor heard
-        and its position read without any torque."""
-        if not self._exchange(EXIT_MOTOR_MODE, timeout_s):
-            raise StartupError(
-                f"no MIT reply within {timeout_s:g} s: {self._states()}; is each motor "
-                f"powered, on this bus at the bitrate, with this CAN id, answering on "
-                f"master id {self.cfg.master_id}?"
-            )
-        if self.drive_fault is not None:
-            raise StartupError(f"motors not ready: {self.drive_fault.text}")
-        if enable:
-            self.enable(timeout_s)
-
-    def enable(self, timeout_s: float) -> None:
-        self.require_enabled(self._exchange(ENTER_MOTOR_MODE, timeout_s), "motor mode")
-
-    def disable(self, timeout_s: float) -> None:
-        self._exchange(EXIT_MOTOR_MODE, timeout_s)
-
-    def reset(self, timeout_s: float) -> None:
-        """The protocol has no fault reset: exit motor mode and forget the host's fault;
-        a motor whose error persists reports it again."""
-        self.clear_fault()
-        self._exchange(EXIT_MOTOR_MODE, timeout_s)
-        if self.drive_fault is not None:
-            raise StartupError(f"motors still report an error: {self.drive_fault.text}")
 
     def set_zero(self, timeout_s: float) -> bool:
         """The present positions become zero (``FF…FE``; only while disabled)."""

@@ -31,7 +31,7 @@ from collections.abc import Sequence
 import can
 
 from ..budget import FrameSpec
-from ..errors import ConfigError, ProtocolError, StartupError
+from ..errors import ConfigError, ProtocolError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.moteus import (
     FAULTS,
@@ -47,7 +47,7 @@ from ..protocols.moteus import (
 )
 from ..protocols.state import DriveState
 from .base import DriveFault
-from .polled import PolledIO
+from .polled import RequestIO
 
 _TURN = 2.0 * math.pi
 _STATE: dict[int, DriveState] = {
@@ -69,8 +69,12 @@ def fault_text(mode: int, code: int) -> str:
     return f"mode {mode}"
 
 
-class MoteusIO(PolledIO):
+class MoteusIO(RequestIO[bytes]):
     """Host side of one group of moteus servos (see the module docstring for the cycle)."""
+
+    _unit, _reply_name, _enabled_mode = "servo", "moteus reply", "position mode"
+    _rest_frame = _reset_frame = encode_stop()  # with the query; clears a fault whose cause went
+    _query = encode_query()
 
     def __init__(
         self,
@@ -91,7 +95,7 @@ class MoteusIO(PolledIO):
         self.temp_c: list[float] | None = [math.nan] * n
         self.mode = [-1] * n  # the latest reply's mode register
         self.fault_code = [0] * n
-        self._pending = [0] * n  # our frames to each servo not yet answered
+        self._pending: list[int] = [0] * n  # our frames to each servo not yet answered
         self._answered: list[Reply | None] = [None] * n
         self._msgs = []
         for node in self.nodes:
@@ -102,8 +106,6 @@ class MoteusIO(PolledIO):
                     bitrate_switch=cfg.bitrate_switch,
                 )
             )  # fmt: skip
-        self._query = encode_query()
-        self._stop = encode_stop()
         self.counters.extra["unsolicited_replies"] = 0
         self.counters.extra["lost_replies"] = 0
 
@@ -189,55 +191,21 @@ class MoteusIO(PolledIO):
         self.take_position(j, r.position * _TURN)
 
     # ---------------------------------------------------------------- start-up and modes
-    def _states(self) -> str:
-        return ", ".join(
-            f"{self.label(i)} (servo {n}): "
-            + (fault_text(self.mode[i], self.fault_code[i]) if self.heard[i] else "silent")
-            for i, n in enumerate(self.nodes)
-        )
+    def _state_text(self, j: int) -> str:
+        return fault_text(self.mode[j], self.fault_code[j])
 
-    def _exchange(self, data: bytes, timeout_s: float) -> bool:
-        self._all(data)
-        return self.wait_until(lambda: not any(self._pending), timeout_s)
+    def _hint(self) -> str:
+        return "is each servo powered, on this CAN-FD bus at the bitrates, with this id?"
 
-    def startup(self, timeout_s: float, enable: bool) -> None:
-        """Stop mode first, with the query: every servo heard and its position read
-        without torque (stop also clears a fault whose cause is gone)."""
-        if not self._exchange(self._stop, timeout_s):
-            raise StartupError(
-                f"no moteus reply within {timeout_s:g} s: {self._states()}; is each servo "
-                f"powered, on this CAN-FD bus at the bitrates, with this id?"
-            )
-        if self.drive_fault is not None:
-            raise StartupError(f"servos not ready: {self.drive_fault.text}")
-        if enable:
-            self.enable(timeout_s)
-
-    def enable(self, timeout_s: float) -> None:
+    def _enter(self, timeout_s: float) -> bool:
         """Position mode with zero torque, then a query: a reply reports the mode before
         its frame's command took effect. A servo in fault stays there (refused)."""
         self.frames_sent()
         for j in range(self.n):
             self._frame(j, encode_position(0.0, self.max_torque[j]))
-        ok = self.wait_until(lambda: not any(self._pending), timeout_s)
-        ok = ok and self._exchange(self._query, timeout_s)
-        if (
-            not ok
-            or self.drive_fault is not None
-            or any(s is not DriveState.ENABLED for s in self.drive_state)
-        ):
-            why = self.drive_fault.text if self.drive_fault else self._states()
-            raise StartupError(f"servos did not enter position mode: {why}")
-
-    def disable(self, timeout_s: float) -> None:
-        self._exchange(self._stop, timeout_s)
-
-    def reset(self, timeout_s: float) -> None:
-        """Stop mode clears the servo's fault; one whose cause stands reports it again."""
-        self.clear_fault()
-        self._exchange(self._stop, timeout_s)
-        if self.drive_fault is not None:
-            raise StartupError(f"servos still report a fault: {self.drive_fault.text}")
+        return self.wait_until(self._answered_all, timeout_s) and self._exchange(
+            self._query, timeout_s
+        )
 
 
 # --------------------------------------------------------------------------- the plug-in

@@ -49,6 +49,8 @@ _TURN = 2.0 * math.pi
 
 
 class OdriveIO(PolledIO):
+    _unit = "axis"
+
     def __init__(
         self, bus: can.BusABC, cfg: OdriveConfig, joints: Sequence[int] | None = None
     ) -> None:
@@ -161,17 +163,9 @@ class OdriveIO(PolledIO):
             self.report_drive_state(j, node, state, hb.error)
 
     # ---------------------------------------------------------------- start-up and states
-    def _states(self) -> str:
-        return ", ".join(
-            f"{self.label(i)} (axis {n}): "
-            + (
-                f"{self.axis_state[i].name}"
-                + (f", error {errors_text(self.axis_error[i])}" if self.axis_error[i] else "")
-                if self.heard[i]
-                else "silent"
-            )
-            for i, n in enumerate(self.nodes)
-        )
+    def _state_text(self, j: int) -> str:
+        error = self.axis_error[j]
+        return self.axis_state[j].name + (f", error {errors_text(error)}" if error else "")
 
     def startup(self, timeout_s: float, enable: bool) -> None:
         if not self.wait_until(lambda: all(self.heard), timeout_s):

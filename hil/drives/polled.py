@@ -6,12 +6,16 @@ sent at cycle k bring the positions of cycle k + 1: a reading that arrives betwe
 ``send_torques`` and the next ``begin_cycle`` is kept for that cycle, one that arrives
 during ``collect`` counts at once. A cycle in which nothing went out (a dry run) asks
 for fresh readings with the profile's :meth:`PolledIO.poll`.
+
+Request/response drives (:class:`RequestIO`: MIT, Robstride, moteus) also share their
+start-up: every mode change is one frame to each drive, done once each has answered.
 """
 
 from __future__ import annotations
 
 from abc import abstractmethod
 from collections.abc import Sequence
+from typing import Generic, TypeVar
 
 import can
 
@@ -19,8 +23,13 @@ from ..errors import StartupError
 from ..protocols.state import DriveState
 from .base import JointIO
 
+_F = TypeVar("_F")
+
 
 class PolledIO(JointIO):
+    nodes: Sequence[int]  # each joint's drive, by its node id
+    _unit = "drive"  # what start-up errors call a drive: motor, servo, axis
+
     def __init__(self, bus: can.BusABC, n: int, joints: Sequence[int] | None = None) -> None:
         super().__init__(bus, n, joints)
         self._arrived = [False] * n  # a reading since the last frames, not yet a cycle's
@@ -33,18 +42,16 @@ class PolledIO(JointIO):
         """Ask every drive for a reading without changing what it does."""
 
     @abstractmethod
+    def _state_text(self, j: int) -> str:
+        """Drive ``j``'s state, once heard, as start-up errors name it."""
+
     def _states(self) -> str:
         """Each drive's state as start-up errors name it."""
-
-    def require_enabled(self, answered: bool, what: str) -> None:
-        """After an enable exchange: every drive answered, ENABLED, none in fault."""
-        if (
-            not answered
-            or self.drive_fault is not None
-            or any(s is not DriveState.ENABLED for s in self.drive_state)
-        ):
-            why = self.drive_fault.text if self.drive_fault else self._states()
-            raise StartupError(f"motors did not enter {what}: {why}")
+        return ", ".join(
+            f"{self.label(i)} ({self._unit} {n}): "
+            + (self._state_text(i) if self.heard[i] else "silent")
+            for i, n in enumerate(self.nodes)
+        )
 
     def frames_sent(self) -> None:
         """This cycle's frames are going out: readings from here on are the next cycle's."""
@@ -76,3 +83,72 @@ class PolledIO(JointIO):
                 n_fresh += 1
         self._n_fresh = n_fresh
         self._collecting = True
+
+
+class RequestIO(PolledIO, Generic[_F]):
+    """A drive that answers each frame of ours: start-up, enable, disable and reset send
+    the profile's frame (of type ``_F``) to every drive and wait for all the answers.
+
+    The profile names its frames and the words of its errors in the class attributes
+    below, and sends a frame to every drive in :meth:`_all`.
+    """
+
+    _rest_frame: _F  # no torque, answered like any frame: start-up's first, disable's
+    _enable_frame: _F  # into the mode that obeys commands
+    _reset_frame: _F  # out of a fault (where the protocol can), without torque
+    _reply_name: str  # what start-up waits for: "MIT reply"
+    _enabled_mode: str  # the mode the enable frame asks for: "motor mode"
+    _fault_word = "a fault"  # what a drive that stays faulted after a reset reports
+    _pending: Sequence[object]  # per drive, our frames it has not answered (falsy: none)
+
+    @abstractmethod
+    def _all(self, frame: _F) -> None:
+        """``frame`` to every drive (this cycle's frames: :meth:`frames_sent`)."""
+
+    @abstractmethod
+    def _hint(self) -> str:
+        """What to check when no drive answers at start-up."""
+
+    def _answered_all(self) -> bool:
+        return not any(self._pending)
+
+    def _exchange(self, frame: _F, timeout_s: float) -> bool:
+        self._all(frame)
+        return self.wait_until(self._answered_all, timeout_s)
+
+    def _enter(self, timeout_s: float) -> bool:
+        """The enable exchange; whether every drive answered."""
+        return self._exchange(self._enable_frame, timeout_s)
+
+    def startup(self, timeout_s: float, enable: bool) -> None:
+        """The rest frame first: every drive heard and its position read without any
+        torque, none in fault."""
+        if not self._exchange(self._rest_frame, timeout_s):
+            raise StartupError(
+                f"no {self._reply_name} within {timeout_s:g} s: {self._states()}; {self._hint()}"
+            )
+        if self.drive_fault is not None:
+            raise StartupError(f"{self._unit}s not ready: {self.drive_fault.text}")
+        if enable:
+            self.enable(timeout_s)
+
+    def enable(self, timeout_s: float) -> None:
+        """Every drive answered, ENABLED, none in fault; otherwise refused."""
+        if (
+            not self._enter(timeout_s)
+            or self.drive_fault is not None
+            or any(s is not DriveState.ENABLED for s in self.drive_state)
+        ):
+            why = self.drive_fault.text if self.drive_fault else self._states()
+            raise StartupError(f"{self._unit}s did not enter {self._enabled_mode}: {why}")
+
+    def disable(self, timeout_s: float) -> None:
+        self._exchange(self._rest_frame, timeout_s)
+
+    def reset(self, timeout_s: float) -> None:
+        """The host forgets its fault; a drive whose fault persists reports it again."""
+        self.clear_fault()
+        self._exchange(self._reset_frame, timeout_s)
+        if self.drive_fault is not None:
+            text = self.drive_fault.text
+            raise StartupError(f"{self._unit}s still report {self._fault_word}: {text}")

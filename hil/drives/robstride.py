@@ -48,13 +48,20 @@ from ..protocols.robstride import (
 )
 from ..protocols.state import DriveState
 from .base import check_motor_torque
-from .polled import PolledIO
+from .polled import RequestIO
 
 _HOST_KINDS = frozenset({CONTROL, ENABLE, STOP, SET_ZERO, 7, 17, 18})  # frames only a host sends
 
 
-class RobstrideIO(PolledIO):
-    """Host side of one group of Robstride motors (see the module docstring)."""
+class RobstrideIO(RequestIO[tuple[int, int]]):
+    """Host side of one group of Robstride motors (see the module docstring).
+
+    Its mode frames are ``(type, data byte 0)``.
+    """
+
+    _unit, _reply_name, _enabled_mode = "motor", "Robstride feedback", "run mode"
+    _rest_frame, _enable_frame = (STOP, 0), (ENABLE, 0)
+    _reset_frame = (STOP, 1)  # stop with the fault-clear byte
 
     def __init__(
         self, bus: can.BusABC, cfg: RobstrideConfig, joints: Sequence[int] | None = None
@@ -69,7 +76,7 @@ class RobstrideIO(PolledIO):
         self.tau_meas = self._tau = [0.0] * n
         self.temp_c = self._temp = [float("nan")] * n
         self.mode = [-1] * n
-        self._pending = [0] * n  # our frames not yet answered, per motor
+        self._pending: list[int] = [0] * n  # our frames not yet answered, per motor
         self._answered: list[Feedback | None] = [None] * n
         self._held = [c.encode_torque(node, 0.0) for c, node in zip(self.codecs, self.nodes)]
         self._msgs = [can.Message(is_extended_id=True, dlc=8) for _ in self.nodes]
@@ -87,7 +94,8 @@ class RobstrideIO(PolledIO):
         self._answered[j] = None
         self.send(m)
 
-    def _all(self, kind: int, byte0: int = 0) -> None:
+    def _all(self, frame: tuple[int, int]) -> None:
+        kind, byte0 = frame
         self.frames_sent()
         for j, node in enumerate(self.nodes):
             self._frame(j, mode_frame(kind, self.cfg.host_id, node, byte0), False)
@@ -181,49 +189,20 @@ class RobstrideIO(PolledIO):
         self.take_position(j, fb.p)
 
     # ---------------------------------------------------------------- start-up and modes
-    def _states(self) -> str:
-        return ", ".join(
-            f"{self.label(i)} (motor {n}): "
-            + (f"{MODES.get(self.mode[i], self.mode[i])} mode" if self.heard[i] else "silent")
-            for i, n in enumerate(self.nodes)
+    def _state_text(self, j: int) -> str:
+        return f"{MODES.get(self.mode[j], self.mode[j])} mode"
+
+    def _hint(self) -> str:
+        return (
+            f"is each motor powered, on this bus at 1 Mbit/s, with this id, in the private "
+            f"protocol, answering host id {self.cfg.host_id}?"
         )
-
-    def _exchange(self, kind: int, timeout_s: float, byte0: int = 0) -> bool:
-        self._all(kind, byte0)
-        return self.wait_until(lambda: not any(self._pending), timeout_s)
-
-    def startup(self, timeout_s: float, enable: bool) -> None:
-        """A stop frame first: every motor heard, its mode, faults and position read
-        without any torque."""
-        if not self._exchange(STOP, timeout_s):
-            raise StartupError(
-                f"no Robstride feedback within {timeout_s:g} s: {self._states()}; is each "
-                f"motor powered, on this bus at 1 Mbit/s, with this id, in the private "
-                f"protocol, answering host id {self.cfg.host_id}?"
-            )
-        if self.drive_fault is not None:
-            raise StartupError(f"motors not ready: {self.drive_fault.text}")
-        if enable:
-            self.enable(timeout_s)
-
-    def enable(self, timeout_s: float) -> None:
-        self.require_enabled(self._exchange(ENABLE, timeout_s), "run mode")
-
-    def disable(self, timeout_s: float) -> None:
-        self._exchange(STOP, timeout_s)
-
-    def reset(self, timeout_s: float) -> None:
-        """Stop with the fault-clear byte; a motor whose fault persists reports it again."""
-        self.clear_fault()
-        self._exchange(STOP, timeout_s, byte0=1)
-        if self.drive_fault is not None:
-            raise StartupError(f"motors still report a fault: {self.drive_fault.text}")
 
     def set_zero(self, timeout_s: float) -> bool:
         """The present positions become the mechanical zero (type 6; only while stopped)."""
         if any(s is DriveState.ENABLED for s in self.drive_state):
             raise StartupError("set zero refused: motors are in run mode")
-        return self._exchange(SET_ZERO, timeout_s, byte0=1)
+        return self._exchange((SET_ZERO, 1), timeout_s)
 
 
 # --------------------------------------------------------------------------- the plug-in
