@@ -1,9 +1,14 @@
-"""Shared helpers of the CAN-stack tests: configs, a wire tap, ring-to-array conversion."""
+"""Shared helpers of the CAN-stack tests: configs, a wire tap, ring-to-array conversion,
+a host and its twin by hand, runs against the CAN-free closed loop."""
 
 from __future__ import annotations
 
+import itertools
+import math
 import threading
 import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -148,8 +153,6 @@ def inject_at(box: dict[str, Any], arb: int, count: int, inject: Any) -> Any:
 def wire_reference(cfg: RunConfig, steps: int, pos: Any, torque: Any, delay: int = 1) -> Any:
     """The CAN-free closed loop of ``cfg``'s controller and arm with a wire's quantizers
     (``closed_loop`` calls them joint 0, 1, 0, 1, ...) and ``delay`` periods of delay."""
-    import math
-
     from hil.controllers import make_controller
     from hil.experiment import closed_loop
     from hil.model import make_model
@@ -166,3 +169,78 @@ def wire_reference(cfg: RunConfig, steps: int, pos: Any, torque: Any, delay: int
         torque_quantizer=torque,
         actuation_delay=delay,
     )
+
+
+def by_joint(f: Callable[[int, float], float], n: int = 2) -> Callable[[float], float]:
+    """A quantizer ``f(joint, value)`` as :func:`wire_reference` calls one: joint 0, 1, ...,
+    n - 1, 0, ... in turn."""
+    joints = itertools.cycle(range(n))
+    return lambda v: f(next(joints), v)
+
+
+def toward_zero(table: Any, t: float, mid: int) -> float:
+    """The value of ``table`` (every code's value, ascending) nearest ``t`` toward zero; the
+    smallest magnitude of ``t``'s sign (code ``mid``, or ``mid - 1`` below zero) when none
+    is within ``t``: what a field with no zero code sends for ``t``."""
+    ok = table[(table > 0) & (table <= t)] if t >= 0 else table[(table < 0) & (table >= t)]
+    v = (ok.max() if t >= 0 else ok.min()) if ok.size else table[mid if t >= 0 else mid - 1]
+    return float(v)
+
+
+def reference_run(cfg: RunConfig, reference: Any, cycles: int) -> dict[str, np.ndarray]:
+    """Run ``cfg`` (lockstep) and check it against ``reference(cfg, cycles)``, the CAN-free
+    closed loop with its wire: every cycle fresh, no fault, the same positions and torques
+    (to rounding); the records."""
+    rep, rec = run_recorded(cfg)
+    s = rep.stats
+    assert s.cycles == cycles and s.stale_cycles == 0 and not s.fault
+    ref = reference(cfg, cycles)
+    assert np.max(np.abs(rec["q"] - ref.q)) < 1e-9
+    assert np.max(np.abs(rec["u"] - ref.u)) < 1e-6
+    return rec
+
+
+def run_figures(capsys: Any, name: str, cfg: RunConfig, rec: dict[str, np.ndarray]) -> Any:
+    """Print and return the regulation's figures of a recorded lockstep run: its settle
+    time into a 1° band (None: never) and the largest |u| per joint."""
+    from hil.trajectory import settle_time
+
+    t = rec["cycle"] * cfg.run.period_s
+    settle = settle_time(t, rec["q_d"] - rec["q"], math.radians(1.0))
+    umax = np.max(np.abs(rec["u"]), axis=0)
+    seconds = cfg.run.duration_s
+    with capsys.disabled():
+        print(f"\n  {name} profile, lockstep {seconds:g} s: settle {settle} s, max |u| {umax} N m")
+    return settle, umax
+
+
+@contextmanager
+def host_and_twin(
+    cfg: RunConfig, twin: Callable[[can.BusABC, Any], Any], host: Callable[[can.BusABC], Any]
+) -> Iterator[tuple[Any, Any, can.BusABC]]:
+    """``(io, node, other)``: a host's ``io = host(bus)`` and its twin ``node = twin(bus,
+    plant=plant)`` (as :meth:`BusNode.from_sim` builds one) serving from its own thread, on
+    ``cfg``'s private virtual channel, with a third bus ``other`` for someone else's
+    frames; the plant is ``cfg``'s arm at rest at zero."""
+    from hil.plugins import load_simulator
+
+    ch = cfg.bus.channel
+    buses = [can.Bus(interface="virtual", channel=ch) for _ in range(3)]
+    plant = load_simulator().make_plant(cfg.robot)
+    plant.reset([0.0, 0.0])
+    node = twin(buses[1], plant=plant)
+    thread = node.start_thread()
+    try:
+        yield host(buses[0]), node, buses[2]
+    finally:
+        node.stop()
+        thread.join(2)
+        for b in buses:
+            b.shutdown()
+
+
+def hand_cycle(io: Any, tau: Sequence[float], k: int) -> None:
+    """One host cycle by hand: cycle ``k``'s positions collected, then its torques sent."""
+    io.begin_cycle(k)
+    assert io.collect(k, 0.5)
+    io.send_torques(tau, k)

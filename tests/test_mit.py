@@ -8,15 +8,28 @@ the run from the CAN-free closed loop (:func:`hil.experiment.closed_loop`).
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 import shutil
 import time
+from functools import partial
 
 import can
 import numpy as np
 import pytest
-from can_helpers import ROOT, inject_at, rig_config, run_recorded, until, wire_reference
+from can_helpers import (
+    ROOT,
+    by_joint,
+    hand_cycle,
+    host_and_twin,
+    inject_at,
+    reference_run,
+    rig_config,
+    run_figures,
+    run_recorded,
+    toward_zero,
+    until,
+    wire_reference,
+)
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
@@ -27,7 +40,7 @@ from hil.config import load_section
 from hil.drives import mit as mit_profile
 from hil.drives.mit import MitIO
 from hil.errors import ConfigError, ProtocolError, StartupError
-from hil.plugins import DriveContext, load_simulator
+from hil.plugins import DriveContext
 from hil.protocols.mit import (
     ENTER_MOTOR_MODE,
     EXIT_MOTOR_MODE,
@@ -41,7 +54,6 @@ from hil.protocols.mit import (
 from hil.protocols.state import DriveState
 from hil.runconfig import load_run_config
 from hil.safety import FaultReason
-from hil.trajectory import settle_time
 
 CONFIG = ROOT / "config/sim_mit.toml"
 F = np.float32
@@ -238,13 +250,9 @@ def mit_reference(cfg, steps):
         return float(F(code) * F(25) / F(65535) + F(-12.5)) / ratios[j]
 
     def torque(j: int, u: float) -> float:
-        t, tab = u / ratios[j], tables[j]
-        ok = tab[(tab > 0) & (tab <= t)] if t >= 0 else tab[(tab < 0) & (tab >= t)]
-        v = (ok.max() if t >= 0 else ok.min()) if ok.size else tab[2048 if t >= 0 else 2047]
-        return float(v) * ratios[j]
+        return toward_zero(tables[j], u / ratios[j], 2048) * ratios[j]
 
-    pj, tj = itertools.cycle(range(2)), itertools.cycle(range(2))
-    return wire_reference(cfg, steps, lambda v: pos(next(pj), v), lambda v: torque(next(tj), v))
+    return wire_reference(cfg, steps, by_joint(pos), by_joint(torque))
 
 
 def test_lockstep_run_is_the_closed_loop_one_period_late_and_the_paper_figures(capsys):
@@ -252,26 +260,15 @@ def test_lockstep_run_is_the_closed_loop_one_period_late_and_the_paper_figures(c
     the closed loop with the wire's quantizers and one period of delay; beside the default
     (SYNC) profile's run, settle time and max |u|."""
     cfg = mit_config(run={"duration_s": 10.0})
-    rep, rec = run_recorded(cfg)
-    s = rep.stats
-    assert s.cycles == 4000 and s.stale_cycles == 0 and not s.fault
-    ref = mit_reference(cfg, 4000)
-    assert np.max(np.abs(rec["q"] - ref.q)) < 1e-9
-    assert np.max(np.abs(rec["u"] - ref.u)) < 1e-6
+    rec = reference_run(cfg, mit_reference, 4000)
     from can_helpers import demo_config
 
-    _, drec = run_recorded(demo_config(run={"duration_s": 10.0}))
-    band = math.radians(1.0)
-    t = rec["cycle"] * cfg.run.period_s
-    figs = {}
-    for name, r in (("MIT", rec), ("default", drec)):
-        figs[name] = (settle_time(t, r["q_d"] - r["q"], band), np.max(np.abs(r["u"]), axis=0))
-    with capsys.disabled():
-        for name, (st_, mu) in figs.items():
-            print(f"\n  {name:>7} profile, lockstep 10 s: settle {st_} s, max |u| {mu} N m", end="")
-        print()
-    assert figs["MIT"][0] is not None
-    assert np.all(figs["MIT"][1] <= np.asarray(cfg.safety.tau_max))
+    dcfg = demo_config(run={"duration_s": 10.0})
+    _, drec = run_recorded(dcfg)
+    settle, umax = run_figures(capsys, "    MIT", cfg, rec)
+    run_figures(capsys, "default", dcfg, drec)
+    assert settle is not None
+    assert np.all(umax <= np.asarray(cfg.safety.tau_max))
 
 
 def test_dry_run_polls_the_motors_in_rest_mode_and_sends_no_torque():
@@ -309,27 +306,10 @@ def rig():
     """A MitIO and a MitNode (real time, its own thread) on a private virtual channel;
     the plant is the bare arm (no transmission): motor units are joint units."""
     cfg = mit_config(sim={"watchdog_timeout_s": 0.2})
-    ch = cfg.bus.channel
-    host_bus = can.Bus(interface="virtual", channel=ch)
-    sim_bus = can.Bus(interface="virtual", channel=ch)
-    other = can.Bus(interface="virtual", channel=ch)
-    plant = load_simulator().make_plant(cfg.robot)
-    plant.reset([0.0, 0.0])
     timing = NodeTiming(cfg.run.period_s, TimeMode.REALTIME, 1.0, 0.2)
-    node = MitNode(sim_bus, cfg.mit, plant, timing)
-    thread = node.start_thread()
-    io = MitIO(host_bus, cfg.mit)
-    yield io, node, other
-    node.stop()
-    thread.join(2)
-    for b in (host_bus, sim_bus, other):
-        b.shutdown()
-
-
-def _cycle(io, tau, k):
-    io.begin_cycle(k)
-    assert io.collect(k, 0.5)
-    io.send_torques(tau, k)
+    twin = partial(MitNode, cfg=cfg.mit, timing=timing)
+    with host_and_twin(cfg, twin, partial(MitIO, cfg=cfg.mit)) as r:
+        yield r
 
 
 def test_enable_command_and_the_firmwares_can_timeout(rig):
@@ -344,13 +324,13 @@ def test_enable_command_and_the_firmwares_can_timeout(rig):
     assert node.counters.ignored_commands == 2 and node.plant.tau == [0.0, 0.0]
     io.enable(1.0)
     assert all(m.motor_mode for m in node.motors)
-    _cycle(io, [1.0, 0.5], 2)
+    hand_cycle(io, [1.0, 0.5], 2)
     assert until(lambda: node.plant.tau[1] != 0.0)
     assert node.plant.tau[0] == pytest.approx(1.0, abs=0.013)  # one 12-bit step of ±25 N m
     assert until(lambda: node.counters.timeouts == 2)  # after 200 ms of silence
     assert node.plant.tau == [0.0, 0.0]
     assert all(m.motor_mode for m in node.motors)
-    _cycle(io, [1.0, 0.5], 3)
+    hand_cycle(io, [1.0, 0.5], 3)
     assert until(lambda: node.plant.tau[1] != 0.0)
     assert node.plant.tau[1] == pytest.approx(0.5, abs=0.01)
     io.disable(1.0)
@@ -368,7 +348,7 @@ def test_hil_sims_final_report_names_each_motors_state_and_torque(rig):
     io.startup(1.0, enable=False)
     assert [d["state"] for d in json.loads(_sim_report(node))["drives"]] == ["REST"] * 2
     io.enable(1.0)
-    _cycle(io, [1.0, 0.5], 0)
+    hand_cycle(io, [1.0, 0.5], 0)
     assert until(lambda: node.plant.tau[1] != 0.0)
     report = json.loads(_sim_report(node))
     assert [d["state"] for d in report["drives"]] in (["MOTOR_MODE"] * 2, ["TIMED_OUT"] * 2)
@@ -391,7 +371,7 @@ def test_enable_is_refused_by_a_motor_in_error(rig):
 def test_bad_frames_are_not_obeyed_by_the_motor(rig):
     io, node, other = rig
     io.startup(1.0, enable=True)
-    _cycle(io, [0.5, 0.5], 0)
+    hand_cycle(io, [0.5, 0.5], 0)
     assert until(lambda: node.plant.tau[1] != 0.0)
     before = list(node.plant.tau)
     replies = node.counters.frames

@@ -4,15 +4,27 @@ CAN-free closed loop (:func:`hil.experiment.closed_loop`)."""
 
 from __future__ import annotations
 
-import itertools
 import math
 import struct
 import time
+from functools import partial
 
 import can
 import numpy as np
 import pytest
-from can_helpers import ROOT, inject_at, rig_config, run_recorded, until, wire_reference
+from can_helpers import (
+    ROOT,
+    by_joint,
+    hand_cycle,
+    host_and_twin,
+    inject_at,
+    reference_run,
+    rig_config,
+    run_figures,
+    run_recorded,
+    until,
+    wire_reference,
+)
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -25,7 +37,6 @@ from hil.protocols import moteus as mp
 from hil.protocols.state import DriveState
 from hil.runconfig import load_run_config
 from hil.safety import FaultReason
-from hil.trajectory import settle_time
 
 F = np.float32
 
@@ -196,25 +207,10 @@ def rig():
     """A MoteusIO and a MoteusNode (real time, its own thread) on a private virtual
     channel; the plant is the bare arm (no transmission): servo units are joint units."""
     cfg = moteus_config()
-    ch = cfg.bus.channel
-    buses = [can.Bus(interface="virtual", channel=ch) for _ in range(3)]
-    plant = load_simulator().make_plant(cfg.robot)
-    plant.reset([0.0, 0.0])
     timing = NodeTiming(cfg.run.period_s, TimeMode.REALTIME, 1.0, 0.1)
-    node = MoteusNode(buses[1], cfg.moteus, plant, timing)
-    thread = node.start_thread()
-    io = MoteusIO(buses[0], cfg.moteus, [15.0, 15.0])
-    yield io, node, buses[2]
-    node.stop()
-    thread.join(2)
-    for b in buses:
-        b.shutdown()
-
-
-def _cycle(io, tau, k):
-    io.begin_cycle(k)
-    assert io.collect(k, 0.5)
-    io.send_torques(tau, k)
+    twin = partial(MoteusNode, cfg=cfg.moteus, timing=timing)
+    with host_and_twin(cfg, twin, partial(MoteusIO, cfg=cfg.moteus, max_torque=[15.0] * 2)) as r:
+        yield r
 
 
 def _ask(other, data, dest=1, reply=True):
@@ -239,21 +235,21 @@ def test_torque_in_position_mode_and_the_watchdog_latches_timeout(rig):
     assert io.drive_state == [DriveState.DISABLED] * 2
     io.enable(1.0)
     assert io.drive_state == [DriveState.ENABLED] * 2
-    _cycle(io, [1.25, -0.5], 0)
+    hand_cycle(io, [1.25, -0.5], 0)
     assert until(lambda: node.plant.tau == [1.25, -0.5])
-    _cycle(io, [1.25, -0.5], 1)
-    _cycle(io, [1.25, -0.5], 2)  # a reply reports the servo as the frame found it
+    hand_cycle(io, [1.25, -0.5], 1)
+    hand_cycle(io, [1.25, -0.5], 2)  # a reply reports the servo as the frame found it
     assert io.tau_meas == [1.25, -0.5] and io.temp_c == [30.0, 30.0]
     assert until(lambda: node.counters.timeouts == 2)  # 100 ms without a command
     assert node.plant.tau == [0.0, 0.0]
-    _cycle(io, [1.0, 1.0], 3)  # answered (mode 11), not obeyed
+    hand_cycle(io, [1.0, 1.0], 3)  # answered (mode 11), not obeyed
     io.begin_cycle(4)
     io.collect(4, 0.5)
     assert io.drive_state == [DriveState.TIMEOUT] * 2 and node.plant.tau == [0.0, 0.0]
     assert "position timeout (mode 11" in io.drive_fault.text
     io.reset(1.0)  # stop mode: out of timeout
     io.enable(1.0)
-    _cycle(io, [0.75, 0.75], 5)
+    hand_cycle(io, [0.75, 0.75], 5)
     assert until(lambda: node.plant.tau == [0.75, 0.75])
     io.disable(1.0)
     assert until(lambda: node.plant.tau == [0.0, 0.0])
@@ -265,7 +261,7 @@ def test_the_servo_refuses_what_the_firmware_refuses(rig):
     io, node, other = rig
     node.watchdog_s = 60.0  # the frames below come slower than the loop's
     io.startup(1.0, enable=True)
-    _cycle(io, [0.5, 0.5], 0)
+    hand_cycle(io, [0.5, 0.5], 0)
     assert until(lambda: node.plant.tau[0] == 0.5)
     m = _ask(other, b"\x01\x77\x00" + b"\x01\x01\x00" + b"\x11\x55")  # write 0x077, 0x001; read
     assert m is not None and m.is_fd and len(m.data) in mp.FD_LENGTHS
@@ -343,25 +339,15 @@ def moteus_reference(cfg, steps):
         t = sign[j] * u / ratio[j]
         return sign[j] * mp.f32_toward_zero(t) * ratio[j]
 
-    pj, tj = itertools.cycle(range(2)), itertools.cycle(range(2))
-    return wire_reference(cfg, steps, lambda v: pos(next(pj), v), lambda v: torque(next(tj), v))
+    return wire_reference(cfg, steps, by_joint(pos), by_joint(torque))
 
 
 def test_lockstep_run_is_the_closed_loop_one_period_late_and_settles(capsys):
     """The paper's regulation (q_d = 45°, 45°) through moteus servos in lockstep: the
     closed loop with float32 fields and one period of delay; it settles."""
     cfg = moteus_config(run={"duration_s": 10.0})
-    rep, rec = run_recorded(cfg)
-    s = rep.stats
-    assert s.cycles == 4000 and s.stale_cycles == 0 and not s.fault
-    ref = moteus_reference(cfg, 4000)
-    assert np.max(np.abs(rec["q"] - ref.q)) < 1e-9
-    assert np.max(np.abs(rec["u"] - ref.u)) < 1e-6
-    t = rec["cycle"] * cfg.run.period_s
-    settle = settle_time(t, rec["q_d"] - rec["q"], math.radians(1.0))
-    umax = np.max(np.abs(rec["u"]), axis=0)
-    with capsys.disabled():
-        print(f"\n  moteus profile, lockstep 10 s: settle {settle} s, max |u| {umax} N m")
+    rec = reference_run(cfg, moteus_reference, 4000)
+    settle, umax = run_figures(capsys, "moteus", cfg, rec)
     assert settle is not None and np.all(umax <= np.asarray(cfg.safety.tau_max))
 
 

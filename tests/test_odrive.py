@@ -12,11 +12,23 @@ import math
 import struct
 import threading
 import time
+from functools import partial
 
 import can
 import numpy as np
 import pytest
-from can_helpers import ROOT, inject_at, rig_config, run_recorded, until, wire_reference
+from can_helpers import (
+    ROOT,
+    by_joint,
+    host_and_twin,
+    inject_at,
+    reference_run,
+    rig_config,
+    run_figures,
+    run_recorded,
+    until,
+    wire_reference,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -25,12 +37,10 @@ from firmware_sim.odrive_node import OdriveNode
 from hil.config import load_section
 from hil.drives.odrive import OdriveIO
 from hil.errors import ConfigError, ProtocolError, StartupError
-from hil.plugins import load_simulator
 from hil.protocols import odrive as od
 from hil.protocols.state import DriveState
 from hil.runconfig import load_run_config
 from hil.safety import FaultReason
-from hil.trajectory import settle_time
 
 CONFIG = ROOT / "config/sim_odrive.toml"
 _CHANNELS = itertools.count()
@@ -95,35 +105,23 @@ def odrive_reference(cfg, steps):
     torques in N m at the motor, sampled by RTR as each cycle starts (no delay)."""
     ratios = list(cfg.transmission.ratio)
     turn = 2 * math.pi
-    pj, tj = itertools.cycle(range(2)), itertools.cycle(range(2))
 
-    def pos(v: float) -> float:
-        r = ratios[next(pj)]
+    def pos(j: int, v: float) -> float:
+        r = ratios[j]
         return f32(v * r / turn) * turn / r
 
-    def torque(u: float) -> float:
-        k = 1.0 / ratios[next(tj)]
+    def torque(j: int, u: float) -> float:
+        k = 1.0 / ratios[j]
         return f32(u * k) / k
 
-    return wire_reference(cfg, steps, pos, torque, delay=0)
+    return wire_reference(cfg, steps, by_joint(pos), by_joint(torque), delay=0)
 
 
 def test_lockstep_run_is_the_closed_loop_sampled_as_each_cycle_starts(capsys):
     cfg = odrive_config(run={"duration_s": 10.0})
-    rep, rec = run_recorded(cfg)
-    s = rep.stats
-    assert s.cycles == 4000 and s.stale_cycles == 0 and not s.fault
-    ref = odrive_reference(cfg, 4000)
-    assert np.max(np.abs(rec["q"] - ref.q)) < 1e-9
-    assert np.max(np.abs(rec["u"] - ref.u)) < 1e-6
-    t = rec["cycle"] * cfg.run.period_s
-    st_ = settle_time(t, rec["q_d"] - rec["q"], math.radians(1.0))
-    with capsys.disabled():
-        print(
-            f"\n  ODrive profile, lockstep 10 s: settle {st_} s, "
-            f"max |u| {np.max(np.abs(rec['u']), axis=0)} N m"
-        )
-    assert st_ is not None
+    rec = reference_run(cfg, odrive_reference, 4000)
+    settle, _ = run_figures(capsys, "ODrive", cfg, rec)
+    assert settle is not None
 
 
 def test_dry_run_reads_the_axes_by_rtr_and_keeps_them_idle():
@@ -160,19 +158,10 @@ def rig():
     """An OdriveIO and an OdriveNode (real time, its thread) on a private virtual channel;
     the plant is the bare arm (motor units are joint units)."""
     cfg = odrive_config()
-    ch = cfg.bus.channel
-    buses = [can.Bus(interface="virtual", channel=ch) for _ in range(3)]
-    plant = load_simulator().make_plant(cfg.robot)
-    plant.reset([0.0, 0.0])
     timing = NodeTiming(0.0025, TimeMode.REALTIME, 1.0, 0.1, 0.02)
-    node = OdriveNode(buses[1], cfg.odrive, plant, timing)
-    thread = node.start_thread()
-    io = OdriveIO(buses[0], cfg.odrive)
-    yield io, node, buses[2]
-    node.stop()
-    thread.join(2)
-    for b in buses:
-        b.shutdown()
+    twin = partial(OdriveNode, cfg=cfg.odrive, timing=timing)
+    with host_and_twin(cfg, twin, partial(OdriveIO, cfg=cfg.odrive)) as r:
+        yield r
 
 
 def test_torque_only_in_closed_loop_and_the_axis_watchdog(rig):

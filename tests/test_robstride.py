@@ -13,11 +13,24 @@ import json
 import math
 import shutil
 import time
+from functools import partial
 
 import can
 import numpy as np
 import pytest
-from can_helpers import ROOT, rig_config, run_recorded, until, wire_reference
+from can_helpers import (
+    ROOT,
+    by_joint,
+    hand_cycle,
+    host_and_twin,
+    reference_run,
+    rig_config,
+    run_figures,
+    run_recorded,
+    toward_zero,
+    until,
+    wire_reference,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -29,7 +42,7 @@ from hil.config import load_section
 from hil.drives import robstride as rs_profile
 from hil.drives.robstride import RobstrideIO
 from hil.errors import ConfigError, ProtocolError, StartupError
-from hil.plugins import DriveContext, load_simulator
+from hil.plugins import DriveContext
 from hil.protocols.robstride import (
     FAULT_OVER_TEMPERATURE,
     MODE_RESET,
@@ -44,7 +57,6 @@ from hil.protocols.robstride import (
 from hil.protocols.state import DriveState
 from hil.runconfig import load_run_config
 from hil.safety import FaultReason
-from hil.trajectory import settle_time
 
 F = np.float32
 FOUR_PI = 4 * math.pi
@@ -209,30 +221,17 @@ def rs_reference(cfg, steps):
         return vendor_value(code, -FOUR_PI, FOUR_PI) / ratios[j]
 
     def torque(j: int, u: float) -> float:
-        t, tab = u / ratios[j], tables[j]
-        ok = tab[(tab > 0) & (tab <= t)] if t >= 0 else tab[(tab < 0) & (tab >= t)]
-        v = (ok.max() if t >= 0 else ok.min()) if ok.size else tab[32768 if t >= 0 else 32767]
-        return float(v) * ratios[j]
+        return toward_zero(tables[j], u / ratios[j], 32768) * ratios[j]
 
-    pj, tj = itertools.cycle(range(2)), itertools.cycle(range(2))
-    return wire_reference(cfg, steps, lambda v: pos(next(pj), v), lambda v: torque(next(tj), v))
+    return wire_reference(cfg, steps, by_joint(pos), by_joint(torque))
 
 
 def test_lockstep_run_is_the_closed_loop_one_period_late_and_the_paper_figures(capsys):
     """The paper's regulation (q_d = 45°, 45°) through the Robstride motors in lockstep
     equals the closed loop with the wire's quantizers and one period of delay; settles."""
     cfg = rs_config(run={"duration_s": 10.0})
-    rep, rec = run_recorded(cfg)
-    s = rep.stats
-    assert s.cycles == 4000 and s.stale_cycles == 0 and not s.fault
-    ref = rs_reference(cfg, 4000)
-    assert np.max(np.abs(rec["q"] - ref.q)) < 1e-9
-    assert np.max(np.abs(rec["u"] - ref.u)) < 1e-6
-    t = rec["cycle"] * cfg.run.period_s
-    settle = settle_time(t, rec["q_d"] - rec["q"], math.radians(1.0))
-    umax = np.max(np.abs(rec["u"]), axis=0)
-    with capsys.disabled():
-        print(f"\n  Robstride profile, lockstep 10 s: settle {settle} s, max |u| {umax} N m")
+    rec = reference_run(cfg, rs_reference, 4000)
+    settle, umax = run_figures(capsys, "Robstride", cfg, rec)
     assert settle is not None
     assert np.all(umax <= np.asarray(cfg.safety.tau_max))
 
@@ -346,29 +345,17 @@ def test_the_host_limit_off_lets_a_warm_motor_run():
 def rig():
     """A RobstrideIO and a RobstrideNode (real time, its own thread) on a private channel;
     the bare arm (no transmission)."""
+    with _host_and_twin(TimeMode.REALTIME, 1.0, 0.2) as r:
+        yield r
+
+
+def _host_and_twin(mode, silence_s, can_timeout_s):
+    """The two motors of the bare arm, an RS04 and an RS01, and their host."""
     cfg = rs_config()
-    ch = cfg.bus.channel
-    host_bus = can.Bus(interface="virtual", channel=ch)
-    sim_bus = can.Bus(interface="virtual", channel=ch)
-    other = can.Bus(interface="virtual", channel=ch)
-    plant = load_simulator().make_plant(cfg.robot)
-    plant.reset([0.0, 0.0])
     section = RobstrideConfig(node_ids=(1, 2), models=("RS04", "RS01"))
-    timing = NodeTiming(cfg.run.period_s, TimeMode.REALTIME, 1.0, 0.2)
-    node = RobstrideNode(sim_bus, section, plant, timing)
-    thread = node.start_thread()
-    io = RobstrideIO(host_bus, section)
-    yield io, node, other
-    node.stop()
-    thread.join(2)
-    for b in (host_bus, sim_bus, other):
-        b.shutdown()
-
-
-def _cycle(io, tau, k):
-    io.begin_cycle(k)
-    assert io.collect(k, 0.5)
-    io.send_torques(tau, k)
+    timing = NodeTiming(cfg.run.period_s, mode, silence_s, can_timeout_s)
+    twin = partial(RobstrideNode, cfg=section, timing=timing)
+    return host_and_twin(cfg, twin, partial(RobstrideIO, cfg=section))
 
 
 def test_enable_torque_and_the_can_timeout(rig):
@@ -377,12 +364,12 @@ def test_enable_torque_and_the_can_timeout(rig):
     io, node, _ = rig
     io.startup(1.0, enable=True)
     assert io.drive_state == [DriveState.ENABLED] * 2
-    _cycle(io, [5.0, 1.0], 0)
+    hand_cycle(io, [5.0, 1.0], 0)
     assert until(lambda: node.counters.commands >= 2)
     assert node.plant.tau[0] == pytest.approx(5.0, abs=2 * 120 / 65535)
     time.sleep(0.35)  # > 0.2 s timeout
     assert node.counters.timeouts == 2 and node.plant.tau == [0.0, 0.0]
-    _cycle(io, [5.0, 1.0], 1)
+    hand_cycle(io, [5.0, 1.0], 1)
     io.begin_cycle(2)
     assert io.collect(2, 0.5)
     assert io.drive_state == [DriveState.DISABLED] * 2  # the feedback says reset mode
@@ -444,20 +431,9 @@ def test_startup_names_a_silent_motor(rig):
 def test_a_silent_host_stops_the_lockstep_motors():
     """In lockstep time stands still while the host is silent: after silence_timeout_s of
     wall time without a frame the motors drop to reset mode (the host vanished)."""
-    cfg = rs_config()
-    ch = cfg.bus.channel
-    host_bus = can.Bus(interface="virtual", channel=ch)
-    sim_bus = can.Bus(interface="virtual", channel=ch)
-    plant = load_simulator().make_plant(cfg.robot)
-    plant.reset([0.0, 0.0])
-    section = RobstrideConfig(node_ids=(1, 2), models=("RS04", "RS01"))
-    timing = NodeTiming(cfg.run.period_s, TimeMode.LOCKSTEP, 0.3, 0.25)
-    node = RobstrideNode(sim_bus, section, plant, timing)
-    thread = node.start_thread()
-    try:
-        io = RobstrideIO(host_bus, section)
+    with _host_and_twin(TimeMode.LOCKSTEP, 0.3, 0.25) as (io, node, _):
         io.startup(1.0, enable=True)
-        _cycle(io, [5.0, 1.0], 0)
+        hand_cycle(io, [5.0, 1.0], 0)
         assert until(lambda: node.counters.commands == 2)
         assert all(m.mode == MODE_RUN for m in node.motors)
         assert until(lambda: node.counters.timeouts == 2, 2.0)
@@ -467,8 +443,3 @@ def test_a_silent_host_stops_the_lockstep_motors():
         assert [(d["state"], d["torque"]) for d in report["drives"]] == [("TIMED_OUT", 0.0)] * 2
         io.disable(1.0)
         assert [d["state"] for d in json.loads(_sim_report(node))["drives"]] == ["RESET"] * 2
-    finally:
-        node.stop()
-        thread.join(2)
-        host_bus.shutdown()
-        sim_bus.shutdown()
