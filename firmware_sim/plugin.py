@@ -134,9 +134,7 @@ class _Plugin:
         tr = cfg.transmissions()
         whole = len(contexts) == 1 and cfg.transmission.identity
         for k, ((profile, ctx), bus) in enumerate(zip(contexts, buses)):
-            view: Any = (
-                plant if whole else JointView(plant, ctx.joints, k == 0 or not lockstep, tr)
-            )
+            view: Any = plant if whole else JointView(plant, ctx.joints, k == 0 or not lockstep, tr)
             node: BusNode = profile.sim_factory()(ctx, bus, view, lockstep)
             if nodes:
                 node.share_time(nodes[0])

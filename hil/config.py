@@ -315,7 +315,6 @@ class RobotConfig:
         return f"robot.theta_uncertainty = {self.theta_uncertainty:g}"
 
 
-
 # --------------------------------------------------------------------------- loading
 
 

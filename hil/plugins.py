@@ -187,8 +187,7 @@ class Registry(Generic[T]):
             obj: T = eps[0].load()
         except Exception as exc:  # a broken third-party package: name it, do not crash
             raise ConfigError(
-                f"{self.what} {name!r} ({eps[0].value}) failed to load: "
-                f"{type(exc).__name__}: {exc}"
+                f"{self.what} {name!r} ({eps[0].value}) failed to load: {type(exc).__name__}: {exc}"
             ) from None
         self._loaded[name] = obj
         return obj

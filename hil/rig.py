@@ -292,9 +292,7 @@ def run(
         # thread hand-off, no GIL contention. Real time stays real time: the plant still
         # integrates over wall-clock time with each torque held from its arrival.
         bus_cfgs = [
-            dataclasses.replace(cfg.bus_of(g), interface="hil_inproc")
-            if inline
-            else cfg.bus_of(g)
+            dataclasses.replace(cfg.bus_of(g), interface="hil_inproc") if inline else cfg.bus_of(g)
             for g in cfg.groups
         ]
         frames = telemetry.can_ring if telemetry is not None else None
