@@ -418,3 +418,15 @@ def test_startup_names_a_silent_motor(rig):
     time.sleep(0.1)
     with pytest.raises(StartupError, match=r"no MIT reply .* joint 1 \(motor 1\): silent"):
         io.startup(0.2, enable=False)
+
+
+def test_set_zero_is_answered_at_rest_and_refused_in_motor_mode(rig):
+    io, node, _ = rig
+    io.startup(1.0, enable=False)
+    assert io.set_zero(1.0)  # every motor answered FF…FE
+    io.enable(1.0)
+    frames = node.counters.frames
+    with pytest.raises(StartupError, match="set zero refused: motors are in motor mode"):
+        io.set_zero(1.0)
+    time.sleep(0.05)
+    assert node.counters.frames == frames  # nothing sent

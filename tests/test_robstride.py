@@ -443,3 +443,15 @@ def test_a_silent_host_stops_the_lockstep_motors():
         assert [(d["state"], d["torque"]) for d in report["drives"]] == [("TIMED_OUT", 0.0)] * 2
         io.disable(1.0)
         assert [d["state"] for d in json.loads(_sim_report(node))["drives"]] == ["RESET"] * 2
+
+
+def test_set_zero_is_answered_when_stopped_and_refused_in_run_mode(rig):
+    io, node, _ = rig
+    io.startup(1.0, enable=False)
+    assert io.set_zero(1.0)  # every motor answered type 6
+    io.enable(1.0)
+    frames = node.counters.frames
+    with pytest.raises(StartupError, match="set zero refused: motors are in run mode"):
+        io.set_zero(1.0)
+    time.sleep(0.05)
+    assert node.counters.frames == frames  # nothing sent

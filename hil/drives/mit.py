@@ -33,7 +33,7 @@ from collections.abc import Sequence
 import can
 
 from ..budget import FrameSpec
-from ..errors import ProtocolError, StartupError
+from ..errors import ProtocolError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.mit import (
     ENTER_MOTOR_MODE,
@@ -59,6 +59,10 @@ class MitIO(RequestIO[bytes]):
     _unit, _reply_name, _enabled_mode, _fault_word = "motor", "MIT reply", "motor mode", "an error"
     _rest_frame = _reset_frame = EXIT_MOTOR_MODE  # the protocol has no fault reset
     _enable_frame = ENTER_MOTOR_MODE
+    _hint = (
+        "is each motor powered, on this bus at the bitrate, with this CAN id, answering on "
+        "master id {cfg.master_id}?"
+    )
 
     def __init__(self, bus: can.BusABC, cfg: MitConfig, joints: Sequence[int] | None = None):
         super().__init__(bus, len(cfg.node_ids), joints)
@@ -189,17 +193,9 @@ class MitIO(RequestIO[bytes]):
     def _state_text(self, j: int) -> str:
         return self.drive_state[j].name
 
-    def _hint(self) -> str:
-        return (
-            f"is each motor powered, on this bus at the bitrate, with this CAN id, answering "
-            f"on master id {self.cfg.master_id}?"
-        )
-
     def set_zero(self, timeout_s: float) -> bool:
         """The present positions become zero (``FF…FE``; only while disabled)."""
-        if any(s is DriveState.ENABLED for s in self.drive_state):
-            raise StartupError("set zero refused: motors are in motor mode")
-        return self._exchange(SET_ZERO, timeout_s)
+        return self._set_zero(SET_ZERO, timeout_s)
 
 
 # --------------------------------------------------------------------------- the plug-in

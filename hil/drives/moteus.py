@@ -75,6 +75,7 @@ class MoteusIO(RequestIO[bytes]):
     _unit, _reply_name, _enabled_mode = "servo", "moteus reply", "position mode"
     _rest_frame = _reset_frame = encode_stop()  # with the query; clears a fault whose cause went
     _query = encode_query()
+    _hint = "is each servo powered, on this CAN-FD bus at the bitrates, with this id?"
 
     def __init__(
         self,
@@ -193,9 +194,6 @@ class MoteusIO(RequestIO[bytes]):
     # ---------------------------------------------------------------- start-up and modes
     def _state_text(self, j: int) -> str:
         return fault_text(self.mode[j], self.fault_code[j])
-
-    def _hint(self) -> str:
-        return "is each servo powered, on this CAN-FD bus at the bitrates, with this id?"
 
     def _enter(self, timeout_s: float) -> bool:
         """Position mode with zero torque, then a query: a reply reports the mode before

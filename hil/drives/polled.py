@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from abc import abstractmethod
 from collections.abc import Sequence
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import can
 
@@ -99,15 +99,13 @@ class RequestIO(PolledIO, Generic[_F]):
     _reply_name: str  # what start-up waits for: "MIT reply"
     _enabled_mode: str  # the mode the enable frame asks for: "motor mode"
     _fault_word = "a fault"  # what a drive that stays faulted after a reset reports
+    _hint: str  # what to check when none answers at start-up; ``{cfg}`` is the profile's table
+    cfg: Any  # the profile's table
     _pending: Sequence[object]  # per drive, our frames it has not answered (falsy: none)
 
     @abstractmethod
     def _all(self, frame: _F) -> None:
         """``frame`` to every drive (this cycle's frames: :meth:`frames_sent`)."""
-
-    @abstractmethod
-    def _hint(self) -> str:
-        """What to check when no drive answers at start-up."""
 
     def _answered_all(self) -> bool:
         return not any(self._pending)
@@ -124,8 +122,9 @@ class RequestIO(PolledIO, Generic[_F]):
         """The rest frame first: every drive heard and its position read without any
         torque, none in fault."""
         if not self._exchange(self._rest_frame, timeout_s):
+            hint = self._hint.format(cfg=self.cfg)
             raise StartupError(
-                f"no {self._reply_name} within {timeout_s:g} s: {self._states()}; {self._hint()}"
+                f"no {self._reply_name} within {timeout_s:g} s: {self._states()}; {hint}"
             )
         if self.drive_fault is not None:
             raise StartupError(f"{self._unit}s not ready: {self.drive_fault.text}")
@@ -152,3 +151,9 @@ class RequestIO(PolledIO, Generic[_F]):
         if self.drive_fault is not None:
             text = self.drive_fault.text
             raise StartupError(f"{self._unit}s still report {self._fault_word}: {text}")
+
+    def _set_zero(self, frame: _F, timeout_s: float) -> bool:
+        """The profile's set-zero ``frame`` to every drive; refused while one is enabled."""
+        if any(s is DriveState.ENABLED for s in self.drive_state):
+            raise StartupError(f"set zero refused: {self._unit}s are in {self._enabled_mode}")
+        return self._exchange(frame, timeout_s)

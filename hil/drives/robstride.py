@@ -25,7 +25,7 @@ from dataclasses import replace
 import can
 
 from ..budget import FrameSpec
-from ..errors import ProtocolError, StartupError
+from ..errors import ProtocolError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.robstride import (
     CONTROL,
@@ -62,6 +62,10 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
     _unit, _reply_name, _enabled_mode = "motor", "Robstride feedback", "run mode"
     _rest_frame, _enable_frame = (STOP, 0), (ENABLE, 0)
     _reset_frame = (STOP, 1)  # stop with the fault-clear byte
+    _hint = (
+        "is each motor powered, on this bus at 1 Mbit/s, with this id, in the private "
+        "protocol, answering host id {cfg.host_id}?"
+    )
 
     def __init__(
         self, bus: can.BusABC, cfg: RobstrideConfig, joints: Sequence[int] | None = None
@@ -192,17 +196,9 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
     def _state_text(self, j: int) -> str:
         return f"{MODES.get(self.mode[j], self.mode[j])} mode"
 
-    def _hint(self) -> str:
-        return (
-            f"is each motor powered, on this bus at 1 Mbit/s, with this id, in the private "
-            f"protocol, answering host id {self.cfg.host_id}?"
-        )
-
     def set_zero(self, timeout_s: float) -> bool:
         """The present positions become the mechanical zero (type 6; only while stopped)."""
-        if any(s is DriveState.ENABLED for s in self.drive_state):
-            raise StartupError("set zero refused: motors are in run mode")
-        return self._exchange((SET_ZERO, 1), timeout_s)
+        return self._set_zero((SET_ZERO, 1), timeout_s)
 
 
 # --------------------------------------------------------------------------- the plug-in
