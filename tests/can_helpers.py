@@ -244,3 +244,20 @@ def hand_cycle(io: Any, tau: Sequence[float], k: int) -> None:
     io.begin_cycle(k)
     assert io.collect(k, 0.5)
     io.send_torques(tau, k)
+
+
+def check_set_zero(io: Any, node: Any, enabled_mode: str) -> None:
+    """A request/response host's ``set_zero``: answered by every motor at rest, refused
+    (nothing sent) once they are enabled, in ``enabled_mode``."""
+    import pytest
+
+    from hil.errors import StartupError
+
+    io.startup(1.0, enable=False)
+    assert io.set_zero(1.0)
+    io.enable(1.0)
+    frames = node.counters.frames
+    with pytest.raises(StartupError, match=f"set zero refused: motors are in {enabled_mode}"):
+        io.set_zero(1.0)
+    time.sleep(0.05)
+    assert node.counters.frames == frames

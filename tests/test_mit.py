@@ -19,6 +19,7 @@ import pytest
 from can_helpers import (
     ROOT,
     by_joint,
+    check_set_zero,
     hand_cycle,
     host_and_twin,
     inject_at,
@@ -421,12 +422,4 @@ def test_startup_names_a_silent_motor(rig):
 
 
 def test_set_zero_is_answered_at_rest_and_refused_in_motor_mode(rig):
-    io, node, _ = rig
-    io.startup(1.0, enable=False)
-    assert io.set_zero(1.0)  # every motor answered FF…FE
-    io.enable(1.0)
-    frames = node.counters.frames
-    with pytest.raises(StartupError, match="set zero refused: motors are in motor mode"):
-        io.set_zero(1.0)
-    time.sleep(0.05)
-    assert node.counters.frames == frames  # nothing sent
+    check_set_zero(*rig[:2], "motor mode")  # FF…FE

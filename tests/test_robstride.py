@@ -21,6 +21,7 @@ import pytest
 from can_helpers import (
     ROOT,
     by_joint,
+    check_set_zero,
     hand_cycle,
     host_and_twin,
     reference_run,
@@ -446,12 +447,4 @@ def test_a_silent_host_stops_the_lockstep_motors():
 
 
 def test_set_zero_is_answered_when_stopped_and_refused_in_run_mode(rig):
-    io, node, _ = rig
-    io.startup(1.0, enable=False)
-    assert io.set_zero(1.0)  # every motor answered type 6
-    io.enable(1.0)
-    frames = node.counters.frames
-    with pytest.raises(StartupError, match="set zero refused: motors are in run mode"):
-        io.set_zero(1.0)
-    time.sleep(0.05)
-    assert node.counters.frames == frames  # nothing sent
+    check_set_zero(*rig[:2], "run mode")  # type 6
