@@ -31,6 +31,8 @@ from typing import Any
 from .clock import MonotonicClock
 from .errors import ConfigError
 from .hostbench import (
+    FLOOR_WORK_US,
+    HOST_SETUP_S,
     MATRIX,
     HostRun,
     host_cycle_json,
@@ -38,6 +40,7 @@ from .hostbench import (
     print_host,
     run_host,
     summarize_host,
+    work_floor,
 )
 from .inproc import handler_seconds
 from .loop import percentiles
@@ -271,7 +274,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     rounds = args.rounds or max(1, math.ceil(args.duration / 10.0))
     seg_s = args.duration / rounds
     run_cyclictest = not args.no_cyclictest and shutil.which("cyclictest") is not None
+    host_s = min(seg_s, args.host_s)
     total_s = args.duration * (1 + len(modes)) + (min(args.duration, 30.0) if run_cyclictest else 0)
+    if not args.no_host:  # the host-only run, and each host-path configuration with its start
+        total_s += args.duration + rounds * (len(MATRIX) * (host_s + HOST_SETUP_S) + host_s)
     print(  # the figures come at the end; say so now rather than sit silent
         f"hil bench: measuring for about {total_s:.0f} s plus a lockstep run...",
         file=sys.stderr,
@@ -280,8 +286,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     bare_segs: list[Segment] = []
     stack_segs: dict[str, list[Segment]] = {name: [] for name in modes}
     host_only: list[HostRun] = []
+    floor = array("d")
     matrix: dict[tuple[str, int, int], list[HostRun]] = {k: [] for k in MATRIX}
-    host_s = min(seg_s, args.host_s)
     for _ in range(rounds):
         sg, floor_warnings = bare_loop(args.rate, seg_s, rt, cfg.run.spin_s)
         bare_segs.append(sg)
@@ -292,6 +298,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             host_only.append(run_host(cfg, "hil", 2, 1, args.rate, seg_s, stub=True))
             for key, runs in matrix.items():
                 runs.append(run_host(cfg, *key, args.rate, host_s, stub=True))
+            floor.extend(work_floor(args.rate, host_s, rt, cfg.run.spin_s))
     bare = summarize(bare_segs)
     stacks = {name: summarize(segs) for name, segs in stack_segs.items()}
     main = stacks.get("on") or stacks["off"]
@@ -329,6 +336,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "duration_s": args.duration,
         }
         result["limits"] = limits_rows(cfg, args.rate, table)
+        wf = percentiles(floor, len(floor))
+        result["work_floor_us"] = {"work_us": FLOOR_WORK_US, **wf}
         result["host_s"] = host_s * rounds
     ct = cyclictest(args.rate, min(args.duration, 30.0), rt) if run_cyclictest else None
     if ct is None:

@@ -436,10 +436,58 @@ def run_host(
             ring.close()
 
 
+#: About how long a host-path run takes beyond its measured seconds (start-up, warm-up,
+#: shutdown), for the bench's estimate of its own length.
+HOST_SETUP_S = 0.5
 #: The profiles of the host-path table: every shipped one.
 PROFILES = ("hil", "cia402", "mit", "odrive", "moteus", "robstride")
 #: (profile, joints, buses) of the host-path table.
 MATRIX = tuple((p, n, b) for p in PROFILES for n in (2, 6, 7) for b in (1, 2))
+
+
+#: The work floor's cycle: about as much plain Python as the default protocol's host path
+#: at 7 joints on two buses.
+FLOOR_WORK_US = 50.0
+
+
+def _work(k: int) -> float:
+    """Plain Python arithmetic, the same every call: a cycle's worth of CPU and no I/O."""
+    x = 0.0
+    for i in range(k):
+        x += i * 0.5
+    return x
+
+
+def work_floor(rate_hz: float, duration_s: float, rt: Any, spin_s: float) -> array:
+    """The same :data:`FLOOR_WORK_US` of work every slot, timed (µs), on the loop's
+    deadlines and options: how far this machine alone (preemption, interrupts, a busy
+    sibling CPU, caches other processes took) stretches a cycle of fixed work. Its p99 over
+    its p50 is the tail a host path of that length cannot beat here."""
+    k, runs = 1000, []
+    for _ in range(51):  # calibrated flat out: the median of 51 runs
+        t = time.perf_counter()
+        _work(k)
+        runs.append(time.perf_counter() - t)
+    iters = max(1, round(k * FLOOR_WORK_US * 1e-6 / sorted(runs)[25]))
+    period, n = 1.0 / rate_hz, round(duration_s * rate_hz)
+    out = array("d", bytes(8 * n))
+    perf = time.perf_counter
+
+    def body() -> None:
+        apply_thread(rt.priority, rt.cpu, "work floor")
+        clock = MonotonicClock(spin_s)
+        t0 = clock.now()
+        for slot in range(n):
+            clock.sleep_until(t0 + slot * period)
+            t = perf()
+            _work(iters)
+            out[slot] = (perf() - t) * 1e6
+
+    th = threading.Thread(target=body, name="work-floor")
+    with GcPause(rt.gc_freeze):
+        th.start()
+        th.join()
+    return out
 
 
 def cat(runs: Sequence[HostRun], name: str) -> array:
@@ -519,7 +567,13 @@ def host_cycle_json(table: dict[tuple[str, int, int], dict[str, Any]]) -> dict[s
 
 
 def print_host(result: dict[str, Any], rate_hz: float) -> None:
-    """The host-path table with both limits side by side."""
+    """The host-path table with both limits side by side, after the work floor."""
+    wf = result["work_floor_us"]
+    print(
+        f"  work floor: {wf['work_us']:g} us (flat out) of plain Python every cycle: "
+        f"p50 {wf['p50']:.1f} p99 {wf['p99']:.1f} p99.9 {wf['p999']:.1f} us (this machine's "
+        "tail for a cycle's work)"
+    )
     print(
         f"  host path per cycle (SYNC or commands out .. record; the drives' answers replayed, "
         f"less the replay), {result['host_s']:g} s each; wire time at "

@@ -66,6 +66,9 @@ def test_bench_json_has_the_promised_keys():
     assert {"missed", "bare_missed", "jitter_us"} <= set(ho)
     assert ho["bare_missed"] == out["bare_missed"] and ho["missed"] >= 0
     assert set(ho["jitter_us"]) == {"p50", "p99", "p999", "max"}
+    # The work floor: the same work every cycle, timed on the loop's deadlines.
+    wf = out["work_floor_us"]
+    assert wf["work_us"] > 0 and 0 < wf["p50"] <= wf["p99"] <= wf["p999"] <= wf["max"]
     # CPU beside wire: a row per configuration, naming the limit that binds.
     assert len(out["limits"]) == 6 * 3 * 2
     for row in out["limits"]:

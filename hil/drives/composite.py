@@ -121,7 +121,11 @@ class CompositeIO(JointIO):
 
     @property
     def send_failing(self) -> int:
-        return max([io.send_failing for io, _ in self.members])
+        worst = 0
+        for io, _ in self.members:
+            if io.send_failing > worst:
+                worst = io.send_failing
+        return worst
 
     def receive(self, timeout_s: float) -> bool:
         got = any([io.receive(timeout_s / len(self.members)) for io, _ in self.members])

@@ -33,6 +33,7 @@ class PolledIO(JointIO):
     def __init__(self, bus: can.BusABC, n: int, joints: Sequence[int] | None = None) -> None:
         super().__init__(bus, n, joints)
         self._arrived = [False] * n  # a reading since the last frames, not yet a cycle's
+        self._none_arrived = [False] * n
         self._next_q = [0.0] * n
         self._collecting = False
         self._sent = False  # frames went out since the last begin_cycle
@@ -57,8 +58,7 @@ class PolledIO(JointIO):
         """This cycle's frames are going out: readings from here on are the next cycle's."""
         self._collecting = False
         self._sent = True
-        for j in range(self.n):
-            self._arrived[j] = False
+        self._arrived[:] = self._none_arrived
 
     def take_position(self, j: int, q: float) -> None:
         if self._collecting:
