@@ -120,6 +120,7 @@ class BenchPd(Controller):
 #: Each profile's models and ids for the synthetic rig: motors whose torque field carries
 #: :data:`TAU_MAX` (an AK80-9's ±18 N m, an RS01's ±17 N m), ids from 1 (ODrive's from 0).
 _MODEL = {"mit": "AK80-9", "robstride": "RS01"}
+_ALL_ID_BITS = 0x1FFFFFFF  # a 29-bit id whole: the answer is the id's own
 #: The id bits that name what a frame asks, where the rest carries data: a Robstride
 #: operation-control id holds the torque between its type and its motor.
 _ANSWER_MASK = {"robstride": 0x1F0000FF}
@@ -197,7 +198,7 @@ class ReplayStub:
     path still excludes it, and the bench reports it as the drives' share.
     """
 
-    def __init__(self, bus: Any, patch: Any, mask: int = 0x1FFFFFFF) -> None:
+    def __init__(self, bus: Any, patch: Any, mask: int = _ALL_ID_BITS) -> None:
         self.bus = bus
         self.patch = patch
         self.mask = mask  # the bits of a frame's id that say which answer it draws
@@ -354,7 +355,7 @@ def run_host(
         io.enable(cfg.run.startup_timeout_s)
         if stub:
             stubs = [
-                ReplayStub(sb, cycle_patch(profile, ctx), _ANSWER_MASK.get(profile, 0x1FFFFFFF))
+                ReplayStub(sb, cycle_patch(profile, ctx), _ANSWER_MASK.get(profile, _ALL_ID_BITS))
                 for sb, (ctx, _) in zip(sim_buses, synthetic_contexts(cfg, profile, n, buses))
             ]
             # Long enough for every periodic frame (heartbeats) to be seen at least once.

@@ -82,6 +82,12 @@ class Transmission:
         self.command_factor = [
             d / r / (k if k else 1.0) for d, r, k in zip(self.direction, self.ratio, self.kt)
         ]
+        # the per-cycle forms' shortcuts: no motor wraps (no unwrapping), nothing to convert
+        self.linear = not any(self.wrap)
+        self.identity = self.linear and all(
+            r == 1.0 and d == 1.0 and o == 0.0 and f == 1.0
+            for r, d, o, f in zip(self.ratio, self.direction, self.offset, self.command_factor)
+        )
         self._turns = [0] * n  # wraps counted per joint (unwrapping)
         self._last: list[float | None] = [None] * n
 
@@ -101,6 +107,22 @@ class Transmission:
             motor += self._turns[j] * 2.0 * w
         return self.direction[j] * motor / self.ratio[j] + self.offset[j]
 
+    def joint_positions_into(
+        self, q: list[float], pairs: Sequence[tuple[int, int]], motor: Sequence[float]
+    ) -> None:
+        """:meth:`joint_position` of ``motor[i]`` into ``q[j]`` for each ``(i, j)`` of
+        ``pairs``: one drive group's readings, every cycle."""
+        if self.identity:
+            for i, j in pairs:
+                q[j] = motor[i]
+        elif self.linear:
+            d, r, off = self.direction, self.ratio, self.offset
+            for i, j in pairs:
+                q[j] = d[j] * motor[i] / r[j] + off[j]
+        else:
+            for i, j in pairs:
+                q[j] = self.joint_position(j, motor[i])
+
     def joint_velocity(self, j: int, motor: float) -> float:
         """Joint velocity from the motor's (rad/s): ``d · v_m / r``."""
         return self.direction[j] * motor / self.ratio[j]
@@ -113,6 +135,19 @@ class Transmission:
     def motor_command(self, j: int, tau_joint: float) -> float:
         """What the drive is sent for joint torque ``tau_joint`` (torque, or current)."""
         return tau_joint * self.command_factor[j]
+
+    def motor_commands_into(
+        self, out: list[float], pairs: Sequence[tuple[int, int]], tau: Sequence[float]
+    ) -> None:
+        """:meth:`motor_command` of ``tau[j]`` into ``out[i]`` for each ``(i, j)`` of
+        ``pairs``: one drive group's set-points, every cycle."""
+        if self.identity:
+            for i, j in pairs:
+                out[i] = tau[j]
+        else:
+            f = self.command_factor
+            for i, j in pairs:
+                out[i] = tau[j] * f[j]
 
     def motor_limit(self, j: int, tau_joint: float) -> float:
         """A joint-space torque bound in the drive's units (for its own limit)."""

@@ -30,21 +30,14 @@ class CompositeIO(JointIO):
     ) -> None:
         super().__init__(members[0][0].bus, n)
         self.members = list(members)
-        self.tr = tr = transmission or Transmission(TransmissionConfig(), n)
+        self.tr = transmission or Transmission(TransmissionConfig(), n)
         self._tau = [[0.0] * len(joints) for _, joints in self.members]
-        # Per cycle every joint's reading is copied and every torque converted: the index
-        # maps are built once, a member whose joints are evenly spaced is one slice, and
-        # joints whose motors do not wrap are converted without the unwrapping.
+        # Per cycle every joint's state is copied and every reading and torque converted:
+        # the index maps are built once, a member whose joints are evenly spaced is one slice.
         self._plan = [
             (io, joints, _slice_of(tuple(joints)), tuple(enumerate(joints)))
             for io, joints in members
         ]
-        self._linear = not any(tr.wrap)
-        self._identity = self._linear and all(
-            r == 1.0 and d == 1.0 and o == 0.0 and f == 1.0
-            for r, d, o, f in zip(tr.ratio, tr.direction, tr.offset, tr.command_factor)
-        )
-        self._pos_scale = [d / r for d, r in zip(tr.direction, tr.ratio)]
         nan = float("nan")  # a joint whose profile does not measure it
         ios = [io for io, _ in self.members]
         self.dq = [nan] * n if any(io.dq is not None for io in ios) else None
@@ -65,35 +58,20 @@ class CompositeIO(JointIO):
         """Copy the members' per-joint state, events and faults into the rig's view."""
         n_fresh = 0
         bus_off = False
-        q, identity, linear = self.q, self._identity, self._linear
-        scale, offset, tr = self._pos_scale, self.tr.offset, self.tr
+        q, positions_into = self.q, self.tr.joint_positions_into
         for io, joints, sl, pairs in self._plan:
             if sl is not None:
                 self.fresh[sl] = io.fresh
                 self.drive_state[sl] = io.drive_state
                 self.heard[sl] = io.heard
-                if identity:
-                    q[sl] = io.q
             else:
                 fresh, state, heard = io.fresh, io.drive_state, io.heard
                 for i, j in pairs:
                     self.fresh[j] = fresh[i]
                     self.drive_state[j] = state[i]
                     self.heard[j] = heard[i]
-                if identity:
-                    mq = io.q
-                    for i, j in pairs:
-                        q[j] = mq[i]
-            if not identity:
-                mq = io.q
-                if linear:
-                    for i, j in pairs:
-                        q[j] = scale[j] * mq[i] + offset[j]
-                else:
-                    for i, j in pairs:
-                        q[j] = tr.joint_position(j, mq[i])
-            if self.dq is not None or self.tau_meas is not None or self.temp_c is not None:
-                self._gather_feedback(io, joints)
+            positions_into(q, pairs, io.q)
+            self._gather_feedback(io, joints)
             n_fresh += io._n_fresh
             events = io.events
             while events:
@@ -153,15 +131,9 @@ class CompositeIO(JointIO):
         return ok
 
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:
-        factor = self.tr.command_factor
-        identity = self._identity
+        commands_into = self.tr.motor_commands_into
         for (io, _, _, pairs), sub in zip(self._plan, self._tau):
-            if identity:
-                for i, j in pairs:
-                    sub[i] = tau[j]
-            else:
-                for i, j in pairs:
-                    sub[i] = tau[j] * factor[j]
+            commands_into(sub, pairs, tau)
             io.send_torques(sub, cycle)
 
     def enable(self, timeout_s: float) -> None:

@@ -657,10 +657,7 @@ class Codec:
     def pack_torque_into(self, buf: bytearray, torque_nm: float, cycle: int) -> None:
         """:meth:`encode_torque`'s payload written into a frame's own 8 bytes (the frames
         sent every cycle are preallocated; the node is the frame's)."""
-        if not math.isfinite(torque_nm):
-            raise ProtocolError(f"cannot send non-finite torque {torque_nm!r}")
-        raw = raw_toward_zero(torque_nm, self._lsb, TORQUE_RAW_MAX)
-        self._pack_torque_into(buf, 0, raw, cycle & 0xFFFF, 0)
+        self._pack_torque_into(buf, 0, self.torque_to_raw(torque_nm), cycle & 0xFFFF, 0)
 
     def decode_heartbeat_fast(self, arbitration_id: int, data: Buffer) -> tuple[DriveState, int]:
         """``(state, fault code)`` of a HEARTBEAT routed by :meth:`node_of`: each drive's
