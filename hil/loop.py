@@ -84,6 +84,17 @@ def percentiles(values: Any, n: int) -> dict[str, float]:
     return {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": float(data[-1])}
 
 
+def _state_list(controller: Controller, name: str, width: int) -> list[float]:
+    """A declared state field's list, checked once: the record copies it whole each cycle."""
+    values = getattr(controller, name)
+    if not isinstance(values, list) or len(values) != width:
+        raise TypeError(
+            f"controller {controller.name!r}: state field {name!r} must be a list of {width} "
+            f"floats (state_layout()), got {values!r:.60}"
+        )
+    return values
+
+
 class ControlLoop:
     def __init__(
         self,
@@ -113,10 +124,15 @@ class ControlLoop:
             controller.state_layout(),
             ring.layout.feedback if ring is not None else (),
         )
+        if ring is not None and ring.layout.fields() != self.layout.fields():
+            raise ValueError(
+                f"the record ring's rows ({ring.layout.fields()}) are not this loop's "
+                f"({self.layout.fields()}): make its RecordLayout from this controller"
+            )
         self._off = self.layout.offsets
-        # (offset in a row, the controller's list, width) of each declared state field
+        # (offset in a row, the controller's list) of each declared state field
         self._state_slots = tuple(
-            (self._off[name][0], getattr(controller, name), width)
+            (self._off[name][0], _state_list(controller, name, width))
             for name, width in self.layout.state
         )
         # the record row's per-cycle fields: offsets looked up once, not per cycle
@@ -127,6 +143,9 @@ class ControlLoop:
             for k in ("lateness_us", "compute_us", "rx_wait_us", "missed", "stale", "state")
         )
         self._feedback_slots = tuple((self._off[k][0], k) for k in self.layout.feedback)
+        # A cycle's row is put together here, then written to the ring in one conversion.
+        self._row = [0.0] * self.layout.width
+        self._no_feedback = [_NAN] * self.n
         self.tau = [0.0] * self.n
         self.velocity = [0.0] * self.n
         self._q_last = [0.0] * self.n
@@ -197,46 +216,34 @@ class ControlLoop:
         base = ring.claim_wait(self.timing.record_wait_s) if self.timing.lockstep else ring.claim()
         if base < 0:
             return
-        d = ring.data
+        row, n = self._row, self.n
         o_t, o_cyc, o_s, o_ns, o_q, o_qd, o_u, o_tau, o_cl, o_m = self._row_head
-        d[base + o_t] = t
-        d[base + o_cyc] = cycle
-        d[base + o_s] = stamp_ns // 1_000_000_000
-        d[base + o_ns] = stamp_ns % 1_000_000_000
-        o_q, o_qd, o_u, o_tau, o_cl, o_m = (
-            base + o_q,
-            base + o_qd,
-            base + o_u,
-            base + o_tau,
-            base + o_cl,
-            base + o_m,
-        )
-        q, q_d, tau, bounds = self.io.q, self.controller.q_d, self.tau, self.torque_bounds
-        clamped = self.safety.clamped
-        for i in range(self.n):
-            d[o_q + i] = q[i]
-            d[o_qd + i] = q_d[i]
-            ui = u[i]
-            d[o_u + i] = ui
-            d[o_tau + i] = tau[i]
-            d[o_cl + i] = 1.0 if clamped[i] else 0.0
-            d[o_m + i] = bounds[i] - abs(ui)
-        for o, values, width in self._state_slots:
-            o += base
-            for j in range(width):
-                d[o + j] = values[j]
+        row[o_t] = t
+        row[o_cyc] = cycle
+        row[o_s] = stamp_ns // 1_000_000_000
+        row[o_ns] = stamp_ns % 1_000_000_000
+        # Slices of lists n long: the row keeps its width (each source is n wide).
+        row[o_q : o_q + n] = self.io.q
+        row[o_qd : o_qd + n] = self.controller.q_d
+        row[o_u : o_u + n] = u
+        row[o_tau : o_tau + n] = self.tau
+        row[o_cl : o_cl + n] = self.safety.clamped  # bools, stored as 1.0 / 0.0
+        bounds = self.torque_bounds
+        for i in range(n):
+            row[o_m + i] = bounds[i] - abs(u[i])
+        for o, values in self._state_slots:
+            row[o : o + len(values)] = values
         for o, name in self._feedback_slots:
-            o += base
             fb = getattr(self.io, name)
-            for i in range(self.n):
-                d[o + i] = fb[i] if fb is not None else _NAN
+            row[o : o + n] = fb if fb is not None else self._no_feedback
         o_late, o_comp, o_rx, o_missed, o_stale, o_state = self._row_tail
-        d[base + o_late] = lateness_us
-        d[base + o_comp] = compute_us
-        d[base + o_rx] = rx_us
-        d[base + o_missed] = missed
-        d[base + o_stale] = stale
-        d[base + o_state] = int(self.stats.state)
+        row[o_late] = lateness_us
+        row[o_comp] = compute_us
+        row[o_rx] = rx_us
+        row[o_missed] = missed
+        row[o_stale] = stale
+        row[o_state] = self.stats.state
+        ring.write(base, row)
         ring.publish()
 
     def _handle_reset(self, t: float) -> None:

@@ -16,6 +16,7 @@ before the counter (the platform this runs on; documented, not hidden).
 from __future__ import annotations
 
 import enum
+import struct
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -128,6 +129,8 @@ class RecordRing:
         assert buf is not None
         self._hdr: memoryview = buf[: 8 * _HEADER].cast("q")
         self.data: Any = buf[8 * _HEADER : size].cast("d")
+        self._buf = buf
+        self._pack_row = struct.Struct(f"={self.width}d").pack_into
         if self._owner:
             for i in range(_HEADER):
                 self._hdr[i] = 0
@@ -174,6 +177,11 @@ class RecordRing:
                 )
         return (w % self.capacity) * self.width
 
+    def write(self, base: int, row: Any) -> None:
+        """Row ``base`` (from :meth:`claim`) set to ``row``'s ``width`` numbers at once: one
+        conversion in C, where storing them one by one costs a Python step each."""
+        self._pack_row(self._buf, 8 * (_HEADER + base), *row)
+
     def publish(self) -> None:
         self._hdr[0] += 1
 
@@ -205,6 +213,7 @@ class RecordRing:
     def close(self) -> None:
         self._hdr.release()
         self.data.release()
+        del self._buf
         self.shm.close()
         if self._owner:
             self.shm.unlink()

@@ -15,7 +15,6 @@ from typing import Any
 import can
 import numpy as np
 
-from hil.controllers.base import adaptive_state
 from hil.protocols.default import Codec, FrameKind
 from hil.record import RecordLayout, RecordRing
 from hil.runconfig import RunConfig, load_run_config
@@ -75,11 +74,14 @@ def rows(ring: RecordRing) -> dict[str, np.ndarray]:
 
 def run_recorded(cfg: RunConfig, **kw: Any) -> tuple[Any, dict[str, np.ndarray]]:
     """Run the rig in-process, every cycle's record kept in a ring big enough for all."""
+    from hil.controllers import make_controller
+    from hil.model import make_model
     from hil.rig import run
 
     cycles = round(cfg.run.duration_s / cfg.run.period_s)
-    n, p = cfg.robot.n, cfg.robot.p
-    ring = RecordRing(RecordLayout(n, p, adaptive_state(n, p)), capacity=cycles + 16)
+    ctrl = make_controller(make_model(cfg.robot), cfg.gains, cfg.run.period_s, cfg.q_d)
+    state = ctrl.state_layout()
+    ring = RecordRing(RecordLayout(cfg.robot.n, cfg.robot.p, state), capacity=cycles + 16)
     try:
         rep = run(cfg, with_sim=True, quiet=True, record=False, ring=ring, **kw)
         return rep, rows(ring)
