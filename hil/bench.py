@@ -332,6 +332,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "cpu_share": hs["cpu_share"],
             "busy_share": hs["busy_share"],
             "host_us": {"p50": hs["p50"], "p99": hs["p99"]},
+            "slowed_share": hs["slowed_share"],
             "drive_us": hs["drive_us"],
             "duration_s": args.duration,
         }
@@ -422,7 +423,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             f"  host-only: missed {ho['missed']} vs bare {bare['missed']}"
             f"{'' if r is None else f' ({r:.2f}x)'}; loop thread busy"
             f" {100 * ho['busy_share']:.1f} % of the period; host path p50"
-            f" {ho['host_us']['p50']:.1f} p99 {ho['host_us']['p99']:.1f} us;"
+            f" {ho['host_us']['p50']:.1f} p99 {ho['host_us']['p99']:.1f} us"
+            f" ({100 * ho['slowed_share']:.1f} % of cycles in slowed windows);"
             f" the stub drives p50 {ho['drive_us']['p50']:.1f} us a cycle"
         )
         print_host(result, args.rate)

@@ -95,7 +95,7 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
         return value
     if origin is tuple:
         args = get_args(tp)
-        if not isinstance(value, list):
+        if not isinstance(value, (list, tuple)):  # a tuple: an override given in Python
             raise ConfigError(f"{where}: expected {_type_name(tp)}, got {value!r}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
@@ -108,6 +108,8 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
         _, vt = get_args(tp)
         return {str(k): _convert(vt, v, f"{where}.{k}") for k, v in value.items()}
     if dataclasses.is_dataclass(tp):
+        if isinstance(value, typing.cast(type, tp)):  # built and validated already
+            return value
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {value!r}")
         return _build(typing.cast(type, tp), value, where)
@@ -162,6 +164,22 @@ def _build(cls: type[T], table: Mapping[str, Any], where: str) -> T:
         return cls(**kwargs)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}" if where else str(exc)) from None
+
+
+def convert_fields(cls: type, fields: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """Fields given in Python (:meth:`~hil.runconfig.RunConfig.with_overrides`), checked and
+    converted as the same keys of a TOML table would be: ``"damping"`` becomes the enum the
+    code compares against, a typo is refused instead of ignored."""
+    hints = get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls) if f.init}
+    out: dict[str, Any] = {}
+    for name, value in fields.items():
+        if name not in known:
+            raise ConfigError(
+                f"{where}: unknown key {name!r} (allowed: {', '.join(sorted(known))})"
+            )
+        out[name] = _convert(hints[name], value, f"{where}.{name}")
+    return out
 
 
 def load_section(cls: type[T], table: Mapping[str, Any], source: Path | str, key: str = "") -> T:

@@ -498,6 +498,31 @@ def cat(runs: Sequence[HostRun], name: str) -> array:
     return out
 
 
+#: A stretch of :data:`SLOWED_WINDOW_S` whose median host path took :data:`SLOWED` times the
+#: configuration's p50 or more: the machine, not a cycle's work, was slow for all of it.
+SLOWED = 1.5
+SLOWED_WINDOW_S = 0.1
+
+
+def slowed_share(runs: Sequence[HostRun], p50: float) -> float:
+    """The share of cycles in slowed windows (:data:`SLOWED`).
+
+    A cycle's own work varies cycle by cycle; a neighbour on a shared host (a sibling
+    hyperthread, the memory bus) slows every cycle of a stretch, which is what a window's
+    median shows. Where this share reaches 1 %, the p99 is the neighbour's.
+    """
+    slow = total = 0
+    for r in runs:
+        h, n = r.host_us, len(r.host_us)
+        w = max(1, round(n * SLOWED_WINDOW_S / r.seconds)) if r.seconds > 0 else max(n, 1)
+        for k in range(0, n, w):
+            chunk = sorted(h[k : k + w])
+            total += len(chunk)
+            if chunk[len(chunk) // 2] >= SLOWED * p50:
+                slow += len(chunk)
+    return slow / total if total else 0.0
+
+
 def summarize_host(runs: Sequence[HostRun]) -> dict[str, Any]:
     """One configuration's rounds merged: its host path, the drives' share, its misses."""
     host, drive, late = cat(runs, "host_us"), cat(runs, "drive_us"), cat(runs, "lateness_us")
@@ -510,6 +535,7 @@ def summarize_host(runs: Sequence[HostRun]) -> dict[str, Any]:
         "p50": hp["p50"],
         "p99": hp["p99"],
         "p999": hp["p999"],
+        "slowed_share": slowed_share(runs, hp["p50"]),
         "drive_us": {
             k: v for k, v in percentiles(drive, len(drive)).items() if k in ("p50", "p99")
         },
@@ -560,7 +586,8 @@ def host_cycle_json(table: dict[tuple[str, int, int], dict[str, Any]]) -> dict[s
     out: dict[str, Any] = {}
     for (profile, n, buses), h in table.items():
         entry = out.setdefault(profile, {}).setdefault(str(n), {"buses": {}})
-        figures = {"p50": h["p50"], "p99": h["p99"], "replay_p50": h["drive_us"]["p50"]}
+        figures = {"p50": h["p50"], "p99": h["p99"], "replay_p50": h["drive_us"]["p50"],
+                   "slowed_share": h["slowed_share"]}  # fmt: skip
         entry["buses"][str(buses)] = figures
         if buses == 1:
             entry.update(p50=h["p50"], p99=h["p99"])
@@ -577,12 +604,13 @@ def print_host(result: dict[str, Any], rate_hz: float) -> None:
     )
     print(
         f"  host path per cycle (SYNC or commands out .. record; the drives' answers replayed, "
-        f"less the replay), {result['host_s']:g} s each; wire time at "
-        f"{WIRE_BITRATE / 1e6:g} Mbit/s, worst case"
+        f"less the replay), {result['host_s']:g} s each; slowed: the share of cycles in "
+        f"{SLOWED_WINDOW_S:g} s windows whose median took {SLOWED:g}x the p50 or more (the "
+        f"machine slow for all of them); wire time at {WIRE_BITRATE / 1e6:g} Mbit/s, worst case"
     )
     print(
-        f"  {'profile':9} {'joints':>6} {'buses':>5} {'p50':>7} {'p99':>7} {'replay p50':>10}"
-        f" {'wire/cycle':>10} {'CPU fits':>9} {'wire fits':>9}  binds"
+        f"  {'profile':9} {'joints':>6} {'buses':>5} {'p50':>7} {'p99':>7} {'slowed':>6}"
+        f" {'replay p50':>10} {'wire/cycle':>10} {'CPU fits':>9} {'wire fits':>9}  binds"
     )
     hc = result["host_cycle_us"]
     for row in result["limits"]:
@@ -590,6 +618,7 @@ def print_host(result: dict[str, Any], rate_hz: float) -> None:
         ok = "" if row["fits"] else f"  (not at {rate_hz:g} Hz)"
         print(
             f"  {row['profile']:9} {row['joints']:6d} {row['buses']:5d} {h['p50']:7.1f} "
-            f"{h['p99']:7.1f} {h['replay_p50']:10.1f} {row['wire_us']:10.0f} "
+            f"{h['p99']:7.1f} {100 * h['slowed_share']:5.1f}% {h['replay_p50']:10.1f} "
+            f"{row['wire_us']:10.0f} "
             f"{row['cpu_max_hz']:7.0f}Hz {row['wire_max_hz']:7.0f}Hz  {row['binds']}{ok}"
         )

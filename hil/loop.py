@@ -296,7 +296,9 @@ class ControlLoop:
             f"loop started at {1 / Ts:g} Hz"
             + (" (dry run: drives disabled, no torque)" if tm.dry_run else ""),
         )
-        have_q = False
+        q_last, q_prev = self._q_last, [0.0] * n
+        fresh_samples = 0
+        settle_band = SETTLE_BAND_RAD
         while not self._stop.is_set() and slot < end_slot:
             target = t0 + slot * Ts
             clock.sleep_until(target)  # a ManualClock (lockstep) just jumps there
@@ -334,14 +336,10 @@ class ControlLoop:
             safety.check_feedback(
                 io.q, all_fresh, io.missing_joints() if not all_fresh else "", slot, t_sample
             )
-            if all_fresh:
-                q_now, q_last = io.q, self._q_last
-                if have_q:
-                    vel = self.velocity
-                    for i in range(n):
-                        vel[i] = (q_now[i] - q_last[i]) / Ts
-                q_last[:] = q_now
-                have_q = True
+            if all_fresh:  # the last two fresh samples: the fault reaction's velocity
+                q_prev[:] = q_last
+                q_last[:] = io.q
+                fresh_samples += 1
             safety.check_io(io, tm.dry_run)
             if safety.faulted:
                 self._report_fault(t, slot)
@@ -367,6 +365,10 @@ class ControlLoop:
                         self._report_fault(t, slot)
             else:
                 u = zero_u
+                if all_fresh and fresh_samples >= 2:
+                    vel = self.velocity
+                    for i in range(n):
+                        vel[i] = (q_last[i] - q_prev[i]) / Ts
                 active = safety.reaction_into(self.velocity if all_fresh else None, tau)
                 if not active and not self._disabled_after_fault:
                     io.disable(0.0)
@@ -407,14 +409,12 @@ class ControlLoop:
             q_now, q_d = io.q, ctrl.q_d
             max_u, margin, bounds = stats.max_abs_u, stats.min_margin, self.torque_bounds
             for i in range(n):
-                if abs(q_now[i] - q_d[i]) > SETTLE_BAND_RAD:
+                if abs(q_now[i] - q_d[i]) > settle_band:
                     stats.last_unsettled_s = t
                 a = abs(u[i])
-                if a > max_u[i]:
+                if a > max_u[i]:  # min(b - |u|) is b - max|u|: b - a falls as a grows
                     max_u[i] = a
-                m = bounds[i] - a
-                if m < margin[i]:
-                    margin[i] = m
+                    margin[i] = bounds[i] - a
             stats.clamp_events = safety.clamp_events
             self._record(
                 t,

@@ -25,6 +25,7 @@ from .config import (
     RobotConfig,
     Vec,
     check_dimensions,
+    convert_fields,
     load_controller,
     load_robot,
     load_section,
@@ -166,14 +167,17 @@ class RunConfig:
         return out
 
     def with_overrides(self, **tables: Any) -> RunConfig:
-        """A copy with some tables' fields replaced, e.g. ``run={"lockstep": True}``."""
+        """A copy with some tables' fields replaced, e.g. ``run={"lockstep": True}``, each
+        value checked and converted as in a TOML file (tuples for lists, enums by value)."""
         changes: dict[str, Any] = {}
         sections = dict(self.sections)
         for name, fields in tables.items():
+            table = sections[name] if name in sections else getattr(self, name)
+            new = dataclasses.replace(table, **convert_fields(type(table), fields, name))
             if name in sections:
-                sections[name] = dataclasses.replace(sections[name], **fields)
+                sections[name] = new
             else:
-                changes[name] = dataclasses.replace(getattr(self, name), **fields)
+                changes[name] = new
         return dataclasses.replace(self, sections=sections, **changes)
 
     def resolved(self) -> dict[str, Any]:

@@ -238,8 +238,9 @@ class Safety:
                         f"safety.max_temperature_c = {limit:g} °C",
                     )
                     return
-        if not dry_run:
-            for i, st in enumerate(io.drive_state):
+        states = io.drive_state
+        if not dry_run and states.count(DriveState.ENABLED) != len(states):
+            for i, st in enumerate(states):
                 if st is not DriveState.ENABLED:
                     self.trip(
                         FaultReason.DRIVE_STATE,

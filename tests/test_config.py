@@ -6,6 +6,7 @@ import contextlib
 from pathlib import Path
 
 import pytest
+from conftest import ROOT
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -108,3 +109,34 @@ def test_structured_fuzz_raises_only_config_errors(tmp_path, table):
     p.write_text("\n".join(lines).replace("Infinity", "inf"))
     with contextlib.suppress(ConfigError):
         load_controller(p)
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+def test_an_override_in_python_is_converted_and_checked_as_toml_is():
+    """``with_overrides`` (and ``hil.api.load``) once put ``"damping"`` into the config as
+    a string, which the fault reaction compares against its enum: it braked with zero."""
+    from hil.api import load
+    from hil.runconfig import load_run_config
+    from hil.safety import FaultReaction
+
+    demo = ROOT / "config" / "demo.toml"
+    cfg = load_run_config(demo)
+    damping = {"fault_reaction": "damping", "damping": (40.0, 4), "damping_torque_max": [30, 3]}
+    got = cfg.with_overrides(safety=damping).safety
+    assert got.fault_reaction is FaultReaction.DAMPING
+    assert got.damping == (40.0, 4.0) and got.damping_torque_max == (30.0, 3.0)
+    assert all(type(v) is float for v in got.damping + got.damping_torque_max)
+    bad = [
+        ({"fault_reaction": "dampng"}, "safety.fault_reaction: expected one of 'zero'"),
+        ({"fault_reaction": "damping"}, "safety.damping and safety.damping_torque_max need 2"),
+        ({"tau_max": "150"}, "safety.tau_max: expected list of float"),
+        ({"tau_max": (150.0, float("nan"))}, r"safety.tau_max\[1\]: expected a finite number"),
+        ({"stale_limt": 3}, "safety: unknown key 'stale_limt'"),
+    ]
+    for fields, message in bad:
+        with pytest.raises(ConfigError, match=message):
+            cfg.with_overrides(safety=fields)
+    with pytest.raises(ConfigError, match=r"run\.lockstep: expected true or false"):
+        load(demo, run={"lockstep": 1})

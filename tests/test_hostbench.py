@@ -9,7 +9,7 @@ import can
 import pytest
 from can_helpers import ROOT
 
-from hil.hostbench import PROFILES
+from hil.hostbench import PROFILES, HostRun, slowed_share
 from hil.inproc import handler_seconds
 from hil.runconfig import load_run_config
 
@@ -77,3 +77,23 @@ def test_nested_handlers_are_counted_once():
     finally:
         for bus in (host, a, b):
             bus.shutdown()
+
+
+def _run(host_us: list[float], seconds: float) -> HostRun:
+    from array import array
+
+    return HostRun(array("d", host_us), array("d"), array("d"), array("d"), 0, 0, 0, 0,
+                   0.0, 0.0, seconds, "")  # fmt: skip
+
+
+def test_slowed_windows_are_whole_stretches_not_single_cycles():
+    """A neighbour slowing the machine for 0.2 s shows; as many slow cycles spread one by
+    one (each cycle's own variation) do not."""
+    base = [40.0 + (k % 7) for k in range(3000)]  # 3 s at 1 kHz, p50 43
+    burst = base[:1000] + [2.0 * v for v in base[1000:1200]] + base[1200:]
+    spread = [2.0 * v if k % 15 == 0 else v for k, v in enumerate(base)]  # 200 slow cycles
+    assert slowed_share([_run(burst, 3.0)], 43.0) == pytest.approx(200 / 3000)
+    assert slowed_share([_run(spread, 3.0)], 43.0) == 0.0
+    # two rounds: windows never straddle two runs; a run shorter than a window is one
+    two = [_run(base[:1050], 1.05), _run([90.0] * 50, 0.05)]
+    assert slowed_share(two, 43.0) == pytest.approx(50 / 1100)

@@ -27,6 +27,10 @@ from ..safety import FaultReason
 if TYPE_CHECKING:
     from ..plugins import DriveContext
 
+#: How long a send may wait for room in the interface's queue: a full queue is a failed
+#: send (counted), never a blocked loop.
+_SEND_TIMEOUT_S = 0.0005
+
 
 @dataclass(frozen=True)
 class DriveFault:
@@ -145,15 +149,29 @@ class JointIO(ABC):
     def send(self, msg: can.Message) -> bool:
         """Send without blocking the loop; failures are counted, never raised per frame."""
         try:
-            self.bus.send(msg, timeout=0.0005)
+            self.bus.send(msg, timeout=_SEND_TIMEOUT_S)
         except (can.CanError, OSError) as exc:
-            self.counters.send_errors += 1
-            self._send_fail_run += 1
-            if self._send_fail_run in (1, 100):
-                self.event("error", "send_failed", f"CAN send failed: {exc}")
+            self._send_failed(exc)
             return False
         self._send_fail_run = 0
         return True
+
+    def send_all(self, msgs: Sequence[can.Message]) -> None:
+        """:meth:`send` for each of a cycle's frames, in one call."""
+        send = self.bus.send
+        for msg in msgs:
+            try:
+                send(msg, timeout=_SEND_TIMEOUT_S)
+            except (can.CanError, OSError) as exc:
+                self._send_failed(exc)
+            else:
+                self._send_fail_run = 0
+
+    def _send_failed(self, exc: Exception) -> None:
+        self.counters.send_errors += 1
+        self._send_fail_run += 1
+        if self._send_fail_run in (1, 100):
+            self.event("error", "send_failed", f"CAN send failed: {exc}")
 
     @property
     def send_failing(self) -> int:
@@ -204,15 +222,17 @@ class JointIO(ABC):
 
     def collect(self, cycle: int, timeout_s: float) -> bool:
         """Receive until every joint has a position answering ``cycle``; False at the deadline."""
-        end = time.perf_counter() + timeout_s
-        recv = self.bus.recv
-        while self._n_fresh < self.n:
+        perf = time.perf_counter
+        end = perf() + timeout_s
+        recv, dispatch, n = self.bus.recv, self._dispatch, self.n
+        while self._n_fresh < n:
             # Past the deadline, frames already queued still count: a late wake-up of the
             # loop must not turn positions that did arrive in time into stale ones.
-            msg = recv(timeout=max(0.0, end - time.perf_counter()))
+            left = end - perf()
+            msg = recv(left if left > 0.0 else 0.0)
             if msg is None:
                 return False
-            self._dispatch(msg)
+            dispatch(msg)
         return True
 
     @abstractmethod

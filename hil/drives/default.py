@@ -92,6 +92,7 @@ class HilProtocolIO(JointIO):
             can.Message(arbitration_id=codec.torque_id(n), is_extended_id=False, data=bytes(8))
             for n in self.nodes
         ]
+        self._torque_data = [m.data for m in self._torque]
 
     # ---------------------------------------------------------------- receive
     def _dispatch(self, msg: can.Message) -> None:
@@ -244,10 +245,9 @@ class HilProtocolIO(JointIO):
         self._sync_sent = self.send(self._sync)
 
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:
-        pack, send = self.codec.pack_torque_into, self.send
-        for m, t in zip(self._torque, tau):
-            pack(m.data, t, cycle)  # a bus copies or writes out what it is sent, at once
-            send(m)
+        # a bus copies or writes out what it is sent, at once: the frames are reused
+        self.codec.pack_torques_into(self._torque_data, tau, cycle)
+        self.send_all(self._torque)
         self._sent_cycle = cycle
 
     # ---------------------------------------------------------------- state changes

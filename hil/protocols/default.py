@@ -18,7 +18,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -657,7 +657,16 @@ class Codec:
     def pack_torque_into(self, buf: bytearray, torque_nm: float, cycle: int) -> None:
         """:meth:`encode_torque`'s payload written into a frame's own 8 bytes (the frames
         sent every cycle are preallocated; the node is the frame's)."""
-        self._pack_torque_into(buf, 0, self.torque_to_raw(torque_nm), cycle & 0xFFFF, 0)
+        self.pack_torques_into((buf,), (torque_nm,), cycle)
+
+    def pack_torques_into(
+        self, bufs: Sequence[bytearray], torques: Sequence[float], cycle: int
+    ) -> None:
+        """:meth:`pack_torque_into` for a drive group's frames in one call, every torque
+        checked before any frame is sent."""
+        pack, to_raw, c16 = self._pack_torque_into, self.torque_to_raw, cycle & 0xFFFF
+        for buf, torque_nm in zip(bufs, torques):
+            pack(buf, 0, to_raw(torque_nm), c16, 0)
 
     def decode_heartbeat_fast(self, arbitration_id: int, data: Buffer) -> tuple[DriveState, int]:
         """``(state, fault code)`` of a HEARTBEAT routed by :meth:`node_of`: each drive's
