@@ -4,7 +4,8 @@ machine's load does not move, for comparing two versions of the host's code.
 Runs the host bench's synthetic rig (:func:`hil.hostbench.run_host`, drives answered by
 the replay stub) flat out on a manual clock for ``--cycles`` and for three times as
 many, each under ``valgrind --tool=callgrind``, and prints the difference over the extra
-cycles: start-up, warm-up and shutdown cancel out. The count includes the replay's few
+cycles: start-up, warm-up and shutdown cancel out (the rig's clock is the manual one, so
+warm-up and heartbeats come by cycle, the same in both). The count includes the replay's few
 instructions per frame and the loop's own timing. Needs valgrind (``apt-get install
 valgrind``); takes a minute or two per configuration.
 
@@ -23,12 +24,26 @@ from pathlib import Path
 
 
 def _run(profile: str, n: int, buses: int, cycles: int) -> None:
+    import time
+
     import hil.hostbench as hb
     from hil.clock import ManualClock
     from hil.runconfig import load_run_config
     from hil.templates import resolve
 
-    hb.MonotonicClock = lambda spin_s: ManualClock()  # type: ignore[assignment,misc]
+    clock = ManualClock()
+
+    class _Time:
+        """The rig's time on the loop's manual clock: the warm-up and the replayed heartbeats
+        come by cycle, not at valgrind's pace, so two runs count the same frames."""
+
+        monotonic = staticmethod(clock.now)
+        monotonic_ns = staticmethod(time.monotonic_ns)
+        perf_counter = staticmethod(time.perf_counter)
+        sleep = staticmethod(clock.advance)
+
+    hb.time = _Time  # type: ignore[assignment]
+    hb.MonotonicClock = lambda spin_s: clock  # type: ignore[assignment,misc]
     cfg = load_run_config(resolve(Path("demo.toml")))
     hb.run_host(cfg, profile, n, buses, 1000.0, cycles / 1000.0, stub=True)
 
