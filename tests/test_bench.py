@@ -62,8 +62,9 @@ def test_bench_json_has_the_promised_keys():
         for h in per_n.values():
             assert set(h["buses"]) == {"1", "2"} and h["buses"]["1"]["p50"] == h["p50"]
             assert 0 < h["p50"] <= h["p99"]
+            assert all(0.0 <= b["slowed_share"] <= 1.0 for b in h["buses"].values())
     ho = out["host_only"]
-    assert {"missed", "bare_missed", "jitter_us"} <= set(ho)
+    assert {"missed", "bare_missed", "jitter_us", "slowed_share"} <= set(ho)
     assert ho["bare_missed"] == out["bare_missed"] and ho["missed"] >= 0
     assert set(ho["jitter_us"]) == {"p50", "p99", "p999", "max"}
     # The work floor: the same work every cycle, timed on the loop's deadlines.
