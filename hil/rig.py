@@ -287,6 +287,7 @@ def run(
     loop: ControlLoop | None = None
     report = RunReport(stats=LoopStats(), warnings=warnings, faults=faults)
     t_wall = time.perf_counter()
+    gc_pause = contextlib.ExitStack()
     try:
         # In-process drives are served inline, in the loop's thread, on hil_inproc: no
         # thread hand-off, no GIL contention. Real time stays real time: the plant still
@@ -331,6 +332,10 @@ def run(
         io = faults.wrap_io(make_io(cfg, host_buses))
         io.startup(cfg.run.startup_timeout_s, enable=False)
         check_start_position(cfg, io.q)
+        # The one full collection before the drives are enabled: after ENABLE their
+        # watchdogs run, and a long-lived process's heap takes longer to collect than
+        # their grace for the first set-point.
+        gc_pause.enter_context(GcPause(cfg.realtime.gc_freeze))
         if not cfg.run.dry_run:
             io.enable(cfg.run.startup_timeout_s)
         loop = ControlLoop(
@@ -366,7 +371,7 @@ def run(
             loop.stop()
 
         worker = threading.Thread(target=body, name="control-loop")
-        with _signals_stop(interrupt), GcPause(rt.gc_freeze):
+        with _signals_stop(interrupt):
             worker.start()
             while worker.is_alive():
                 worker.join(cfg.run.status_period_s)
@@ -378,6 +383,7 @@ def run(
         if "error" in result:
             raise result["error"]
     finally:
+        gc_pause.close()  # the collector back, whatever ended the run
         report.wall_s = time.perf_counter() - t_wall
         if loop is not None and loop.stats.state is not LoopState.STOPPED:
             with contextlib.suppress(Exception):  # bus gone: the drives' watchdogs take over
