@@ -47,9 +47,6 @@ def test_realtime_drops_are_counted_and_in_the_exit_summary(tmp_path: Path) -> N
         run={"lockstep": False, "duration_s": 1.5},
         log={"ring_rows": 64},
         faults={"telemetry_stall_at_cycle": 100, "telemetry_stall_s": 0.5},
-        # the drives' watchdog of the fault matrix's real-time runs: a loaded machine's late
-        # first cycle must not time them out before the stall this test is about
-        sim={"watchdog_timeout_s": 0.25},
     )
     report = run(cfg, with_sim=True, quiet=True)
     logged = len(read_log(out).messages("/timing"))
