@@ -322,7 +322,13 @@ def test_sigkill_of_the_loop_trips_the_drive_watchdogs(hil, tmp_path, candump):
         assert t_last <= t_kill + 0.05
         last = db.decode_message(torques[-1].arbitration_id, torques[-1].data)["torque"]
         print(f"\n  node {n}: last set-point before the kill {last:+.4f} N m")
-        held.append(last)
+        # What the drive held over the last 0.5 s: a starved guest's loop may latch a fault
+        # between the rig's check and the kill and be killed in its zero-torque reaction,
+        # the drives still enabled; their watchdogs are then what this test is about all
+        # the same.
+        window = [f for f in torques if t_kill - 0.5 < f.timestamp <= t_kill]
+        held.append(max((abs(db.decode_message(f.arbitration_id, f.data)["torque"])
+                         for f in window), default=0.0))  # fmt: skip
         # Enabled up to the kill, the watchdog's TIMEOUT within its timeout (plus the
         # emulated guest's scheduling slack) after the last set-point.
         assert any(s["state"] == 2 for t, s in beats if t < t_kill), beats[-5:]
@@ -334,7 +340,7 @@ def test_sigkill_of_the_loop_trips_the_drive_watchdogs(hil, tmp_path, candump):
         assert after and all((s["state"], s["fault"]) == (4, 0x8130) for s in after), after
     # The plant: the drives held real torque before the kill; now they are in TIMEOUT and
     # the arm gets zero torque (it swings under gravity alone).
-    assert any(abs(t) > 0.1 for t in held), held
+    assert any(t > 0.1 for t in held), held
     assert [d["state"] for d in report["drives"]] == ["TIMEOUT", "TIMEOUT"], report
     assert [d["torque"] for d in report["drives"]] == [0.0, 0.0] and report["tau"] == [0.0, 0.0]
 
