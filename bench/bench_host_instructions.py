@@ -45,7 +45,7 @@ def _run(profile: str, n: int, buses: int, cycles: int) -> None:
     hb.time = _Time  # type: ignore[assignment]
     hb.MonotonicClock = lambda spin_s: clock  # type: ignore[assignment,misc]
     cfg = load_run_config(resolve(Path("demo.toml")))
-    hb.run_host(cfg, profile, n, buses, 1000.0, cycles / 1000.0, stub=True)
+    hb.run_host(cfg, profile, n, buses, 1000.0, cycles / 1000.0)
 
 
 def _instructions(spec: str, cycles: int) -> int:

@@ -295,9 +295,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for name, rec in modes.items():
             stack_segs[name].append(bench_realtime(cfg, args.rate, seg_s, rec))
         if not args.no_host:
-            host_only.append(run_host(cfg, "hil", 2, 1, args.rate, seg_s, stub=True))
+            host_only.append(run_host(cfg, "hil", 2, 1, args.rate, seg_s))
             for key, runs in matrix.items():
-                runs.append(run_host(cfg, *key, args.rate, host_s, stub=True))
+                runs.append(run_host(cfg, *key, args.rate, host_s))
             floor.extend(work_floor(args.rate, host_s, rt, cfg.run.spin_s))
     bare = summarize(bare_segs)
     stacks = {name: summarize(segs) for name, segs in stack_segs.items()}

@@ -311,12 +311,11 @@ def run_host(
     buses: int,
     rate_hz: float,
     duration_s: float,
-    stub: bool = False,
 ) -> HostRun:
     """One timed run of the synthetic rig (the loop in its own thread, the bench's options).
 
-    ``stub``: the host-only run. After a few cycles with the simulated drives, each bus's
-    drives are replaced by a :class:`ReplayStub` of what they answered.
+    After a few cycles with the simulated drives, each bus's drives are replaced by a
+    :class:`ReplayStub` of what they answered.
     """
     from .plugins import load_simulator
 
@@ -330,9 +329,10 @@ def run_host(
     sim_buses: list[Any] = []
     ring: RecordRing | None = None
     nodes: list[Any] = []
+    contexts = synthetic_contexts(cfg, profile, n, buses)
     try:
         members: list[tuple[JointIO, tuple[int, ...]]] = []
-        for k, (ctx, joints) in enumerate(synthetic_contexts(cfg, profile, n, buses)):
+        for k, (ctx, joints) in enumerate(contexts):
             bc = dataclasses.replace(
                 cfg.bus,
                 interface="hil_inproc",
@@ -353,21 +353,20 @@ def run_host(
         io: JointIO = members[0][0] if buses == 1 else CompositeIO(members, n)
         io.startup(cfg.run.startup_timeout_s, enable=False)
         io.enable(cfg.run.startup_timeout_s)
-        if stub:
-            stubs = [
-                ReplayStub(sb, cycle_patch(profile, ctx), _ANSWER_MASK.get(profile, _ALL_ID_BITS))
-                for sb, (ctx, _) in zip(sim_buses, synthetic_contexts(cfg, profile, n, buses))
-            ]
-            # Long enough for every periodic frame (heartbeats) to be seen at least once.
-            k, end = 0, time.monotonic() + WARMUP_PERIODS * cfg.sim.heartbeat_period_s
-            while time.monotonic() < end:
-                io.begin_cycle(k)
-                io.collect(k, 0.1)
-                io.send_torques([0.0] * n, k)
-                time.sleep(period)
-                k += 1
-            for st in stubs:
-                st.install(cfg.sim.heartbeat_period_s)
+        stubs = [
+            ReplayStub(sb, cycle_patch(profile, ctx), _ANSWER_MASK.get(profile, _ALL_ID_BITS))
+            for sb, (ctx, _) in zip(sim_buses, contexts)
+        ]
+        # Long enough for every periodic frame (heartbeats) to be seen at least once.
+        k, end = 0, time.monotonic() + WARMUP_PERIODS * cfg.sim.heartbeat_period_s
+        while time.monotonic() < end:
+            io.begin_cycle(k)
+            io.collect(k, 0.1)
+            io.send_torques([0.0] * n, k)
+            time.sleep(period)
+            k += 1
+        for st in stubs:
+            st.install(cfg.sim.heartbeat_period_s)
         q_d = [0.2] * n
         ctrl = BenchPd(n, period, q_d)
         safety = Safety(

@@ -46,7 +46,7 @@ def test_stub_drives_answer_every_cycle(profile):
     from hil.hostbench import run_host
 
     cfg = load_run_config(ROOT / "config/demo.toml")
-    r = run_host(cfg, profile, 3, 2, 200.0, 0.8, stub=True)  # past the 0.5 s heartbeat limit
+    r = run_host(cfg, profile, 3, 2, 200.0, 0.8)  # past the 0.5 s heartbeat limit
     assert r.fault == ""
     assert r.stale == 0 and len(r.host_us) > 0
     assert len(r.host_us) + r.missed >= 160
