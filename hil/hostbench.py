@@ -18,6 +18,7 @@ with the bare loop's as a real rig's would.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import struct
@@ -33,7 +34,7 @@ from .clock import MonotonicClock
 from .controllers.base import Controller
 from .drives.base import JointIO
 from .drives.composite import CompositeIO
-from .inproc import copy_message, handler_seconds
+from .inproc import handler_seconds
 from .loop import ControlLoop, LoopTiming, percentiles
 from .plugins import DriveContext, drive_profiles
 from .protocols.default import ACK_CYCLE_MASK, LAYOUTS, FrameKind
@@ -211,7 +212,7 @@ class ReplayStub:
             sent: list[Any] = []
 
             def send(m: Any, timeout: float | None = None) -> None:
-                sent.append(copy_message(m, 0.0, m.channel, False))
+                sent.append(copy.deepcopy(m))  # its own data: the patch rewrites it
                 self._send(m)
 
             bus.send = send

@@ -53,24 +53,6 @@ def _set_channel(channel: Any, buses: tuple[InProcBus, ...]) -> None:
         bus._peers = tuple(b for b in buses if b is not bus)
 
 
-def copy_message(msg: can.Message, timestamp: float, channel: Any, is_rx: bool) -> can.Message:
-    """What a receiver gets: its own Message, so a sender reusing ``msg`` cannot change it."""
-    c = _new(_Message)
-    c.timestamp = timestamp
-    c.arbitration_id = msg.arbitration_id
-    c.is_extended_id = msg.is_extended_id
-    c.is_remote_frame = msg.is_remote_frame
-    c.is_error_frame = msg.is_error_frame
-    c.is_fd = msg.is_fd
-    c.bitrate_switch = msg.bitrate_switch
-    c.error_state_indicator = msg.error_state_indicator
-    c.dlc = msg.dlc
-    c.data = bytearray(msg.data)
-    c.channel = channel
-    c.is_rx = is_rx
-    return c
-
-
 class InProcBus(can.BusABC):
     def __init__(
         self, channel: Any = "hil", receive_own_messages: bool = False, **kwargs: Any
@@ -98,22 +80,37 @@ class InProcBus(can.BusABC):
         ts = time.time()
         channel = self.channel_id
         if self.receive_own_messages:
-            self._deliver(copy_message(msg, ts, channel, False))
+            self._deliver(msg, ts, channel, False)
         for bus in self._peers:
-            bus._deliver(copy_message(msg, ts, channel, True))
+            bus._deliver(msg, ts, channel, True)
 
-    def _deliver(self, msg: can.Message) -> None:
+    def _deliver(self, msg: can.Message, timestamp: float, channel: Any, is_rx: bool) -> None:
+        """A copy of ``msg`` to this bus's handler or queue: its own Message, built slot by
+        slot, so a sender reusing ``msg`` cannot change it."""
+        c = _new(_Message)
+        c.timestamp = timestamp
+        c.arbitration_id = msg.arbitration_id
+        c.is_extended_id = msg.is_extended_id
+        c.is_remote_frame = msg.is_remote_frame
+        c.is_error_frame = msg.is_error_frame
+        c.is_fd = msg.is_fd
+        c.bitrate_switch = msg.bitrate_switch
+        c.error_state_indicator = msg.error_state_indicator
+        c.dlc = msg.dlc
+        c.data = bytearray(msg.data)
+        c.channel = channel
+        c.is_rx = is_rx
         handler = self.handler
         if handler is not None:
             if self._handling:
-                self._pending.append(msg)
+                self._pending.append(c)
                 return
             self._handling = True
             depth = _DEPTH
             depth[0] += 1
             t = _perf()
             try:
-                handler(msg)
+                handler(c)
                 pending = self._pending
                 while pending:
                     handler(pending.popleft())
@@ -123,7 +120,7 @@ class InProcBus(can.BusABC):
                 if not depth[0]:
                     _HANDLER_S[0] += _perf() - t
             return
-        self._queue.append(msg)
+        self._queue.append(c)
         if self._waiters:  # read after the append: a receiver that saw an empty queue waits
             with self._ready:
                 self._ready.notify()

@@ -8,7 +8,7 @@ import time
 import can
 import pytest
 
-from hil.inproc import InProcBus, copy_message
+from hil.inproc import InProcBus
 
 
 @pytest.fixture
@@ -21,23 +21,27 @@ def pair():
     b.shutdown()
 
 
-def test_copy_sets_every_slot_python_can_declares():
-    # copy_message builds the Message slot by slot: a slot added by a python-can upgrade
+def test_a_received_copy_sets_every_slot_python_can_declares(pair):
+    # The bus builds a receiver's copy slot by slot: a slot added by a python-can upgrade
     # and left unset would raise on access, so every declared slot must be readable.
+    a, b = pair
     msg = can.Message(arbitration_id=0x123, data=b"\x01\x02\x03", is_extended_id=False, dlc=3)
-    c = copy_message(msg, 12.5, "ch", True)
+    before = time.time()
+    a.send(msg)
+    c = b.recv(0.1)
+    assert c is not None
     for slot in can.Message.__slots__:
         if slot != "__weakref__":
             getattr(c, slot)
     ref = can.Message(
-        timestamp=12.5,
         arbitration_id=0x123,
         data=b"\x01\x02\x03",
         is_extended_id=False,
-        channel="ch",
+        channel=a.channel_id,
         is_rx=True,
     )
     assert c.equals(ref, timestamp_delta=None)
+    assert before <= c.timestamp <= time.time()
     msg.data[0] = 0xFF  # the sender reuses its Message: the receiver's copy must not change
     assert c.data[0] == 0x01
 

@@ -664,9 +664,11 @@ class Codec:
     ) -> None:
         """:meth:`pack_torque_into` for a drive group's frames in one call, every torque
         checked before any frame is sent."""
-        pack, to_raw, c16 = self._pack_torque_into, self.torque_to_raw, cycle & 0xFFFF
+        pack, c16, lsb, finite = self._pack_torque_into, cycle & 0xFFFF, self._lsb, math.isfinite
         for buf, torque_nm in zip(bufs, torques):
-            pack(buf, 0, to_raw(torque_nm), c16, 0)
+            if not finite(torque_nm):
+                self.torque_to_raw(torque_nm)  # raises, naming the torque
+            pack(buf, 0, raw_toward_zero(torque_nm, lsb, TORQUE_RAW_MAX), c16, 0)
 
     def decode_heartbeat_fast(self, arbitration_id: int, data: Buffer) -> tuple[DriveState, int]:
         """``(state, fault code)`` of a HEARTBEAT routed by :meth:`node_of`: each drive's
