@@ -83,9 +83,7 @@ def load(path: str | Path, **tables: dict[str, Any]) -> RunConfig:
 
     cfg = load_run_config(Path(path))
     try:
-        return cfg.with_overrides(**tables)
-    except ConfigError as exc:  # names the table and key
-        raise ConfigError(f"{path}: cannot override {exc}") from None
+        return cfg.with_overrides(**tables)  # a ConfigError names the file, table and key
     except (TypeError, AttributeError) as exc:
         raise ConfigError(f"{path}: cannot override {', '.join(tables)}: {exc}") from None
 

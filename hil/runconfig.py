@@ -96,6 +96,10 @@ class RunSection:
         require(0 <= self.spin_s < self.period_s, "spin_s must be in [0, period_s)")
 
 
+#: ``[run]`` keys that decide which files and tables are read: not overridable.
+_SHAPE_KEYS = frozenset({"robot", "controller", "profile", "drives"})
+
+
 @dataclass(frozen=True)
 class RunConfig:
     path: Path
@@ -168,17 +172,30 @@ class RunConfig:
 
     def with_overrides(self, **tables: Any) -> RunConfig:
         """A copy with some tables' fields replaced, e.g. ``run={"lockstep": True}``, each
-        value checked and converted as in a TOML file (tuples for lists, enums by value)."""
-        changes: dict[str, Any] = {}
-        sections = dict(self.sections)
-        for name, fields in tables.items():
-            table = sections[name] if name in sections else getattr(self, name)
-            new = dataclasses.replace(table, **convert_fields(type(table), fields, name))
-            if name in sections:
-                sections[name] = new
-            else:
-                changes[name] = new
-        return dataclasses.replace(self, sections=sections, **changes)
+        value checked and converted as in a TOML file (tuples for lists, enums by value), the
+        whole then checked across tables as on load (:func:`validate`)."""
+        try:
+            fixed = sorted(set(tables.get("run", ())) & _SHAPE_KEYS)
+            if fixed:
+                raise ConfigError(
+                    f"run.{fixed[0]}: the robot, controller and drives are read on load; "
+                    "load a config that names them instead"
+                )
+            changes: dict[str, Any] = {}
+            sections = dict(self.sections)
+            for name, fields in tables.items():
+                table = sections[name] if name in sections else getattr(self, name)
+                new = dataclasses.replace(table, **convert_fields(type(table), fields, name))
+                if name in sections:
+                    sections[name] = new
+                else:
+                    changes[name] = new
+            cfg = dataclasses.replace(self, sections=sections, **changes)
+            validate(cfg)
+        except ConfigError as exc:
+            detail = str(exc).removeprefix(f"{self.path}: ")
+            raise ConfigError(f"{self.path}: cannot override {detail}") from None
+        return cfg
 
     def resolved(self) -> dict[str, Any]:
         """The whole config as JSON-able data (recorded in every log)."""
@@ -259,6 +276,65 @@ def _groups(run: RunSection, n: int, path: Path) -> tuple[DriveGroup, ...]:
     return run.drives
 
 
+def validate(cfg: RunConfig) -> None:
+    """The checks across tables (sizes, limits against the robot's bounds, the drives'
+    torque fields, the bus budget): on load, and again on every :meth:`RunConfig.with_overrides`,
+    so a limit given in Python is held to what the same key in the file would be."""
+    path, run, robot, safety = cfg.path, cfg.run, cfg.robot, cfg.safety
+    n = robot.n
+    if len(run.q_d_deg) != n:
+        raise ConfigError(f"{path}: run.q_d_deg must have {n} entries")
+    for name, vec, size in (("q_c0", run.q_c0, n), ("phi_c0", run.phi_c0, robot.p)):
+        if vec and len(vec) != size:
+            raise ConfigError(f"{path}: run.{name} must have {size} entries (or none: zero)")
+    for g in cfg.groups:
+        section = drive_profiles.get(g.profile).section
+        ids = list(getattr(cfg.sections[section], "node_ids", ()))
+        if len(ids) != len(g.joints):
+            raise ConfigError(
+                f"{path}: {section}.node_ids must name one drive per joint of profile "
+                f"{g.profile!r} ({len(g.joints)}), got {ids}"
+            )
+    bad = cfg.transmission.check(n)
+    if bad:
+        raise ConfigError(f"{path}: {bad}")
+    for g in cfg.groups:
+        if g.bus and g.bus not in cfg.buses:
+            known = ", ".join(cfg.buses) or "none"
+            raise ConfigError(f"{path}: run.drives: no table [buses.{g.bus}] (have: {known})")
+    nodes: dict[tuple[str, int], str] = {}
+    for g in cfg.groups:
+        name = drive_profiles.get(g.profile).section
+        for node in cfg.sections[name].node_ids:
+            key = (g.bus, node)
+            if key in nodes:
+                raise ConfigError(
+                    f"{path}: node {node} is in both {nodes[key]}.node_ids and "
+                    f"{name}.node_ids: one bus, one node per id"
+                )
+            nodes[key] = name
+    if len(safety.tau_max) != n:
+        raise ConfigError(f"{path}: safety.tau_max must have {n} entries")
+    for i, (tm, T) in enumerate(zip(safety.tau_max, robot.torque_bounds)):
+        if tm > T:
+            raise ConfigError(
+                f"{path}: safety.tau_max[{i}] = {tm:g} N m exceeds the actuator bound T = {T:g} N m"
+            )
+    try:
+        safety.check_period(run.period_s)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    for i, (qd, (lo, hi)) in enumerate(zip(run.q_d_deg, safety.soft_limits_deg)):
+        if not lo <= qd <= hi:
+            raise ConfigError(
+                f"{path}: run.q_d_deg[{i}] = {qd:g} deg is outside the soft limits [{lo:g}, {hi:g}]"
+            )
+    for prof, ctx in cfg.contexts():
+        if prof.check is not None:
+            prof.check(ctx)
+    check_budget(cfg)
+
+
 def load_run_config(path: Path) -> RunConfig:
     data = read_toml(path)
     installed = {drive_profiles.get(name).section: name for name in drive_profiles.names()}
@@ -294,11 +370,6 @@ def load_run_config(path: Path) -> RunConfig:
     gains = load_controller(ctrl_path)
     check_dimensions(robot, gains, ctrl_path)
     n = robot.n
-    if len(run.q_d_deg) != n:
-        raise ConfigError(f"{path}: run.q_d_deg must have {n} entries")
-    for name, vec, size in (("q_c0", run.q_c0, n), ("phi_c0", run.phi_c0, robot.p)):
-        if vec and len(vec) != size:
-            raise ConfigError(f"{path}: run.{name} must have {size} entries (or none: zero)")
     groups = _groups(run, n, path)
     used = {drive_profiles.get(g.profile, f"{path}: run.profile").section: g for g in groups}
     sections: dict[str, Any] = {}
@@ -307,51 +378,8 @@ def load_run_config(path: Path) -> RunConfig:
             continue
         prof = drive_profiles.get(name)
         sec: Any = load_section(prof.config, data.get(section, {}), path, section)
-        g = used.get(section)
-        if g is None:
-            continue  # a table for a profile not in use: checked, not kept
-        ids = list(getattr(sec, "node_ids", ()))
-        if len(ids) != len(g.joints):
-            raise ConfigError(
-                f"{path}: {section}.node_ids must name one drive per joint of profile "
-                f"{g.profile!r} ({len(g.joints)}), got {ids}"
-            )
-        sections[section] = sec
-    bad = tables["transmission"].check(n)
-    if bad:
-        raise ConfigError(f"{path}: {bad}")
-    for g in groups:
-        if g.bus and g.bus not in tables["buses"]:
-            known = ", ".join(tables["buses"]) or "none"
-            raise ConfigError(f"{path}: run.drives: no table [buses.{g.bus}] (have: {known})")
-    nodes: dict[tuple[str, int], str] = {}
-    for g in groups:
-        name = drive_profiles.get(g.profile).section
-        for node in sections[name].node_ids:
-            key = (g.bus, node)
-            if key in nodes:
-                raise ConfigError(
-                    f"{path}: node {node} is in both {nodes[key]}.node_ids and "
-                    f"{name}.node_ids: one bus, one node per id"
-                )
-            nodes[key] = name
-    safety: SafetyConfig = tables["safety"]
-    if len(safety.tau_max) != n:
-        raise ConfigError(f"{path}: safety.tau_max must have {n} entries")
-    for i, (tm, T) in enumerate(zip(safety.tau_max, robot.torque_bounds)):
-        if tm > T:
-            raise ConfigError(
-                f"{path}: safety.tau_max[{i}] = {tm:g} N m exceeds the actuator bound T = {T:g} N m"
-            )
-    try:
-        safety.check_period(run.period_s)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
-    for i, (qd, (lo, hi)) in enumerate(zip(run.q_d_deg, safety.soft_limits_deg)):
-        if not lo <= qd <= hi:
-            raise ConfigError(
-                f"{path}: run.q_d_deg[{i}] = {qd:g} deg is outside the soft limits [{lo:g}, {hi:g}]"
-            )
+        if section in used:  # a table for a profile not in use: checked, not kept
+            sections[section] = sec
     sim: Any = data.get("sim")
     if simulator_installed():
         sim = load_simulator().sim_config(robot, sim or {}, str(path))
@@ -366,10 +394,7 @@ def load_run_config(path: Path) -> RunConfig:
         sections=sections,
         **tables,
     )
-    for prof, ctx in cfg.contexts():
-        if prof.check is not None:
-            prof.check(ctx)
-    check_budget(cfg)
+    validate(cfg)
     return cfg
 
 

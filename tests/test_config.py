@@ -140,3 +140,28 @@ def test_an_override_in_python_is_converted_and_checked_as_toml_is():
             cfg.with_overrides(safety=fields)
     with pytest.raises(ConfigError, match=r"run\.lockstep: expected true or false"):
         load(demo, run={"lockstep": 1})
+
+
+def test_an_override_is_held_to_the_checks_across_tables_the_file_is():
+    """``hil.load(path, safety={"tau_max": ...})`` once took a limit above the actuator's
+    T_i (150 / 15 N m in the robot file) that the same key in the TOML file is refused
+    for: the host clamp then let it through."""
+    from hil.api import load
+
+    demo = ROOT / "config" / "demo.toml"
+    one = ((-170.0, 170.0),)
+    bad = [
+        ({"safety": {"tau_max": (1000.0, 10.0)}}, r"tau_max\[0\] = 1000 N m exceeds .* T = 150"),
+        ({"safety": {"tau_max": (100.0,), "soft_limits_deg": one}}, "tau_max must have 2"),
+        ({"run": {"q_d_deg": (200.0, 0.0)}}, r"run.q_d_deg\[0\] = 200 deg is outside the soft"),
+        ({"safety": {"soft_limits_deg": ((-10.0, 10.0), *one)}}, "outside the soft limits"),
+        ({"transmission": {"ratio": (1.0,)}}, "transmission.ratio"),
+        ({"run": {"robot": "other.toml"}}, r"run.robot: the robot, controller and drives are"),
+        ({"run": {"drives": ()}}, r"run.drives: the robot"),
+    ]
+    for tables, message in bad:
+        with pytest.raises(ConfigError, match=message) as err:
+            load(demo, **tables)
+        assert str(err.value).startswith(f"{demo}: cannot override ")
+    ok = load(demo, safety={"tau_max": (150.0, 15.0)}).safety.tau_max  # at the bound: allowed
+    assert ok == (150.0, 15.0)

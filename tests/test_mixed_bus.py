@@ -52,7 +52,6 @@ def test_another_twins_heartbeats_do_not_keep_a_dead_hosts_motor_alive():
 
     silence_s = 0.2
     cfg = load_run_config(ROOT / "config/sim_two_buses.toml").with_overrides(
-        run={"drives": [{"profile": "odrive", "joints": [1]}, {"profile": "mit", "joints": [2]}]},
         sim={"silence_timeout_s": silence_s, "heartbeat_period_s": 0.02},
         bus={"channel": "test-mixed-silence"},
     )
