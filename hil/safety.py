@@ -139,6 +139,8 @@ class Safety:
         self._slot_prev = 0
         self._t_prev = 0.0
         self._fault_cycles = 0
+        #: Cycles of the reaction, the trip's first: its torques act for reaction_time_s.
+        self._reaction_cycles = math.ceil(cfg.reaction_time_s / period_s - 1e-9)
 
     def trip(self, reason: FaultReason, detail: str) -> bool:
         """Latch ``reason`` unless a fault is already latched; True when newly latched."""
@@ -283,17 +285,19 @@ class Safety:
             self.clamp_events += 1
 
     def reaction_into(self, velocity: Sequence[float] | None, tau: list[float]) -> bool:
-        """The latched fault's torque; False once the reaction is over (then disable)."""
+        """The latched fault's torque; False once the reaction is over (then disable), with
+        ``tau`` zero: what the loop sends after that goes to drives it is disabling."""
         self._fault_cycles += 1
+        cfg = self.cfg
+        active = self._fault_cycles <= self._reaction_cycles
         for i in range(self.n):
             self.clamped[i] = False
             tau[i] = 0.0
-        cfg = self.cfg
-        if cfg.fault_reaction is FaultReaction.DAMPING and velocity is not None:
+        if active and cfg.fault_reaction is FaultReaction.DAMPING and velocity is not None:
             for i in range(self.n):
                 v = velocity[i]
                 if math.isfinite(v):
                     lim = cfg.damping_torque_max[i]
                     t = -cfg.damping[i] * v
                     tau[i] = lim if t > lim else (-lim if t < -lim else t)
-        return self._fault_cycles * self.period_s < cfg.reaction_time_s
+        return active

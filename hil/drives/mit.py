@@ -108,7 +108,7 @@ class MitIO(RequestIO[bytes]):
         for j in range(self.n):
             self._frame(j, data, kind)
 
-    def send_torques(self, tau: Sequence[float], cycle: int) -> None:
+    def _send_torques(self, tau: Sequence[float]) -> None:
         self.frames_sent()
         for j in range(self.n):
             try:

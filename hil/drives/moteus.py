@@ -126,7 +126,7 @@ class MoteusIO(RequestIO[bytes]):
         for j in range(self.n):
             self._frame(j, data)
 
-    def send_torques(self, tau: Sequence[float], cycle: int) -> None:
+    def _send_torques(self, tau: Sequence[float]) -> None:
         self.frames_sent()
         lim = self.max_torque
         for j in range(self.n):

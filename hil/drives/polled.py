@@ -103,9 +103,25 @@ class RequestIO(PolledIO, Generic[_F]):
     cfg: Any  # the profile's table
     _pending: Sequence[object]  # per drive, our frames it has not answered (falsy: none)
 
+    #: This host enabled the drives and has not disabled them since: torque frames go out.
+    _host_enabled = False
+
     @abstractmethod
     def _all(self, frame: _F) -> None:
         """``frame`` to every drive (this cycle's frames: :meth:`frames_sent`)."""
+
+    @abstractmethod
+    def _send_torques(self, tau: Sequence[float]) -> None:
+        """One torque frame per drive."""
+
+    def send_torques(self, tau: Sequence[float], cycle: int) -> None:
+        """Torque frames only while the drives are ours, enabled: after :meth:`disable` (a
+        fault reaction over) the loop's zero torques go out as :meth:`poll`. A torque frame
+        may itself enable a drive that is at rest (moteus: a position-mode command)."""
+        if self._host_enabled:
+            self._send_torques(tau)
+        else:
+            self.poll()
 
     def _answered_all(self) -> bool:
         return not any(self._pending)
@@ -121,6 +137,7 @@ class RequestIO(PolledIO, Generic[_F]):
     def startup(self, timeout_s: float, enable: bool) -> None:
         """The rest frame first: every drive heard and its position read without any
         torque, none in fault."""
+        self._host_enabled = False
         if not self._exchange(self._rest_frame, timeout_s):
             hint = self._hint.format(cfg=self.cfg)
             raise StartupError(
@@ -140,8 +157,10 @@ class RequestIO(PolledIO, Generic[_F]):
         ):
             why = self.drive_fault.text if self.drive_fault else self._states()
             raise StartupError(f"{self._unit}s did not enter {self._enabled_mode}: {why}")
+        self._host_enabled = True
 
     def disable(self, timeout_s: float) -> None:
+        self._host_enabled = False
         self._exchange(self._rest_frame, timeout_s)
 
     def reset(self, timeout_s: float) -> None:

@@ -104,7 +104,7 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
         for j, node in enumerate(self.nodes):
             self._frame(j, mode_frame(kind, self.cfg.host_id, node, byte0), False)
 
-    def send_torques(self, tau: Sequence[float], cycle: int) -> None:
+    def _send_torques(self, tau: Sequence[float]) -> None:
         self.frames_sent()
         for j, node in enumerate(self.nodes):
             try:
