@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
-import signal
+import os
 import sys
 import threading
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -23,6 +23,7 @@ from .config import (
     load_experiment,
 )
 from .errors import CalibrationError, HilError, LogError
+from .signals import interrupts, on_stop_signals
 from .templates import resolve, shipped
 
 if TYPE_CHECKING:
@@ -308,7 +309,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     """The simulated drives: one node per drive group, each its own device on the bus."""
-    import signal
     import threading
 
     from .api import serve_sim
@@ -316,14 +316,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     cfg = _run_config(args)
     lockstep = True if args.lockstep else None
     stop = threading.Event()
-
-    def on_signal(signum: int, frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
     mode = "lockstep" if (lockstep or cfg.sim.time_mode == "lockstep") else "realtime"
-    with serve_sim(cfg, lockstep) as sim:
+    with on_stop_signals(lambda signum: stop.set()), serve_sim(cfg, lockstep) as sim:
         for g, node in zip(cfg.groups, sim.nodes):
             print(
                 f"hil sim: {len(node.drives)} {g.profile} drives (nodes "
@@ -631,22 +625,8 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-@contextmanager
-def _sigterm_interrupts() -> Iterator[None]:
-    """SIGTERM ends a command as Ctrl-C does (clean shutdown, exit 130), also in start-up;
-    during a run the loop's own handlers take over (:func:`hil.rig.run`)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
+#: A command whose standard output was closed under it (128 + SIGPIPE, as a shell says).
+EXIT_BROKEN_PIPE = 141
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -658,7 +638,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.exit_code
     func: Callable[[argparse.Namespace], int] = args.func
     try:
-        with _sigterm_interrupts():
+        with interrupts():
             return func(args)
     except HilError as exc:
         print(f"hil {args.command}: error: {exc}", file=sys.stderr)
@@ -666,6 +646,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hil {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # Standard output closed (`| head`, a terminal gone): a run stopped as on Ctrl-C
+        # (its shutdown is in hil.rig.run's finally). Python's own flush at exit must not
+        # fail again on the closed pipe.
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        print(f"hil {args.command}: standard output closed; stopped", file=sys.stderr)
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

@@ -15,8 +15,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -37,6 +36,7 @@ from .realtime import GcPause, apply_process, apply_thread
 from .record import LoopState
 from .runconfig import RunConfig
 from .safety import Safety
+from .signals import on_stop_signals
 from .tuning import check
 
 
@@ -93,7 +93,7 @@ class RunReport:
     warnings: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     io_counters: Any = None  # the joint I/O's frame counters (IOCounters)
-    interrupted: str = ""  # the signal (SIGINT, SIGTERM) that ended the run, if one did
+    interrupted: str = ""  # the signal (SIGINT, SIGTERM, SIGHUP) that ended the run, if one did
     faults: Any = None  # the run's FaultInjector (what was injected, for tests)
 
     @property
@@ -176,24 +176,9 @@ class StatusPrinter:
         self.out.flush()
 
 
-@contextmanager
-def _signals_stop(stop: Callable[[int], None]) -> Iterator[None]:
-    """Ctrl-C and SIGTERM end the run cleanly (zero torque, disable, flush): ``stop(signum)``."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def handler(signum: int, frame: object) -> None:
-        stop(signum)
-
-    for s in old:
-        signal.signal(s, handler)
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+#: How long a run waits for its loop thread to end after asking it to stop: a cycle's
+#: longest wait (lockstep's receive or record timeouts) is well inside it.
+_STOP_JOIN_S = 5.0
 
 
 def check_start_position(cfg: RunConfig, q: list[float]) -> None:
@@ -285,6 +270,8 @@ def run(
     nodes: list[Any] = []
     sim_threads: list[threading.Thread] = []
     loop: ControlLoop | None = None
+    io: JointIO | None = None
+    enabling = False  # ENABLE went out (or may have): the drives are disabled on every exit
     report = RunReport(stats=LoopStats(), warnings=warnings, faults=faults)
     t_wall = time.perf_counter()
     gc_pause = contextlib.ExitStack()
@@ -337,6 +324,7 @@ def run(
         # their grace for the first set-point.
         gc_pause.enter_context(GcPause(cfg.realtime.gc_freeze))
         if not cfg.run.dry_run:
+            enabling = True
             io.enable(cfg.run.startup_timeout_s)
         loop = ControlLoop(
             faults.wrap_controller(controller),
@@ -371,11 +359,16 @@ def run(
             loop.stop()
 
         worker = threading.Thread(target=body, name="control-loop")
-        with _signals_stop(interrupt):
+        with on_stop_signals(interrupt):
             worker.start()
-            while worker.is_alive():
-                worker.join(cfg.run.status_period_s)
-                printer.tick()
+            try:
+                while worker.is_alive():
+                    worker.join(cfg.run.status_period_s)
+                    printer.tick()
+            finally:  # whatever ends the wait (a status line that cannot be written): the
+                # loop stops before it is shut down, never sending beside the shutdown
+                loop.stop()
+                worker.join(_STOP_JOIN_S)
         loop.shutdown()
         printer.tick(final=True)
         report.stats = loop.stats
@@ -388,6 +381,11 @@ def run(
         if loop is not None and loop.stats.state is not LoopState.STOPPED:
             with contextlib.suppress(Exception):  # bus gone: the drives' watchdogs take over
                 loop.shutdown()
+        elif loop is None and enabling and io is not None:
+            # Start-up failed or was interrupted during or after ENABLE (a drive that did
+            # not enable, Ctrl-C): the drives that did enable are disabled, not left on.
+            with contextlib.suppress(Exception):
+                io.disable(cfg.run.shutdown_timeout_s)
         for node in nodes:
             node.stop()
         for t in sim_threads:

@@ -140,7 +140,9 @@ def _start_demo(out: Path) -> tuple[subprocess.Popen[str], list[str], threading.
     return p, lines, running
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize(
+    "sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=["SIGINT", "SIGTERM", "SIGHUP"]
+)
 def test_a_signal_ends_a_run_cleanly_with_exit_130(tmp_path, sig):
     """The run shuts down as designed (zero torque, drives disabled, log finalized) and says
     it was interrupted. A shared 2-core machine may latch a timing fault first (exit 4, see
@@ -175,3 +177,31 @@ def test_a_signal_ends_a_run_cleanly_with_exit_130(tmp_path, sig):
     assert len(rows) == cycles - (int(dropped.group(1)) if dropped else 0)
     stop = [e for e in rec.messages("/events") if e["code"] == "stop"]
     assert stop and stop[-1]["text"] == f"stopped after {cycles} cycles; drives disabled"
+
+
+def test_a_closed_standard_output_stops_a_run_as_ctrl_c_does(tmp_path):
+    """``hil demo | head``: the status line's write fails; the run stops cleanly (the log
+    finalized with its stop event) and says so in one line, exit 141, no traceback."""
+    out = tmp_path / "run.mcap"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "demo", "--duration", "0", "--out", str(out),
+         "--no-telemetry"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        assert p.stdout is not None and p.stderr is not None
+        while not p.stdout.readline().startswith("t="):  # the loop is running
+            assert p.poll() is None, p.stderr.read()
+        p.stdout.close()  # as `head` does when it has its lines
+        rc = p.wait(60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    stderr = p.stderr.read()
+    assert rc == 141, stderr
+    assert stderr.strip().splitlines()[-1] == "hil demo: standard output closed; stopped", stderr
+    assert "Traceback" not in stderr
+    rec = read_log(out)
+    assert rec.complete
+    stop = [e for e in rec.messages("/events") if e["code"] == "stop"]
+    assert stop and stop[-1]["text"].endswith("cycles; drives disabled")

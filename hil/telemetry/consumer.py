@@ -496,7 +496,11 @@ def main(
     ``can_ring``: name and capacity of the :class:`~hil.canlog.FrameRing` to drain.
     """
     terminated = threading.Event()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Ctrl-C and a hang-up reach the whole process group: the loop's process ends this one
+    # when its run has shut down, so the log is finalized after the last cycle.
+    for name in ("SIGINT", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
     signal.signal(signal.SIGTERM, lambda *_: terminated.set())
     ring = RecordRing(layout, capacity, name=ring_name)
     frames = None if can_ring is None else FrameRing(can_ring[1], name=can_ring[0])
