@@ -26,7 +26,17 @@ from ..errors import ConfigError, LogError
 from ..trajectory import format_table, summarize
 from .config import KEY_SEGMENT, TelemetryConfig
 from .mcap_io import LogData, read_logs, recover, to_trajectory
-from .messages import CAN_META, CONTROL, EVENTS, FIELDS, JOINT_STATE, TIMING, TOPICS, dumps
+from .messages import (
+    CAN_META,
+    CONTROL,
+    ESTIMATOR,
+    EVENTS,
+    FIELDS,
+    JOINT_STATE,
+    TIMING,
+    TOPICS,
+    dumps,
+)
 from .naming import free_name
 
 DEFAULT_ENDPOINT = TelemetryConfig().listen[0]
@@ -57,18 +67,20 @@ def write_csv(log: LogData, out_dir: Path) -> list[Path]:
     written = []
     for topic in TOPICS:
         msgs = log.messages(topic)
-        header = _columns(topic, msgs[0] if msgs else dict.fromkeys(FIELDS[topic], 0))
+        first = msgs[0] if msgs else dict.fromkeys(FIELDS[topic], 0)
+        keys = _keys(topic, first)
+        header = _columns(keys, first)
         path = out_dir / f"{topic.strip('/')}.csv"
         try:
             with path.open("w", newline="") as fh:
                 w = csv.writer(fh)
                 w.writerow(header)
                 for k, m in enumerate(msgs):
-                    cells = _cells(topic, m)
-                    if len(cells) != len(header):
+                    cells = _cells(keys, m)
+                    if cells is None or len(cells) != len(header):
                         raise LogError(
-                            f"{log.path}: {topic} message {k} has arrays of other widths than "
-                            "the first message's"
+                            f"{log.path}: {topic} message {k} has other fields or arrays of "
+                            "other widths than the first message's"
                         )
                     w.writerow(cells)
         except OSError as exc:
@@ -82,12 +94,21 @@ def write_csv(log: LogData, out_dir: Path) -> list[Path]:
 CSV_UNITS = {
     "t": "s", "q": "rad", "q_d": "rad", "q_err": "rad", "u": "N m", "tau": "N m",
     "margin": "N m", "lateness_us": "us", "compute_us": "us", "rx_wait_us": "us",
+    "dq": "rad/s", "tau_meas": "N m", "temp_c": "degC",
 }  # fmt: skip
 
 
-def _columns(topic: str, msg: dict[str, Any]) -> list[str]:
+def _keys(topic: str, first: dict[str, Any]) -> list[str]:
+    """The topic's contract fields, then what else its first message carries: the
+    estimator's are the controller's own state (L00 and SK97 have no ``phi_c``), the joint
+    state's the feedback its drives measure (``dq``, ``tau_meas``, ``temp_c``)."""
+    base = [k for k in FIELDS[topic] if topic != ESTIMATOR or k in ("t", "cycle")]
+    return base + [k for k in first if k not in base]
+
+
+def _columns(keys: list[str], msg: dict[str, Any]) -> list[str]:
     cols: list[str] = []
-    for key in FIELDS[topic]:
+    for key in keys:
         v = msg[key]
         unit = f" [{CSV_UNITS[key]}]" if key in CSV_UNITS else ""
         names = [f"{key}_{i}" for i in range(len(v))] if isinstance(v, list) else [key]
@@ -95,10 +116,12 @@ def _columns(topic: str, msg: dict[str, Any]) -> list[str]:
     return cols
 
 
-def _cells(topic: str, msg: dict[str, Any]) -> list[Any]:
-    """The contract's fields in order (a log's extra keys are not exported)."""
+def _cells(keys: list[str], msg: dict[str, Any]) -> list[Any] | None:
+    """``keys``' values in order; None when the message lacks one."""
     cells: list[Any] = []
-    for key in FIELDS[topic]:
+    for key in keys:
+        if key not in msg:
+            return None
         v = msg[key]
         for x in v if isinstance(v, list) else (v,):
             cells.append(int(x) if isinstance(x, bool) else x)

@@ -196,3 +196,50 @@ def test_foreign_mcap_without_run_metadata(tmp_path: Path) -> None:
         w.finish()
     with pytest.raises(LogError, match="no 'run' metadata"):
         to_trajectory(read_log(path))
+
+
+@pytest.mark.parametrize(
+    "config,controller", [("demo.toml", "sk97"), ("demo.toml", "l00"), ("sim_mit.toml", None)]
+)
+def test_csv_columns_are_the_runs_own(
+    root: Path, tmp_path: Path, config: str, controller: str | None
+) -> None:
+    """The estimator's columns are the controller's declared state (SK97 has no phi_c: its
+    CSV export once died on a KeyError), the joint state's include the feedback the drives
+    measured (MIT: dq, tau_meas, temp_c); every cell is the logged message's value."""
+    import subprocess
+    import sys
+
+    from hil.controllers import make_controller
+    from hil.model import make_model
+    from hil.runconfig import load_run_config
+
+    log = tmp_path / "run.mcap"
+    cmd = [sys.executable, "-m", "hil.cli", "demo", "--config", str(root / "config" / config),
+           "--duration", "0.25", "--lockstep", "--no-telemetry", "--out", str(log)]  # fmt: skip
+    cfg = load_run_config(root / "config" / config)
+    if controller is not None:
+        cmd += ["--controller", controller]
+        from dataclasses import replace
+
+        from hil.config import load_controller
+
+        cfg = replace(cfg, gains=load_controller(root / "config" / f"{controller}.toml"))
+    subprocess.run(cmd, check=True, capture_output=True, cwd=tmp_path)
+    ctrl = make_controller(make_model(cfg.robot), cfg.gains, cfg.run.period_s, cfg.q_d)
+    data = read_log(log)
+    write_csv(data, tmp_path / "csv")
+    for topic, fields in [
+        ("/estimator", [(name, w) for name, w in ctrl.state_layout()]),
+        ("/joint_state", [("q", 2), ("q_d", 2), ("q_err", 2)]
+         + ([(f, 2) for f in ("dq", "tau_meas", "temp_c")] if config == "sim_mit.toml" else [])),
+    ]:  # fmt: skip
+        with (tmp_path / "csv" / f"{topic[1:]}.csv").open() as fh:
+            rows = list(csv.reader(fh))
+        names = [h.split(" [")[0] for h in rows[0]]
+        assert names == ["t", "cycle"] + [f"{n}_{i}" for n, w in fields for i in range(w)]
+        msgs = data.messages(topic)
+        assert len(rows) == len(msgs) + 1 == 101
+        for row, m in zip(rows[1:], msgs):
+            want = [m["t"], m["cycle"]] + [x for n, _ in fields for x in m[n]]
+            assert [float(c) for c in row] == [float(x) for x in want]
