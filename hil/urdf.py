@@ -304,15 +304,16 @@ def complete(robot: RobotConfig, source: Path | str) -> RobotConfig:
         )
     params = robot.params
     if params.per_link:
-        if robot.theta_max is not None or robot.theta_uncertainty is not None:
+        mu, dc = params.mass_uncertainty or 0.0, params.com_uncertainty_m or 0.0
+        theta = np.array(changes.get("theta", robot.theta))
+        box = tuple(float(v) for v in np.maximum(chain.theta_box(mu, dc), np.abs(theta)))
+        # A config completed before (a log's recorded one) states this very bound: taken.
+        if robot.theta_uncertainty is not None or robot.theta_max not in (None, box):
             raise ConfigError(
                 "robot.params: mass_uncertainty/com_uncertainty_m give the theta bound; do not"
                 " also state theta_max or theta_uncertainty"
             )
-        mu, dc = params.mass_uncertainty or 0.0, params.com_uncertainty_m or 0.0
-        theta = np.array(changes.get("theta", robot.theta))
-        box = np.maximum(chain.theta_box(mu, dc), np.abs(theta))
-        changes["theta_max"] = tuple(float(v) for v in box)
+        changes["theta_max"] = box
         notes.append(
             f"theta bound: links' masses within +-{100 * mu:g} %, centres of mass within"
             f" +-{dc:g} m per coordinate (robot.params), by interval arithmetic on theta"

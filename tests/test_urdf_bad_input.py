@@ -83,3 +83,20 @@ def test_tune_refuses_torque_bounds_that_cannot_cover_the_gravity_bound(tmp_path
     assert len(err.strip().splitlines()) == 1
     assert re.search(r"joint 2 \(shoulder\): T_2 = 21 N m cannot cover the gravity bound "
                      r"B\^Ma_g2 = [\d.]+ N m \(\(3b\)", err), err  # fmt: skip
+
+
+def test_a_theta_bound_beside_the_links_uncertainty_is_refused_unless_it_is_the_computed_one():
+    """A completed table (a log's recorded config) states the bound the uncertainty gives:
+    loading it again is the same robot; any other stated bound is refused."""
+    from hil.config import load_robot, load_robot_table
+    from hil.errors import ConfigError
+    from hil.runconfig import _jsonable
+
+    path = CONFIG / "robots" / "ur5e.toml"
+    robot = load_robot(path)
+    table = _jsonable(robot)
+    again = load_robot_table(table, path)
+    assert again.theta_max == robot.theta_max and again.theta == robot.theta
+    other = dict(table, theta_max=[2 * v for v in robot.theta_max])
+    with pytest.raises(ConfigError, match="give the theta bound; do not also state theta_max"):
+        load_robot_table(other, path)

@@ -127,11 +127,14 @@ def test_coulomb_friction_with_stiction_on_a_gravity_free_joint(tmp_path):
     assert plant.dq[0] == pytest.approx((0.8 - 0.5) / h11 * 0.001, rel=0.02)
 
 
-def test_a_urdf_robots_log_reruns_to_the_same_torques(tmp_path, capsys):
+@pytest.mark.parametrize("name", ["arm3dof", "ur5e"])
+def test_a_urdf_robots_log_reruns_to_the_same_torques(tmp_path, capsys, name):
     """The log's config names the URDF by its resolved path and the model's table: a rerun
-    from the log alone rebuilds the controller and reproduces every logged u exactly."""
-    log = tmp_path / "arm3dof.mcap"
-    rig = ["demo", "--config", str(CONFIG / "arm3dof.toml"), "--lockstep", "--duration", "0.5"]
+    from the log alone rebuilds the controller and reproduces every logged u exactly. The
+    UR5e's theta bound comes from its links' uncertainty (robot.params): the log records
+    the bound computed, which loading the recorded table once refused as stated twice."""
+    log = tmp_path / f"{name}.mcap"
+    rig = ["demo", "--config", str(CONFIG / f"{name}.toml"), "--lockstep", "--duration", "0.5"]
     assert main([*rig, "--out", str(log)]) == 0
     capsys.readouterr()
     assert main(["replay", str(log), "--rerun"]) == 0
