@@ -23,6 +23,8 @@ from typing import Any
 
 import can
 
+from .signals import start_helpers_deaf_to_hangup
+
 #: One frame's slot: host time (s, the epoch), id, flags, dlc, data length, bus index, data.
 SLOT = struct.Struct("<dIBBBB64s")
 _HEADER = 3  # int64 words: written, read, dropped
@@ -47,6 +49,8 @@ class FrameRing:
         self.capacity = capacity
         size = 8 * _HEADER + capacity * SLOT.size
         self._owner = name is None
+        if self._owner:
+            start_helpers_deaf_to_hangup()
         self.shm = shared_memory.SharedMemory(create=self._owner, size=size, name=name)
         buf = self.shm.buf
         assert buf is not None

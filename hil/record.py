@@ -24,6 +24,7 @@ from multiprocessing import shared_memory
 from typing import Any
 
 from .errors import LogError
+from .signals import start_helpers_deaf_to_hangup
 
 _HEADER = 8  # int64 words: write count, read count, dropped, then spare
 _WAIT_POLL_S = 0.0005
@@ -120,6 +121,7 @@ class RecordRing:
         size = 8 * (_HEADER + capacity * self.width)
         self._owner = name is None
         if name is None:
+            start_helpers_deaf_to_hangup()
             self.shm = shared_memory.SharedMemory(create=True, size=size)
         else:
             # Attached from a spawned child, which shares the owner's resource tracker: the

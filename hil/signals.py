@@ -46,3 +46,21 @@ def _interrupt(signum: int) -> None:
 def interrupts() -> contextlib.AbstractContextManager[None]:
     """Every stop signal raises :class:`KeyboardInterrupt`, as Ctrl-C does."""
     return on_stop_signals(_interrupt)
+
+
+def start_helpers_deaf_to_hangup() -> None:
+    """Python's multiprocessing resource tracker (the shared-memory rings' janitor), started
+    now with SIGHUP ignored, which it keeps (SIG_IGN survives exec), as it ignores SIGINT
+    and SIGTERM of its own. Started on demand, a hang-up to the process group killed it,
+    and the run's end printed a traceback for every ring it no longer knew."""
+    from multiprocessing import resource_tracker
+
+    hup = getattr(signal, "SIGHUP", None)
+    if hup is None or threading.current_thread() is not threading.main_thread():
+        resource_tracker.ensure_running()
+        return
+    old = signal.signal(hup, signal.SIG_IGN)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        signal.signal(hup, old)

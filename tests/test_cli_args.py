@@ -4,6 +4,7 @@ ends a run cleanly with exit 130."""
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import subprocess
@@ -119,12 +120,14 @@ def test_reset_against_absent_drives_names_them(tmp_path):
 
 
 def _start_demo(out: Path) -> tuple[subprocess.Popen[str], list[str], threading.Event]:
-    """``hil demo`` in real time until stopped; its stdout lines collected by a thread, and
-    an event set at its first status line (the loop is running)."""
+    """``hil demo`` in real time until stopped, in a process group of its own (with its
+    telemetry process); its stdout lines collected by a thread, and an event set at its
+    first status line (the loop is running)."""
     p = subprocess.Popen(
         [sys.executable, "-m", "hil.cli", "demo", "--duration", "0", "--out", str(out),
          "--no-telemetry"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        start_new_session=True,
     )  # fmt: skip
     lines: list[str] = []
     running = threading.Event()
@@ -141,19 +144,28 @@ def _start_demo(out: Path) -> tuple[subprocess.Popen[str], list[str], threading.
 
 
 @pytest.mark.parametrize(
-    "sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=["SIGINT", "SIGTERM", "SIGHUP"]
-)
-def test_a_signal_ends_a_run_cleanly_with_exit_130(tmp_path, sig):
+    "sig,group",
+    [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGTERM, True),
+     (signal.SIGHUP, True)],
+    ids=["SIGINT", "SIGTERM", "SIGTERM-group", "SIGHUP-group"],
+)  # fmt: skip
+def test_a_signal_ends_a_run_cleanly_with_exit_130(tmp_path, sig, group):
     """The run shuts down as designed (zero torque, drives disabled, log finalized) and says
-    it was interrupted. A shared 2-core machine may latch a timing fault first (exit 4, see
-    test_cli_run.py): then the run is tried again, twice at most."""
+    it was interrupted. To the whole process group (a service manager's stop, a terminal's
+    hang-up) the telemetry process gets it too: it once finalized the file at once, its
+    last cycles and the stop event left out of a log that looked complete. A shared 2-core
+    machine may latch a timing fault first (exit 4, see test_cli_run.py): then the run is
+    tried again, twice at most."""
     for attempt in range(3):
         out = tmp_path / f"run{attempt}.mcap"
         p, lines, running = _start_demo(out)
         try:
             assert running.wait(60), "".join(lines) + (p.stderr.read() if p.stderr else "")
             time.sleep(0.5)
-            p.send_signal(sig)
+            if group:
+                os.killpg(p.pid, sig)
+            else:
+                p.send_signal(sig)
             rc = p.wait(60)
         finally:
             if p.poll() is None:

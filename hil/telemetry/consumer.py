@@ -7,14 +7,18 @@ in between; it never waits on the loop, and a real-time loop never waits on it (
 lockstep loop, which has no deadline, waits for a free row rather than drop one).
 
 It ends, after draining the ring and finalizing the file, when the loop says so (a
-``None`` on the event queue), on SIGTERM, or when the loop's process is gone (SIGKILL:
-its parent pid changes). SIGINT is ignored: Ctrl-C is the loop's to handle.
+``None`` on the event queue), :data:`TERM_GRACE_S` after a SIGTERM, or when the loop's
+process is gone (SIGKILL: its parent pid changes). SIGINT and SIGHUP are ignored: Ctrl-C
+and a hang-up are the loop's to handle. The grace is for a SIGTERM to the whole process
+group (a service manager stopping the run): the loop stops on its own SIGTERM and says so,
+and the cycles up to its stop event belong in the log.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import queue
 import signal
@@ -52,6 +56,9 @@ from .naming import part_path
 from .zenoh_io import open_session
 
 POLL_S = 0.005
+#: After a SIGTERM, how long the loop's own end of the run is waited for (the parent's
+#: :meth:`~hil.telemetry.process.TelemetryProcess.stop` waits 5 s for the file after its).
+TERM_GRACE_S = 2.0
 TIMING_WINDOW = 1000  # cycles the status percentiles are taken over
 MAX_FAULTS = 100  # the status keeps the latest ones
 TOML = "application/toml"
@@ -543,10 +550,13 @@ def _poll(
                 consumer.handle_frame(frame)
             consumer.can_dropped = frames.dropped
 
+    term_at = math.inf  # when SIGTERM came
     while True:
         drain()
         told = _take_events(events, consumer)
-        if told or terminated.is_set() or os.getppid() != parent_pid:
+        if terminated.is_set() and term_at == math.inf:
+            term_at = time.monotonic()
+        if told or os.getppid() != parent_pid or time.monotonic() - term_at >= TERM_GRACE_S:
             # The producer is closed or gone: what is in the ring now is all there will be.
             drain()
             return
