@@ -13,8 +13,10 @@ from pathlib import Path
 
 from .errors import ConfigError, LogError
 
-#: What ``hil init`` copies: every shipped config and the files they refer to.
-TEMPLATE_SUFFIXES = (".toml", ".dbc", ".eds", ".json5", ".json")
+#: What ``hil init`` copies: every shipped config and the files they refer to, the
+#: sub-folders' too (``robots/`` holds the URDF arms, ``uncertified/`` what ``hil check``
+#: refuses), so that a copy's relative references resolve as the shipped ones do.
+TEMPLATE_SUFFIXES = (".toml", ".dbc", ".eds", ".json5", ".json", ".urdf")
 
 
 def config_dir() -> Path:
@@ -41,20 +43,27 @@ def resolve(path: Path) -> Path:
 
 
 def templates() -> list[Path]:
+    """The shipped files, relative to :func:`config_dir`."""
+    root = config_dir()
     return sorted(
-        p for p in config_dir().iterdir() if p.is_file() and p.suffix in TEMPLATE_SUFFIXES
+        p.relative_to(root)
+        for p in root.rglob("*")
+        if p.is_file() and p.suffix in TEMPLATE_SUFFIXES and "__pycache__" not in p.parts
     )
 
 
 def init(dest: Path, force: bool = False) -> list[Path]:
     """Copy the templates into ``dest`` for editing; existing files are kept unless ``force``."""
-    files = templates()
-    clash = [dest / f.name for f in files if (dest / f.name).exists()]
+    root, files = config_dir(), templates()
+    clash = [f for f in files if (dest / f).exists()]
     if clash and not force:
         more = f" and {len(clash) - 1} more" if len(clash) > 1 else ""
-        raise ConfigError(f"{dest}: would overwrite {clash[0].name}{more} (give --force)")
+        raise ConfigError(f"{dest}: would overwrite {clash[0]}{more} (give --force)")
     try:
-        dest.mkdir(parents=True, exist_ok=True)
-        return [Path(shutil.copyfile(f, dest / f.name)) for f in files]
+        out = []
+        for f in files:
+            (dest / f).parent.mkdir(parents=True, exist_ok=True)
+            out.append(Path(shutil.copyfile(root / f, dest / f)))
+        return out
     except OSError as exc:
         raise LogError(f"{dest}: cannot write the templates: {exc.strerror or exc}") from None

@@ -48,6 +48,12 @@ def test_init_writes_editable_copies_that_check_and_refuses_to_overwrite(
         ROOT / "config/cia402_drive.eds"
     ).read_bytes()
     assert main(["check", str(dest / "sim_cia402.toml")]) == 0  # its relative refs resolve
+    # The URDF arms' robot files and URDFs live in robots/: copied, the copies check (they
+    # were left out, and "robots/arm2dof_urdf.toml: config file not found").
+    shipped = {p.relative_to(ROOT / "config") for p in (ROOT / "config").rglob("*.urdf")}
+    assert shipped and shipped <= {p.relative_to(dest) for p in dest.rglob("*.urdf")}
+    for name in ("arm2dof_urdf.toml", "arm3dof.toml", "ur5e.toml"):
+        assert main(["check", str(dest / name)]) == 0, name
     (dest / "demo.toml").write_text("# mine\n")
     capsys.readouterr()
     assert main(["init", str(dest)]) == 2
