@@ -329,6 +329,13 @@ def validate(cfg: RunConfig) -> None:
             raise ConfigError(
                 f"{path}: run.q_d_deg[{i}] = {qd:g} deg is outside the soft limits [{lo:g}, {hi:g}]"
             )
+    # The regressor bounds the certificate rests on hold over the reachable ranges only.
+    for i, (qd, (lo, hi)) in enumerate(zip(run.q_d_deg, robot.joint_ranges_deg or ())):
+        if not lo <= qd <= hi:
+            raise ConfigError(
+                f"{path}: run.q_d_deg[{i}] = {qd:g} deg is outside joint {i + 1}'s reachable "
+                f"range [{lo:g}, {hi:g}] deg (robot.joint_ranges_deg, or the URDF's limits)"
+            )
     for prof, ctx in cfg.contexts():
         if prof.check is not None:
             prof.check(ctx)

@@ -59,6 +59,10 @@ MAX_BLIND_S = 0.1
 MAX_SPEED_DEG_S = 3600.0
 
 
+#: The longest fault reaction (its drives enabled under zero or damping torque).
+MAX_REACTION_S = 10.0
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     tau_max: Vec
@@ -89,7 +93,11 @@ class SafetyConfig:
             f"safety.max_speed_deg_s = {self.max_speed_deg_s:g} is beyond what an arm can move "
             f"(at most {MAX_SPEED_DEG_S:g} deg/s, 10 rev/s): the jump check would be off",
         )
-        require(self.reaction_time_s >= 0, "safety.reaction_time_s must be >= 0")
+        require(
+            0 <= self.reaction_time_s <= MAX_REACTION_S,
+            f"safety.reaction_time_s must be in [0, {MAX_REACTION_S:g}] s: through it the drives"
+            " stay enabled with no controller",
+        )
         require(self.overrun_limit >= 0, "safety.overrun_limit must be >= 0 (0 = count only)")
         require(
             0 <= self.max_temperature_c < 1000,
@@ -103,6 +111,10 @@ class SafetyConfig:
             require(
                 all(0 < d <= t for d, t in zip(self.damping_torque_max, self.tau_max)),
                 "safety.damping_torque_max must be in (0, tau_max]",
+            )
+            require(
+                all(d >= 0 for d in self.damping),
+                "safety.damping must be >= 0 N m s/rad: a negative one pushes the arm on",
             )
 
     def check_period(self, period_s: float) -> None:

@@ -84,7 +84,22 @@ WRONG_UNITS = {
     ),
     "negative-reaction": (
         {"reaction_time_s = 0.1": "reaction_time_s = -0.1"},
-        "reaction_time_s must be >= 0",
+        "reaction_time_s must be in [0, 10] s",
+    ),
+    "endless-reaction": (  # the drives would stay enabled, uncontrolled, for ever
+        {"reaction_time_s = 0.1": "reaction_time_s = 1e300"},
+        "reaction_time_s must be in [0, 10] s",
+    ),
+    "negative-damping": (  # "braking" that pushes the arm on
+        {
+            'fault_reaction = "zero"': 'fault_reaction = "damping"\ndamping = [-1.0, 1.0]\n'
+            "damping_torque_max = [10.0, 1.0]"
+        },
+        "safety.damping must be >= 0",
+    ),
+    "counts-beyond-int32": (  # the position field would wrap: once enabled, then stale
+        {"counts_per_rev = 1048576": "counts_per_rev = 99999999999999999999999"},
+        "protocol.counts_per_rev = 99999999999999999999999: joint 1 at its soft limit -170 deg",
     ),
     "soft-limits-in-rad": (
         {SOFT_LIMITS: "soft_limits_deg = [[-2.9, 2.9], [-2.8, 2.8]]"},

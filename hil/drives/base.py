@@ -9,6 +9,7 @@ lives here; profiles only encode and decode.
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from collections import deque
@@ -280,6 +281,25 @@ def check_torque_range(
                 f"{path}: {name}: one unit is more than safety.tau_max[{i}] = {tm:g} N m, "
                 "so every torque would go out as 0"
             )
+
+
+INT32_MAX = 2**31 - 1
+
+
+def check_position_range(ctx: DriveContext, counts_per_rev: int, key: str) -> None:
+    """Every joint angle within the soft limits, as its motor's encoder reads it, must fit
+    the int32 position field: beyond it the count wraps, and a position the host cannot
+    trust starts no run (a 99999999999999 counts_per_rev once enabled the drives)."""
+    cfg, tr = ctx.cfg, ctx.cfg.transmissions()
+    for j in ctx.joints:
+        for deg in cfg.safety.soft_limits_deg[j]:
+            counts = abs(tr.motor_position(j, math.radians(deg))) * counts_per_rev / (2 * math.pi)
+            if counts > INT32_MAX:
+                raise ConfigError(
+                    f"{cfg.path}: {key} = {counts_per_rev}: joint {j + 1} at its soft limit "
+                    f"{deg:g} deg reads {counts:.3g} counts, beyond the int32 position field "
+                    f"(±{INT32_MAX}); lower {key} or the soft limits"
+                )
 
 
 def check_motor_torque(

@@ -107,7 +107,7 @@ from ..protocols.cia402 import (
 )
 from ..protocols.default import raw_toward_zero
 from ..protocols.state import DriveState
-from .base import DriveFault, JointIO, check_torque_range
+from .base import DriveFault, JointIO, check_position_range, check_torque_range
 
 # canopen logs an SDO timeout's abort as an error; with no logging configured Python would
 # print it next to our one-line StartupError. Configured logging still gets it.
@@ -820,8 +820,10 @@ def make_io(ctx: DriveContext, bus: can.BusABC) -> Cia402IO:
 
 
 def check(ctx: DriveContext) -> None:
-    """0x6071 in per mille of the rated torque must reach ``tau_max`` (when it is known
-    from the config; otherwise the drives tell at start-up, checked there)."""
+    """0x6064's int32 reaches the soft limits; 0x6071 in per mille of the rated torque must
+    reach ``tau_max`` (when it is known from the config; otherwise the drives tell at
+    start-up, checked there)."""
+    check_position_range(ctx, ctx.section.counts_per_rev, "cia402.counts_per_rev")
     rated = ctx.section.rated_torque_nm
     if rated:
         names = [

@@ -39,7 +39,7 @@ from ..protocols.default import (
     encode_ack,
 )
 from ..safety import FaultReason
-from .base import JointIO, check_torque_range
+from .base import JointIO, check_position_range, check_torque_range
 
 #: After start-up's first position from every drive, how long a second answer to the same
 #: SYNC (another node answering for a drive) is waited for before enabling is allowed.
@@ -366,6 +366,14 @@ def frames(ctx: DriveContext) -> list[FrameSpec]:
     ]
 
 
+def check(ctx: DriveContext) -> None:
+    """The torque field carries ``tau_max``; the int32 position reaches the soft limits."""
+    n, lsb = len(ctx.joints), ctx.section.torque_lsb
+    what = [f"protocol.torque_lsb = {lsb:g} N m"] * n
+    check_torque_range(ctx.cfg.path, ctx.tau_max, [lsb] * n, what, TORQUE_RAW_MAX)
+    check_position_range(ctx, ctx.section.counts_per_rev, "protocol.counts_per_rev")
+
+
 PROFILE = DriveProfile(
     "hil",
     "protocol",
@@ -374,11 +382,5 @@ PROFILE = DriveProfile(
     "firmware_sim.node:make_node",
     "the default protocol: SYNC-driven, per-node STATE/TORQUE frames (docs in README)",
     frames,
-    lambda ctx: check_torque_range(
-        ctx.cfg.path,
-        ctx.tau_max,
-        [ctx.section.torque_lsb] * len(ctx.joints),
-        [f"protocol.torque_lsb = {ctx.section.torque_lsb:g} N m"] * len(ctx.joints),
-        TORQUE_RAW_MAX,
-    ),
+    check,
 )
