@@ -11,6 +11,17 @@ from typing import Literal
 
 from hil.config import Vec, all_positive, require, same_length
 
+MAX_G = 100.0  # m/s^2: a plant on any planet, or on a centrifuge
+#: Integration steps per period: more is no more accurate than RK4 already is, only slower
+#: (a 1e8 once hung a one-second lockstep demo).
+MAX_SUBSTEPS = 1000
+MAX_START_DEG = 3600.0  # a start pose of ten turns at most
+MAX_SPEED_DEG_S = 3600.0  # as the host's safety.max_speed_deg_s: 10 rev/s
+
+
+def _check_substeps(n: int) -> None:
+    require(1 <= n <= MAX_SUBSTEPS, f"substeps must be in [1, {MAX_SUBSTEPS}]")
+
 
 @dataclass(frozen=True)
 class PlantParams:
@@ -43,7 +54,9 @@ class PlantParams:
             masses_and_inertias=(self.m1, self.m2, self.I1, self.I2),
             lengths=(self.l1, self.lc1, self.lc2),
         )
-        require(self.substeps >= 1, "substeps must be >= 1")
+        require(0 <= self.g <= MAX_G, f"g must be in [0, {MAX_G:g}] m/s^2 (Earth: 9.81)")
+        require(all(v >= 0 for v in self.viscous), "viscous must be >= 0 (friction takes energy)")
+        _check_substeps(self.substeps)
         require(self.encoder_counts_per_rev >= 0, "encoder_counts_per_rev must be >= 0 (0 = off)")
         require(self.coulomb_velocity_scale > 0, "coulomb_velocity_scale must be positive")
         require(all(c >= 0 for c in self.coulomb), "coulomb must be >= 0")
@@ -81,6 +94,14 @@ class SimConfig:
     rpdo_actuation: Literal["next_sync", "on_receipt"] = "next_sync"
 
     def __post_init__(self) -> None:
+        require(
+            all(abs(q) <= MAX_START_DEG for q in self.q0_deg),
+            f"sim.q0_deg entries must be within ±{MAX_START_DEG:g} deg",
+        )
+        require(
+            all(abs(v) <= MAX_SPEED_DEG_S for v in self.dq0_deg_s),
+            f"sim.dq0_deg_s entries must be within ±{MAX_SPEED_DEG_S:g} deg/s (10 rev/s)",
+        )
         require(self.watchdog_timeout_s > 0, "watchdog_timeout_s must be positive")
         require(
             self.actuation_delay_periods in (0, 1),
@@ -109,7 +130,7 @@ class UrdfPlantParams:
     encoder_counts_per_rev: int = 0
 
     def __post_init__(self) -> None:
-        require(self.substeps >= 1, "substeps must be >= 1")
+        _check_substeps(self.substeps)
         require(self.encoder_counts_per_rev >= 0, "encoder_counts_per_rev must be >= 0 (0 = off)")
         require(self.coulomb_velocity_scale > 0, "coulomb_velocity_scale must be positive")
         require(self.end_stop_stiffness >= 0, "end_stop_stiffness must be >= 0")

@@ -268,6 +268,12 @@ class RobotConfig:
 
     def __post_init__(self) -> None:
         n = len(self.joints)
+        for i, name in enumerate(self.joints):
+            require(bool(name.strip()), f"joints[{i}] is empty: name each joint")
+            require(
+                name not in self.joints[:i],
+                f"joints: {name!r} is named twice (each joint once, in chain order)",
+            )
         if self.torque_bounds:
             same_length(n, torque_bounds=self.torque_bounds)
             all_positive(torque_bounds=self.torque_bounds)

@@ -22,6 +22,10 @@ from dataclasses import dataclass
 
 from .config import Vec, require
 
+#: Gear ratios a real transmission has (a belt that speeds up ... a cascade of stages):
+#: beyond them a typo, and the positions and torques scaled by it overflow the wire fields.
+RATIO_MIN, RATIO_MAX = 1e-3, 1e4
+
 
 @dataclass(frozen=True)
 class TransmissionConfig:
@@ -34,7 +38,11 @@ class TransmissionConfig:
     motor_wrap_rad: Vec = ()  # the motor reads within ±this and wraps (0: no wrap)
 
     def __post_init__(self) -> None:
-        require(all(r > 0 for r in self.ratio), "transmission.ratio must be all positive")
+        require(
+            all(RATIO_MIN <= r <= RATIO_MAX for r in self.ratio),
+            f"transmission.ratio must be in [{RATIO_MIN:g}, {RATIO_MAX:g}] (motor turns per "
+            "joint turn)",
+        )
         require(
             all(d in (1, -1) for d in self.direction), "transmission.direction entries: 1 or -1"
         )

@@ -180,3 +180,38 @@ def test_a_target_beyond_the_arms_reachable_range_is_refused():
     with pytest.raises(ConfigError, match=r"run.q_d_deg\[1\] = 125 deg is outside joint 2's "
                        r"reachable range \[-119.977, 119.977\] deg"):  # fmt: skip
         cfg.with_overrides(safety=wide, run={"q_d_deg": (45.0, 125.0, -30.0)})
+
+
+@pytest.mark.parametrize(
+    "old,new,message",
+    [
+        # each once started the rig and then died on a traceback, torque already sent
+        ("g = 9.81", "g = 1e10", r"robot.plant: g must be in \[0, 100\]"),
+        ("g = 9.81", "g = -9.81", r"robot.plant: g must be in \[0, 100\]"),
+        ("viscous = [2.288, 0.175]", "viscous = [-50.0, -5.0]", "viscous must be >= 0"),
+        ("substeps = 2 ", "substeps = 100000000 ", r"substeps must be in \[1, 1000\]"),
+        ('joints = ["shoulder", "elbow"]', 'joints = ["a", "a"]', "'a' is named twice"),
+        ('joints = ["shoulder", "elbow"]', 'joints = ["", "elbow"]', r"joints\[0\] is empty"),
+    ],
+)
+def test_robot_values_no_arm_has_are_refused(tmp_path, root, old, new, message):
+    text = (root / "config/robot_arm2dof.toml").read_text()
+    assert old in text
+    with pytest.raises(ConfigError, match=message):
+        load_robot(write(tmp_path, "r.toml", text.replace(old, new)))
+
+
+@pytest.mark.parametrize(
+    "tables,message",
+    [
+        ({"sim": {"dq0_deg_s": (1e300, 0.0)}}, r"sim.dq0_deg_s entries must be within ±3600"),
+        ({"sim": {"q0_deg": (1e6, 0.0)}}, r"sim.q0_deg entries must be within ±3600"),
+        ({"transmission": {"ratio": (1e300, 1.0)}}, r"ratio must be in \[0.001, 10000\]"),
+        ({"transmission": {"ratio": (1e-300, 1.0)}}, r"ratio must be in \[0.001, 10000\]"),
+    ],
+)
+def test_run_values_no_rig_has_are_refused(root, tables, message):
+    from hil.runconfig import load_run_config
+
+    with pytest.raises(ConfigError, match=message):
+        load_run_config(root / "config" / "demo.toml").with_overrides(**tables)
