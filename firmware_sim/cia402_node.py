@@ -129,6 +129,7 @@ from hil.protocols.cia402 import (
     TRANS_SYNC_MAX,
     Cia402Config,
     Cia402State,
+    load_eds,
     restricted_can_id,
 )
 
@@ -369,7 +370,7 @@ class Cia402SimNode(BusNode):
         self.drives: list[SimDrive] = []
         hb_ms = struct.pack("<H", round(timing.heartbeat_period_s * 1000))
         for j, nid in enumerate(cfg.node_ids):
-            od_node = LocalNode(nid, canopen.import_od(str(eds), nid))
+            od_node = LocalNode(nid, load_eds(eds, nid))
             d = SimDrive(j, nid, od_node, rated_torque_nm[j], timing.watchdog_s)
             od_node.data_store.setdefault(OD_HEARTBEAT_TIME, {})[0] = hb_ms
             od_node.add_read_callback(self._reader(d))

@@ -302,6 +302,15 @@ def validate(cfg: RunConfig) -> None:
         if g.bus and g.bus not in cfg.buses:
             known = ", ".join(cfg.buses) or "none"
             raise ConfigError(f"{path}: run.drives: no table [buses.{g.bus}] (have: {known})")
+    channels: dict[tuple[str, str], str] = {}
+    for g in cfg.groups:
+        b, name = cfg.bus_of(g), f"[buses.{g.bus}]" if g.bus else "[bus]"
+        other = channels.setdefault((b.interface, str(b.channel)), name)
+        if other != name:  # two tables, one bus: each would take the other's frames as a peer's
+            raise ConfigError(
+                f"{path}: {name} and {other} are both {b.interface} channel {b.channel!r}: "
+                "one bus, one table (put the groups on one bus table, or give each its channel)"
+            )
     nodes: dict[tuple[str, int], str] = {}
     for g in cfg.groups:
         name = drive_profiles.get(g.profile).section

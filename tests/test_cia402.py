@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import re
 import threading
 import time
 
@@ -96,6 +97,38 @@ def test_the_eds_loads_with_canopen_and_has_the_cst_objects():
     assert od[0x6071].data_type == canopen.objectdictionary.INTEGER16
     assert od[0x6064].data_type == canopen.objectdictionary.INTEGER32
     assert all(od[i].pdo_mappable for i in (0x6040, 0x6041, 0x6064, 0x6071))
+
+
+@pytest.mark.parametrize(
+    "eds,message",
+    [
+        (None, r"EDS file not found \(cia402.eds"),
+        ("garbage\n", "cannot load the EDS: File contains no section headers."),
+        ("", "the EDS lacks 0x6040"),
+        ("DataType=0x0009", r"object 0x6071 \(Target torque\) has DataType 0x0009 "
+         r"\(VISIBLE_STRING\); CiA 301/402 give it 0x0003 \(INTEGER16\)"),
+    ],
+)  # fmt: skip
+def test_a_bad_eds_is_refused_on_load_by_check_and_demo_alike(tmp_path, capsys, eds, message):
+    """Once: a missing EDS passed `hil check` and ended `hil demo` in a FileNotFoundError
+    traceback; a string-typed 0x6071 started the rig and died encoding the first torque."""
+    from hil.cli import main
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text(CONFIG.read_text())
+    for name in ("robot_arm2dof.toml", "spsdc_ga.toml"):  # what the config names beside it
+        (tmp_path / name).write_text((CONFIG.parent / name).read_text())
+    if eds == "DataType=0x0009":  # 0x6071's type, and nothing else, changed
+        text = EDS.read_text()
+        at = text.index("[6071]")
+        end = text.index("DataType=0x0003", at)
+        (tmp_path / "cia402_drive.eds").write_text(text[:end] + eds + text[end + 15 :])
+    elif eds is not None:
+        (tmp_path / "cia402_drive.eds").write_text(eds)
+    for cmd in (["check", str(rig)], ["demo", "--config", str(rig), "--lockstep", "--no-log"]):
+        assert main(cmd) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and re.search(message, err[0]), err
 
 
 def test_config_table_loads_and_refuses_nonsense():

@@ -215,3 +215,18 @@ def test_run_values_no_rig_has_are_refused(root, tables, message):
 
     with pytest.raises(ConfigError, match=message):
         load_run_config(root / "config" / "demo.toml").with_overrides(**tables)
+
+
+def test_two_bus_tables_on_one_channel_are_refused(tmp_path, root):
+    """Each group's I/O would see the other's frames as a foreign node's: refused on load,
+    not found out when the drives are enabled."""
+    import shutil
+
+    from hil.runconfig import load_run_config
+
+    folder = shutil.copytree(root / "config", tmp_path / "config")
+    rig = folder / "sim_two_buses.toml"
+    rig.write_text(rig.read_text().replace('"hil-two-can1"', '"hil-two-can0"'))
+    with pytest.raises(ConfigError, match=r"\[buses.can1\] and \[bus\] are both "
+                       r"virtual channel 'hil-two-can0': one bus, one table"):  # fmt: skip
+        load_run_config(rig)

@@ -92,7 +92,6 @@ from ..protocols.cia402 import (
     OD_SUPPORTED_MODES,
     OD_TARGET_TORQUE,
     PDO_NOT_VALID,
-    REQUIRED_OBJECTS,
     RPDO1_BASE,
     SDO_RX_BASE,
     SDO_TX_BASE,
@@ -104,6 +103,7 @@ from ..protocols.cia402 import (
     Cia402State,
     decode_statusword,
     emcy_text,
+    load_eds,
 )
 from ..protocols.default import raw_toward_zero
 from ..protocols.state import DriveState
@@ -150,8 +150,6 @@ class Cia402IO(JointIO):
         super().__init__(bus, len(cfg.node_ids), joints)
         if len(tau_max) != self.n:
             raise ConfigError(f"cia402: {self.n} drives but {len(tau_max)} tau_max entries")
-        if not eds.is_file():
-            raise ConfigError(f"{eds}: EDS file not found (cia402.eds)")
         self.cfg = cfg
         self.nodes = list(cfg.node_ids)
         self.tau_max = [float(t) for t in tau_max]
@@ -162,14 +160,7 @@ class Cia402IO(JointIO):
         self.network.bus = bus
         self.remote: list[canopen.RemoteNode] = []
         for nid in self.nodes:
-            try:
-                od = canopen.import_od(str(eds), nid)
-            except Exception as exc:  # configparser and value errors of a broken file
-                raise ConfigError(f"{eds}: cannot load the EDS: {exc}") from None
-            missing = [f"{i:#06x}" for i in REQUIRED_OBJECTS if i not in od]
-            if missing:
-                raise ConfigError(f"{eds}: the EDS lacks {', '.join(missing)} (needed for CST)")
-            node = canopen.RemoteNode(nid, od)
+            node = canopen.RemoteNode(nid, load_eds(eds, nid))
             node.sdo.RESPONSE_TIMEOUT = cfg.sdo_timeout_s
             self.network.add_node(node)
             self.remote.append(node)
@@ -820,10 +811,12 @@ def make_io(ctx: DriveContext, bus: can.BusABC) -> Cia402IO:
 
 
 def check(ctx: DriveContext) -> None:
-    """0x6064's int32 reaches the soft limits; 0x6071 in per mille of the rated torque must
+    """0x6064's int32 reaches the soft limits; the EDS loads and types its objects as CiA
+    301/402 do; 0x6071 in per mille of the rated torque must
     reach ``tau_max`` (when it is known from the config; otherwise the drives tell at
     start-up, checked there)."""
     check_position_range(ctx, ctx.section.counts_per_rev, "cia402.counts_per_rev")
+    load_eds(ctx.section.eds_path(ctx.cfg.path.parent), ctx.section.node_ids[0])
     rated = ctx.section.rated_torque_nm
     if rated:
         names = [

@@ -13,9 +13,13 @@ import enum
 from dataclasses import dataclass
 from pathlib import Path
 
+import canopen
 from canopen.emcy import EmcyError
+from canopen.objectdictionary import ObjectDictionary, ODVariable
+from canopen.objectdictionary import datatypes as dt
 
 from ..config import Vec, require
+from ..errors import ConfigError
 from .state import DriveState
 
 SYNC_ID = 0x080
@@ -88,6 +92,48 @@ REQUIRED_OBJECTS = (
     0x1800,
     0x1A00,
 )
+
+#: The data type of each single-value object the profile reads or writes (CiA 301 v4.2
+#: section 7.4.8, CiA 402-2 section 6), as canopen's ``objectdictionary.datatypes`` numbers
+#: them: an EDS that gives another one (a string for 0x6071) would be encoded wrongly.
+OBJECT_TYPES = {
+    OD_DEVICE_TYPE: dt.UNSIGNED32, OD_ERROR_REGISTER: dt.UNSIGNED8,
+    OD_SYNC_COB_ID: dt.UNSIGNED32, OD_CYCLE_PERIOD: dt.UNSIGNED32,
+    OD_HEARTBEAT_TIME: dt.UNSIGNED16, OD_SYNC_OVERFLOW: dt.UNSIGNED8,
+    OD_ABORT_CONNECTION: dt.INTEGER16, OD_ERROR_CODE: dt.UNSIGNED16,
+    OD_CONTROLWORD: dt.UNSIGNED16, OD_STATUSWORD: dt.UNSIGNED16,
+    OD_QUICK_STOP_OPTION: dt.INTEGER16, OD_MODE: dt.INTEGER8, OD_MODE_DISPLAY: dt.INTEGER8,
+    OD_POSITION: dt.INTEGER32, OD_TARGET_TORQUE: dt.INTEGER16, OD_MAX_TORQUE: dt.UNSIGNED16,
+    OD_RATED_TORQUE: dt.UNSIGNED32, OD_TORQUE_ACTUAL: dt.INTEGER16,
+    OD_SUPPORTED_MODES: dt.UNSIGNED32,
+}  # fmt: skip
+
+
+def load_eds(path: Path, node_id: int) -> ObjectDictionary:
+    """The EDS's object dictionary for ``node_id``, refused (:class:`ConfigError`, one line
+    naming the file) when it is missing, does not parse, lacks an object cyclic synchronous
+    torque needs, or types one of them otherwise than CiA 301/402 do."""
+    if not path.is_file():
+        raise ConfigError(f"{path}: EDS file not found (cia402.eds, relative to the config)")
+    try:
+        od = canopen.import_od(str(path), node_id)
+    except Exception as exc:  # configparser's, canopen's and value errors of a broken file
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]  # one line
+        raise ConfigError(f"{path}: cannot load the EDS: {first}") from None
+    missing = [f"{i:#06x}" for i in REQUIRED_OBJECTS if i not in od]
+    if missing:
+        raise ConfigError(f"{path}: the EDS lacks {', '.join(missing)} (needed for CST)")
+    names = {v: k for k, v in vars(dt).items() if k.isupper() and isinstance(v, int)}
+    for index, want in OBJECT_TYPES.items():
+        var = od.get(index)
+        if isinstance(var, ODVariable) and var.data_type != want:
+            got = var.data_type or 0
+            raise ConfigError(
+                f"{path}: object {index:#06x} ({var.name}) has DataType {got:#06x} "
+                f"({names.get(got, '?')}); CiA 301/402 give it {want:#06x} ({names[want]})"
+            )
+    return od
+
 
 MODE_CST = 10  # cyclic synchronous torque
 SUPPORTS_CST = 1 << 9  # 0x6502 bit 9
