@@ -28,7 +28,7 @@ from .controllers import make_controller
 from .controllers.base import PaperController
 from .drives.base import JointIO
 from .drives.composite import CompositeIO
-from .errors import ConfigError, FaultError, StartupError
+from .errors import ConfigError, FaultError, LogError, StartupError
 from .faults import FaultInjector
 from .loop import ControlLoop, LoopStats, LoopTiming, percentiles
 from .model import make_model
@@ -110,13 +110,19 @@ class StatusPrinter:
     """The live status line and the event lines, printed from the main thread only."""
 
     def __init__(
-        self, loop: ControlLoop, out: TextIO, quiet: bool, telemetry_down: str | None = None
+        self,
+        loop: ControlLoop,
+        out: TextIO,
+        quiet: bool,
+        telemetry_down: str | None = None,
+        recorder_alive: Callable[[], bool] | None = None,
     ) -> None:
         self.loop = loop
         self.out = out
         self.quiet = quiet
         # Shown on every line: a start-up warning scrolls away, a dead telemetry must not.
         self.telemetry_down = telemetry_down
+        self.recorder_alive = recorder_alive  # the telemetry process (log, live view)
         self.tty = out.isatty()
         self._last_event: tuple[float, str, str, str] | None = None
         self._last_line = 0.0
@@ -164,6 +170,13 @@ class StatusPrinter:
         )
 
     def tick(self, final: bool = False) -> None:
+        alive = self.recorder_alive
+        if alive is not None and not alive():
+            self.recorder_alive = None  # said once; the run goes on, its log ends here
+            self.telemetry_down = "the telemetry process exited: no log or live view from here"
+            self.loop.event(
+                self.loop.stats.t, "error", "recorder_died", f"{self.telemetry_down} on"
+            )
         self._events()
         if self.quiet:
             return
@@ -339,7 +352,13 @@ def run(
         if on_loop is not None:
             on_loop(loop)
         faults.on_loop(loop, telemetry)
-        printer = StatusPrinter(loop, out, quiet, telemetry.telemetry_down if telemetry else None)
+        printer = StatusPrinter(
+            loop,
+            out,
+            quiet,
+            telemetry.telemetry_down if telemetry else None,
+            telemetry.alive if telemetry else None,
+        )
         result: dict[str, BaseException] = {}
 
         rt = cfg.realtime
@@ -455,7 +474,13 @@ def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
 
 
 def exit_status(report: RunReport) -> int:
-    """0, or 130 when a signal ended the run; a latched fault (exit 4) comes first."""
+    """0, or 130 when a signal ended the run; a latched fault (exit 4) comes first, then a
+    log left incomplete (exit 6: the telemetry process died or did not finish it)."""
     if report.faulted:
         raise FaultError(f"run ended in a latched fault: {report.stats.fault}")
+    if report.log_path is not None and report.telemetry.get("complete") is False:
+        raise LogError(
+            f"{report.log_path}: the log is incomplete: the telemetry process did not finish "
+            "it (`hil replay FILE --recover` writes a complete copy of what it holds)"
+        )
     return 130 if report.interrupted else 0

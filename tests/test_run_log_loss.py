@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import multiprocessing
 import os
 import signal
@@ -82,6 +83,47 @@ def test_lockstep_run_ends_with_a_log_error_when_the_recorder_dies(tmp_path: Pat
     assert "telemetry process exited" in str(exc.value) and "\n" not in str(exc.value)
     # what the recorder flushed before it was killed reads back, and nothing after the kill
     assert len(read_log(out).messages("/timing")) <= 400
+
+
+def test_realtime_run_says_at_once_that_the_recorder_died_and_ends_in_a_log_error(
+    tmp_path: Path,
+) -> None:
+    """Real time does not stop the arm for its log, but the operator is told on the next
+    status line and every one after, and the run does not end as if the log were whole
+    (it once went on silently to exit 0, half its cycles missing from the log)."""
+    import io
+
+    from hil.cli import _finish
+
+    cfg, _ = _logged(tmp_path, run={"lockstep": False, "duration_s": 1.5,
+                                    "status_period_s": 0.05})  # fmt: skip
+    killed: dict[str, float] = {}
+
+    def on_loop(loop: Any) -> None:
+        begin = loop.io.begin_cycle
+
+        def hooked(k: int) -> None:
+            if k == 200:
+                (child,) = [
+                    p for p in multiprocessing.active_children() if p.name == "hil-telemetry"
+                ]
+                assert child.pid is not None
+                os.kill(child.pid, signal.SIGKILL)
+                killed["t"] = loop.stats.t
+            begin(k)
+
+        loop.io.begin_cycle = hooked
+
+    text = io.StringIO()
+    report = run(cfg, with_sim=True, out=text, on_loop=on_loop)
+    assert killed and report.stats.t > 1.45 and not report.faulted  # it ran on to the end
+    lines = text.getvalue().splitlines()
+    died = [i for i, line in enumerate(lines) if "ERROR   recorder_died" in line]
+    assert died, lines
+    after = [line for line in lines[died[0] + 1 :] if line.startswith("t=")]
+    assert after and all("TELEMETRY DOWN: the telemetry process exited" in x for x in after)
+    with pytest.raises(LogError, match=r"the log is incomplete: the telemetry process did not"):
+        _finish(argparse.Namespace(command="demo"), cfg, report)
 
 
 # ------------------------------------------------------------------ the ring itself
