@@ -21,11 +21,16 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+import re
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -43,6 +48,10 @@ P1_SAMPLES = 2000
 #: Stated margin on the sampled Property 1 bounds: μ_m lowered, μ_M and k_c raised by it.
 P1_MARGIN = 0.05
 _REVOLUTE = {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned"}
+#: Relative slack on the triangle inequality of principal moments (rounded file values).
+TRIANGLE_TOL = 1e-6
+#: A decimal number as urdfdom reads one (no nan, inf, hex or digit separators).
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 
 
 @dataclass(frozen=True)
@@ -83,18 +92,208 @@ def _pin() -> Any:
     return pinocchio
 
 
+def _refuse(path: Path, what: str, fix: str) -> ConfigError:
+    return ConfigError(f"robot.params.urdf: {path}: {what}: {fix}")
+
+
+def _floats(
+    path: Path,
+    owner: str,
+    el: ET.Element | None,
+    attr: str,
+    n: int,
+    fix: str,
+    required: bool = True,
+) -> list[float]:
+    """``attr`` of ``el`` as ``n`` finite numbers ([]: absent and not required). urdfdom
+    drops an inertial it cannot read (printing an error, loading the rest of the arm), so a
+    bad number must be refused here."""
+    text = None if el is None else el.get(attr)
+    if el is None or text is None:
+        if required:
+            raise _refuse(path, f"{owner} <{attr if el is None else el.tag}> has no {attr}", fix)
+        return []
+    parts = text.split()
+    vals = [float(v) for v in parts if _NUMBER.fullmatch(v)]
+    if len(parts) != n or len(vals) != n or not all(map(math.isfinite, vals)):
+        what = "a finite number" if n == 1 else f"{n} finite numbers"
+        raise _refuse(path, f'{owner} <{el.tag} {attr}="{text}"> is not {what}', fix)
+    return vals
+
+
+def _number(
+    path: Path, owner: str, el: ET.Element, attr: str, fix: str, at_least: float | None = 0.0
+) -> float:
+    """A required finite number ``>= at_least`` (``> 0`` when ``at_least`` is None)."""
+    v = _floats(path, owner, el, attr, 1, fix)[0]
+    if (v <= 0) if at_least is None else (v < at_least):
+        bound = "> 0" if at_least is None else f">= {at_least:g}"
+        raise _refuse(path, f'{owner} <{el.tag} {attr}="{el.get(attr)}"> is not {bound}', fix)
+    return v
+
+
+def _inertial(path: Path, owner: str, inertial: ET.Element) -> float:
+    """One link's <inertial>, its mass returned (kg). ROS URDF spec, link/inertial: one
+    <mass value>, one <inertia ixx..izz> about the centre of mass, an optional <origin>;
+    a rigid body's inertia is positive definite, its principal moments obey a + b >= c."""
+    for attr in ("xyz", "rpy"):  # spec, origin: three numbers each, default zeros
+        _floats(path, owner, inertial.find("origin"), attr, 3, f"give {attr} as 3 numbers", False)
+    if len(inertial.findall("mass")) != 1:
+        raise _refuse(path, f"{owner} <inertial> needs one <mass>", 'write <mass value="KG"/>')
+    mass = _number(
+        path, owner, inertial.findall("mass")[0], "value", "give its mass in kg, > 0", None
+    )
+    if len(inertial.findall("inertia")) != 1:
+        fix = "write <inertia ixx=.. ixy=.. ixz=.. iyy=.. iyz=.. izz=../> (kg m^2)"
+        raise _refuse(path, f"{owner} <inertial> needs one <inertia>", fix)
+    el = inertial.findall("inertia")[0]
+    fix = "give the inertia about the centre of mass in kg m^2"
+    xx, yy, zz = (_number(path, owner, el, k, fix, None) for k in ("ixx", "iyy", "izz"))
+    xy, xz, yz = (_floats(path, owner, el, k, 1, fix)[0] for k in ("ixy", "ixz", "iyz"))
+    ev = np.linalg.eigvalsh(np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]))
+    moments = f"principal moments {', '.join(f'{v:.4g}' for v in ev)} kg m^2"
+    if ev[0] <= 0:
+        what = f"{owner} <inertia> is not positive definite ({moments})"
+        raise _refuse(path, what, "ixy, ixz, iyz are too large for ixx, iyy, izz")
+    if ev[0] + ev[1] < ev[2] * (1 - TRIANGLE_TOL):
+        what = f"{owner} <inertia> {moments} break the triangle inequality a + b >= c"
+        raise _refuse(path, what, "no rigid body has them: check ixx..izz")
+    return mass
+
+
+def _joint(path: Path, owner: str, joint: ET.Element, actuated: bool) -> None:
+    """ROS URDF spec, joint: <origin> (3 + 3 numbers), <axis xyz> (unused by fixed and
+    floating joints; a direction: not zero); for an actuated joint <limit> (lower, upper
+    default 0; effort, velocity required, >= 0) and <dynamics> (damping, friction >= 0)."""
+    for attr in ("xyz", "rpy"):
+        _floats(path, owner, joint.find("origin"), attr, 3, f"give {attr} as 3 numbers", False)
+    axis = joint.find("axis")
+    if axis is not None and joint.get("type") not in ("fixed", "floating"):
+        fix = "give its direction as 3 numbers, not all zero"
+        if not any(_floats(path, owner, axis, "xyz", 3, fix)):
+            raise _refuse(path, f'{owner} <axis xyz="{axis.get("xyz")}"> is zero', fix)
+    if not actuated:
+        return
+    limit = joint.find("limit")
+    if limit is None:
+        if joint.get("type") in ("revolute", "prismatic"):
+            fix = 'add <limit lower=".." upper=".." effort=".." velocity=".."/>'
+            raise _refuse(path, f"{owner} has no <limit>", fix)
+        return
+    lo, hi = (
+        (_floats(path, owner, limit, k, 1, f"give {k} in rad", False) or [0.0])[0]
+        for k in ("lower", "upper")
+    )
+    if not lo < hi:  # the arm's joint range: an actuated joint must move
+        what = f'{owner} <limit lower="{lo:g}" upper="{hi:g}"> is an empty range'
+        raise _refuse(path, what, "give lower < upper (rad)")
+    _number(path, owner, limit, "effort", "give its torque limit in N m, >= 0")
+    _number(path, owner, limit, "velocity", "give its speed limit in rad/s, >= 0")
+    dyn = joint.find("dynamics")
+    for k in ("damping", "friction"):
+        if dyn is not None and dyn.get(k) is not None:
+            _number(path, owner, dyn, k, f"give {k} as a number >= 0")
+
+
+def validate_urdf(path: Path, joints: Sequence[str]) -> dict[str, float]:
+    """Refuse, before Pinocchio reads the file, what urdfdom would drop (printing errors
+    but loading the rest: an arm lighter than the file says) or load as a wrong arm.
+
+    Returns each link's mass from the XML, for :func:`_check_masses`. Rules from the ROS
+    URDF XML specification (wiki.ros.org/urdf/XML/link, /joint): see :func:`_inertial`
+    and :func:`_joint`.
+    """
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise _refuse(path, f"malformed URDF, not well-formed XML ({exc})", "fix it") from None
+    except OSError as exc:
+        raise _refuse(path, f"cannot read it ({exc.strerror})", "make it readable") from None
+    if root.tag != "robot":  # spec: the root element of a URDF is <robot>
+        raise _refuse(path, f"malformed URDF, root <{root.tag}>", "a URDF is one <robot>")
+    masses: dict[str, float] = {}
+    for link in root.findall("link"):
+        owner, inertials = f"link {link.get('name')!r}", link.findall("inertial")
+        if len(inertials) > 1:  # spec: a link has an optional inertial, one
+            raise _refuse(path, f"{owner} has {len(inertials)} <inertial>", "keep one")
+        if inertials:
+            masses[str(link.get("name"))] = _inertial(path, owner, inertials[0])
+    for joint in root.findall("joint"):
+        _joint(path, f"joint {joint.get('name')!r}", joint, joint.get("name") in joints)
+    return masses
+
+
+@contextmanager
+def _stderr_into(sink: IO[bytes]) -> Iterator[None]:
+    """File descriptor 2 into ``sink`` (urdfdom writes its errors there, from C++), always
+    restored: hil's own line is the only one a bad input prints."""
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no fd 2: nothing to keep clean
+        yield
+        return
+    try:
+        os.dup2(sink.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _build_model(pin: Any, path: Path) -> Any:
+    """Pinocchio's model of the file; a refusal carries urdfdom's first error, not its
+    multi-line report."""
+    with tempfile.TemporaryFile() as sink:
+        try:
+            with _stderr_into(sink):
+                return pin.buildModelFromUrdf(str(path))
+        except Exception as exc:  # Pinocchio raises ValueError/RuntimeError with XML detail
+            sink.seek(0)
+            said = [ln.strip() for ln in sink.read().decode(errors="replace").splitlines()]
+            said = [ln for ln in said if ln and not ln.startswith("at line")]
+            errors = [ln.removeprefix("Error:").strip() for ln in said if ln.startswith("Error:")]
+            detail = (errors or said or str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise _refuse(path, f"malformed URDF ({detail})", "fix the file") from None
+
+
+def _check_masses(pin: Any, full: Any, path: Path, masses: dict[str, float]) -> None:
+    """Defence in depth: every inertial of the XML is in Pinocchio's model, with its mass
+    (links fixed to one another are one body: their masses summed)."""
+    bodies: dict[int, list[str]] = {}
+    for link in masses:
+        fid = full.getFrameId(link, pin.BODY)
+        if fid >= len(full.frames):
+            raise _refuse(path, f"link {link!r} is not in Pinocchio's model", "connect it")
+        bodies.setdefault(full.frames[fid].parentJoint, []).append(link)
+    for j, links in bodies.items():
+        want, got = sum(masses[k] for k in links), float(full.inertias[j].mass)
+        if not math.isclose(got, want, rel_tol=1e-9):
+            what = (
+                f"link {' + '.join(map(repr, links))}: mass {want:g} kg in the XML,"
+                f" {got:g} kg in Pinocchio's model (urdfdom dropped or changed an <inertial>)"
+            )
+            raise _refuse(path, what, "check the link's <inertial>")
+
+
 class Chain:
     """A URDF reduced to its actuated joints, with its gravity base parameters."""
 
     def __init__(self, path: Path, joints: Sequence[str]) -> None:
         pin = _pin()
+        for i, name in enumerate(joints):  # a repeated name made Pinocchio's arrays 1-D
+            if not name.strip():
+                raise ConfigError(f"robot.joints[{i}] is empty: name a joint of {path.name}")
+            if name in joints[:i]:
+                raise ConfigError(
+                    f"robot.joints[{i}]: {name!r} is listed twice: list each actuated joint"
+                    " once, in the URDF's order"
+                )
         if not path.is_file():
             raise ConfigError(f"robot.params.urdf: {path}: file not found")
-        try:
-            full = pin.buildModelFromUrdf(str(path))
-        except Exception as exc:  # Pinocchio raises ValueError/RuntimeError with XML detail
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ConfigError(f"robot.params.urdf: {path}: malformed URDF ({first})") from None
+        masses = validate_urdf(path, joints)
+        full = _build_model(pin, path)
+        _check_masses(pin, full, path, masses)
         names = list(full.names)
         for name in joints:
             if name not in names:

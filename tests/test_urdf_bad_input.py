@@ -62,13 +62,69 @@ CASES = {
 }
 
 
+def _edit(old: str, new: str) -> str:
+    """arm3dof.urdf with the first ``old`` (in link 'column' or joint 'yaw') made ``new``."""
+    assert old in URDF
+    return URDF.replace(old, new, 1)
+
+
+# Each once loaded (urdfdom printed errors, dropped the link's inertial, loaded the rest) or
+# died on a message naming no key. Rules: ROS URDF XML spec, link/inertial, joint.
+COLUMN = r"arm3dof\.urdf: link 'column' "
+EDITS = {
+    "mass not a number": ('"3.0"', '"heavy"', COLUMN + r'<mass value="heavy"> is not a finite'),
+    "mass nan": ('"3.0"', '"nan"', COLUMN + r'<mass value="nan"> is not a finite number'),
+    "mass missing": ('<mass value="3.0"/>', "", COLUMN + r"<inertial> needs one <mass>"),
+    "mass zero": ('"3.0"', '"0"', COLUMN + r'<mass value="0"> is not > 0: give its mass in kg'),
+    "mass negative": ('"3.0"', '"-3"', COLUMN + r'<mass value="-3"> is not > 0'),
+    "inertia inf": ('iyy="0.0225"', 'iyy="inf"', COLUMN + r'<inertia iyy="inf"> is not a finite'),
+    "inertia negative": ('iyy="0.0225"', 'iyy="-1"', COLUMN + r'<inertia iyy="-1"> is not > 0'),
+    "inertia not positive definite": (
+        'ixy="0"',
+        'ixy="5"',
+        COLUMN + r"<inertia> is not positive definite \(principal moments -4\.978",
+    ),
+    "inertia breaks the triangle inequality": (
+        'izz="0.0225"',
+        'izz="0.05"',
+        COLUMN + r"<inertia> principal moments 0\.0225, 0\.0225, 0\.05 kg m\^2 break the tri",
+    ),
+    "inertial origin": ('"0 0 0.15"', '"0 0 nan"', COLUMN + r'<origin xyz="0 0 nan"> is not 3'),
+    "axis zero": ('xyz="0 0 1"', 'xyz="0 0 0"', r"joint 'yaw' <axis xyz=\"0 0 0\"> is zero: give"),
+    "limits reversed": (
+        'lower="-2.967" upper="2.967"',
+        'lower="2.967" upper="-2.967"',
+        r"joint 'yaw' <limit lower=\"2\.967\" upper=\"-2\.967\"> is an empty range",
+    ),
+    "effort negative": (
+        'effort="20"',
+        'effort="-20"',
+        r"joint 'yaw' <limit effort=\"-20\"> is not",
+    ),
+    # past hil's checks, urdfdom's own report (7 lines on fd 2) is one line's detail
+    "urdfdom's error": (
+        '<child link="column"/>',
+        '<child link="colum"/>',
+        r"malformed URDF \(Failed to build tree: child link \[colum\] of joint \[yaw\] not found",
+    ),
+}
+CASES |= {k: (_edit(old, new), ("", ""), pattern) for k, (old, new, pattern) in EDITS.items()}
+CASES["not a robot"] = (
+    URDF.replace("<robot ", "<robt ").replace("</robot>", "</robt>"),
+    ("", ""),
+    r"malformed URDF, root <robt>: a URDF is one <robot>",
+)
+CASES["duplicate joint"] = (URDF, ('"elbow"]', '"shoulder"]'), r"'shoulder' is named twice")
+
+
 @pytest.mark.parametrize("case", list(CASES), ids=list(CASES))
-def test_bad_urdf_robot_is_one_line_exit_2_and_nothing_sent(tmp_path, capsys, case):
+def test_bad_urdf_robot_is_one_line_exit_2_and_nothing_sent(tmp_path, capfd, case):
+    """capfd: urdfdom writes to file descriptor 2 itself, past sys.stderr."""
     urdf, edit, pattern = CASES[case]
     rig, channel = _rig(tmp_path, urdf, edit)
     with taps(channel) as frames:
         code = main(["demo", "--config", str(rig), "--lockstep", "--duration", "1"])
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert re.search(pattern, err), err
@@ -100,3 +156,45 @@ def test_a_theta_bound_beside_the_links_uncertainty_is_refused_unless_it_is_the_
     other = dict(table, theta_max=[2 * v for v in robot.theta_max])
     with pytest.raises(ConfigError, match="give the theta bound; do not also state theta_max"):
         load_robot_table(other, path)
+
+
+def test_chain_refuses_a_repeated_or_empty_joint_name():
+    """Chain on its own (a robot table bypassing the loader): once an IndexError."""
+    from hil.errors import ConfigError
+    from hil.urdf import Chain
+
+    path = CONFIG / "robots" / "arm3dof.urdf"
+    with pytest.raises(ConfigError, match=r"robot\.joints\[1\]: 'yaw' is listed twice"):
+        Chain(path, ("yaw", "yaw"))
+    with pytest.raises(ConfigError, match=r"robot\.joints\[0\] is empty"):
+        Chain(path, ("", "yaw"))
+
+
+def test_an_inertial_pinocchio_lost_is_refused_after_loading(tmp_path, capfd, monkeypatch):
+    """Defence in depth: with a laxer number check (Python's float reads 3_0 as 30, urdfdom
+    refuses it and drops the inertial), the masses compared after loading still refuse."""
+    import hil.urdf
+
+    monkeypatch.setattr(hil.urdf, "_NUMBER", re.compile(r"\S+"))
+    rig, channel = _rig(tmp_path, _edit('"3.0"', '"3_0"'))
+    with taps(channel) as frames:
+        code = main(["demo", "--config", str(rig), "--lockstep", "--duration", "1"])
+    err = capfd.readouterr().err
+    assert code == 2 and frames == []
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert re.search(r"link 'column': mass 30 kg in the XML, 0 kg in Pinocchio's model", err), err
+
+
+def test_stderr_is_restored_after_a_refused_urdf(tmp_path, capfd):
+    """fd 2 is redirected only around Pinocchio's parse: later output still reaches it."""
+    import os
+
+    from hil.errors import ConfigError
+    from hil.urdf import Chain
+
+    bad = tmp_path / "bad.urdf"
+    bad.write_text(_edit('<child link="column"/>', '<child link="colum"/>'))
+    with pytest.raises(ConfigError, match="child link"):
+        Chain(bad, ("yaw",))
+    os.write(2, b"after\n")
+    assert capfd.readouterr().err == "after\n"
