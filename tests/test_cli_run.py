@@ -29,6 +29,7 @@ def write_config(tmp_path: Path, replace: dict[str, str], base: str = "demo.toml
         '"robot_arm2dof.toml"', f'"{(ROOT / "config/robot_arm2dof.toml").as_posix()}"'
     )
     text = text.replace('"spsdc_ga.toml"', f'"{(ROOT / "config/spsdc_ga.toml").as_posix()}"')
+    text = text.replace('"cia402_drive.eds"', f'"{(ROOT / "config/cia402_drive.eds").as_posix()}"')
     p = tmp_path / "rig.toml"
     p.write_text(text)
     return p
