@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from . import __version__
-from .cliargs import Parser, UsageError, seconds
+from .cliargs import Parser, UsageError, log_path, seconds
 from .config import (
     MAX_DURATION_S,
     MAX_EXPERIMENT_S,
@@ -436,7 +436,7 @@ def _add_run_options(
         action="store_true",
         help="no real time: one period per SYNC, as fast as possible",
     )
-    p.add_argument("--out", type=Path, default=None, help="MCAP log path")
+    p.add_argument("--out", type=log_path, default=None, help="MCAP log path (FILE.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
     p.add_argument("--no-telemetry", action="store_true", help="do not publish on Zenoh")
     p.add_argument("--quiet", action="store_true", help="no live status line")

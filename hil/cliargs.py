@@ -88,6 +88,14 @@ def plot_path(text: str) -> Path:
     return p
 
 
+def log_path(text: str) -> Path:
+    """An MCAP log file (``--out``): a name ending in .mcap, not a folder."""
+    p = Path(text)
+    if p.suffix.lower() != ".mcap" or p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: give a log file name ending in .mcap")
+    return p
+
+
 def rig_name(text: str) -> str:
     """One Zenoh key segment, as ``[telemetry] rig`` must be."""
     from .telemetry.config import TelemetryConfig

@@ -36,10 +36,17 @@ Mat = tuple[tuple[float, ...], ...]
 _UNION_TYPES: tuple[Any, ...] = (typing.Union, types.UnionType)
 
 
+#: A config is a few kB: what is larger (or endless, as /dev/zero) is no config.
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def read_toml(path: Path) -> dict[str, Any]:
     try:
         with path.open("rb") as fh:
-            return tomllib.load(fh)
+            data = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(data) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: more than {MAX_CONFIG_BYTES >> 20} MB: not a config file")
+        return tomllib.loads(data.decode())
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
     except PermissionError:

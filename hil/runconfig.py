@@ -185,7 +185,11 @@ class RunConfig:
             sections = dict(self.sections)
             for name, fields in tables.items():
                 table = sections[name] if name in sections else getattr(self, name)
-                new = dataclasses.replace(table, **convert_fields(type(table), fields, name))
+                try:
+                    new = dataclasses.replace(table, **convert_fields(type(table), fields, name))
+                except ConfigError as exc:  # the table's own checks: say which table
+                    text = str(exc) if str(exc).startswith(name) else f"{name}: {exc}"
+                    raise ConfigError(text) from None
                 if name in sections:
                     sections[name] = new
                 else:

@@ -184,6 +184,8 @@ OTHER_COMMANDS = {
     "monitor-rig": (["monitor", "--rig", "a/b", "--once"], 2, "one Zenoh key segment"),
     "demo-inject": (["demo", "--inject", "drop_rate=150%", "--no-log"], 2, "drop_rate"),
     "paper-duration": (["paper", "--duration", "-1", "--out", "{tmp}/p"], 2, "--duration"),
+    "demo-out-folder": (["demo", "--out", "{tmp}", "--lockstep"], 2, "ending in .mcap"),
+    "demo-out-not-mcap": (["demo", "--out", "{tmp}/run.txt", "--lockstep"], 2, "ending in .mcap"),
 }  # fmt: skip
 BENCH_UNITS = {
     "bench-negative-duration": ["bench", "--duration", "-1", "--no-cyclictest"],

@@ -113,6 +113,11 @@ class LogConfig:
         require(256 <= self.can_ring <= 1 << 22, f"can_ring must be in [256, {1 << 22}] frames")
         require(bool(self.dir), "dir must not be empty (use '.' for the working folder)")
         require(self.path is None or bool(self.path), "path must not be empty")
+        require(
+            self.path is None or self.path.lower().endswith(".mcap"),
+            f"path {self.path!r} must end in .mcap (the log is an MCAP file; split parts and "
+            "hil replay go by the name)",
+        )
 
 
 @dataclass(frozen=True)

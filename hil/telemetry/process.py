@@ -47,6 +47,8 @@ def _create(path: Path, numbered: bool) -> Path:
     An existing file is never overwritten: a default name gets a ``-2``, ``-3``... suffix,
     an explicit ``log.path`` is refused.
     """
+    if path.is_dir():
+        raise LogError(f"{path}: is a folder; give the log a file name ending in .mcap")
     candidates = naming.numbered(path) if numbered else iter([path])
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
