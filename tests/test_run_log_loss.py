@@ -57,28 +57,34 @@ def test_realtime_drops_are_counted_and_in_the_exit_summary(tmp_path: Path) -> N
     assert f"dropped records {dropped} (log has gaps)" in summary_lines(cfg, report)
 
 
-def test_lockstep_run_ends_with_a_log_error_when_the_recorder_dies(tmp_path: Path) -> None:
-    cfg, out = _logged(tmp_path, run={"duration_s": 30.0}, log={"ring_rows": 32})
-    killed: dict[str, int] = {}
+def _kill_recorder_at(cycle: int, killed: dict[str, float]) -> Any:
+    """An ``on_loop`` hook: SIGKILL to the telemetry process as ``cycle`` begins (its
+    loop time in ``killed["t"]``)."""
 
     def on_loop(loop: Any) -> None:
         begin = loop.io.begin_cycle
 
         def hooked(k: int) -> None:
-            if k == 400:
+            if k == cycle:
                 (child,) = [
                     p for p in multiprocessing.active_children() if p.name == "hil-telemetry"
                 ]
                 assert child.pid is not None
                 os.kill(child.pid, signal.SIGKILL)
-                killed["cycle"] = k
+                killed["t"] = loop.stats.t
             begin(k)
 
         loop.io.begin_cycle = hooked
 
+    return on_loop
+
+
+def test_lockstep_run_ends_with_a_log_error_when_the_recorder_dies(tmp_path: Path) -> None:
+    cfg, out = _logged(tmp_path, run={"duration_s": 30.0}, log={"ring_rows": 32})
+    killed: dict[str, float] = {}
     t0 = time.monotonic()
     with pytest.raises(LogError) as exc:
-        run(cfg, with_sim=True, quiet=True, on_loop=on_loop)
+        run(cfg, with_sim=True, quiet=True, on_loop=_kill_recorder_at(400, killed))
     assert killed and time.monotonic() - t0 < cfg.log.lockstep_wait_s
     assert "telemetry process exited" in str(exc.value) and "\n" not in str(exc.value)
     # what the recorder flushed before it was killed reads back, and nothing after the kill
@@ -98,24 +104,8 @@ def test_realtime_run_says_at_once_that_the_recorder_died_and_ends_in_a_log_erro
     cfg, _ = _logged(tmp_path, run={"lockstep": False, "duration_s": 1.5,
                                     "status_period_s": 0.05})  # fmt: skip
     killed: dict[str, float] = {}
-
-    def on_loop(loop: Any) -> None:
-        begin = loop.io.begin_cycle
-
-        def hooked(k: int) -> None:
-            if k == 200:
-                (child,) = [
-                    p for p in multiprocessing.active_children() if p.name == "hil-telemetry"
-                ]
-                assert child.pid is not None
-                os.kill(child.pid, signal.SIGKILL)
-                killed["t"] = loop.stats.t
-            begin(k)
-
-        loop.io.begin_cycle = hooked
-
     text = io.StringIO()
-    report = run(cfg, with_sim=True, out=text, on_loop=on_loop)
+    report = run(cfg, with_sim=True, out=text, on_loop=_kill_recorder_at(200, killed))
     assert killed and report.stats.t > 1.45 and not report.faulted  # it ran on to the end
     lines = text.getvalue().splitlines()
     died = [i for i, line in enumerate(lines) if "ERROR   recorder_died" in line]
