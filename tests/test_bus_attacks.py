@@ -392,14 +392,19 @@ def test_cia402_host_catches_a_forged_tpdo(cia_rig):
     assert r.io.q[0] == pytest.approx(counts * 2 * math.pi / r.io.cfg.counts_per_rev)
 
 
-@pytest.mark.parametrize("what", ["sync", "rpdo", "rtr"])
+@pytest.mark.parametrize("what", ["sync", "rpdo", "rpdo-8-bytes", "rtr"])
 def test_cia402_host_catches_another_master(cia_rig, what):
+    """An 8-byte RPDO1 too: its mapped 4 bytes are processed (CiA 301 PDO, length exceeded),
+    so a drive obeys it (it was only a warning)."""
     from hil.protocols.cia402 import HEARTBEAT_BASE, RPDO1_BASE, SYNC_ID
 
     r = cia_rig
     msg = {
         "sync": can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False),
         "rpdo": can.Message(arbitration_id=RPDO1_BASE + 2, data=bytes(4), is_extended_id=False),
+        "rpdo-8-bytes": can.Message(
+            arbitration_id=RPDO1_BASE + 2, data=bytes(8), is_extended_id=False
+        ),
         "rtr": can.Message(  # node guarding: a CANopen master asking node 1 for its state
             arbitration_id=HEARTBEAT_BASE + 1, is_remote_frame=True, is_extended_id=False, dlc=1
         ),

@@ -13,6 +13,7 @@ import math
 import re
 import threading
 import time
+from typing import Any
 
 import can
 import canopen
@@ -648,3 +649,18 @@ def test_a_rebooted_drive_is_a_fault_and_reset_sets_it_up_again(rig):
     for k in range(12, 20):
         r.cycle(k, (5.0, 1.0))
     assert r.io.fresh == [True, True] and r.plant.tau == pytest.approx([5.0, 1.0])
+
+
+def test_a_clean_run_reports_no_other_node_on_the_bus():
+    """The TPDO1s answering the SYNC that actuates DISABLE are that SYNC's: every clean
+    run once ended with SPOOFED_FEEDBACK warnings, four conflicting frames counted and
+    the I/O's bus fault latched."""
+    from can_helpers import rig_config, run_recorded
+
+    box: dict[str, Any] = {}
+    cfg = rig_config("config/sim_cia402.toml", run={"duration_s": 0.5})
+    rep, _ = run_recorded(cfg, on_loop=lambda loop: box.update(loop=loop))
+    io = box["loop"].io
+    assert not rep.faulted and rep.io_counters.conflicting_frames == 0
+    assert io.bus_fault is None
+    assert not [e for e in io.events if e[1] == "spoofed_feedback"]

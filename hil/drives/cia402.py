@@ -175,7 +175,8 @@ class Cia402IO(JointIO):
             self._route[SDO_TX_BASE + nid] = (_SDO, j)
             self._route[RPDO1_BASE + nid] = (_HOST, j)
             self._route[SDO_RX_BASE + nid] = (_HOST, j)
-            self._host_frames[RPDO1_BASE + nid] = (f"RPDO1 of node {nid}", (4,))
+            # A longer RPDO1 is obeyed too (CiA 301: the mapped bytes are processed)
+            self._host_frames[RPDO1_BASE + nid] = (f"RPDO1 of node {nid}", (4, 5, 6, 7, 8))
             self._host_frames[SDO_RX_BASE + nid] = (f"SDO request to node {nid}", (8,))
             for base, what in (
                 (TPDO1_BASE, "TPDO1"),
@@ -438,9 +439,14 @@ class Cia402IO(JointIO):
             self._cw[j] = CW_QUICK_STOP
 
     def _sync_now(self) -> None:
-        """A SYNC outside the loop's cycle: the drives actuate what RPDO1s they hold."""
+        """A SYNC outside the loop's cycle: the drives actuate what RPDO1s they hold. Their
+        TPDO1s answer this SYNC, not the cycle's: no reading of theirs is compared with
+        the cycle's (every clean run once ended in SPOOFED_FEEDBACK warnings at DISABLE)."""
         self._in_cycle = self._cycle_open = self._rpdo_sent = False
         self._own_sync = True
+        for j in range(self.n):
+            self.fresh[j] = self._prev_fresh[j] = False
+        self._n_fresh = 0
         self.send(self._sync)
 
     def _flush(self) -> None:
