@@ -342,12 +342,19 @@ def validate(cfg: RunConfig) -> None:
             raise ConfigError(
                 f"{path}: run.q_d_deg[{i}] = {qd:g} deg is outside the soft limits [{lo:g}, {hi:g}]"
             )
-    # The regressor bounds the certificate rests on hold over the reachable ranges only.
-    for i, (qd, (lo, hi)) in enumerate(zip(run.q_d_deg, robot.joint_ranges_deg or ())):
-        if not lo <= qd <= hi:
+    # The regressor bounds the certificate rests on hold over the reachable ranges only: the
+    # soft limits (and so the target) must lie in them, so that the controller is never
+    # stepped at a position beyond them (the trip comes first). Soft limits wider than the
+    # ranges once let an arm started fast run out of them, |u| past the bound and past T.
+    for i, ((lo, hi), (s_lo, s_hi)) in enumerate(
+        zip(robot.joint_ranges_deg or (), safety.soft_limits_deg)
+    ):
+        if s_lo < lo or s_hi > hi:
             raise ConfigError(
-                f"{path}: run.q_d_deg[{i}] = {qd:g} deg is outside joint {i + 1}'s reachable "
-                f"range [{lo:g}, {hi:g}] deg (robot.joint_ranges_deg, or the URDF's limits)"
+                f"{path}: safety.soft_limits_deg[{i}] = [{s_lo:g}, {s_hi:g}] deg reaches beyond "
+                f"joint {i + 1}'s reachable range [{lo:g}, {hi:g}] deg (robot.joint_ranges_deg "
+                "or the URDF's limits), over which the torque bound is certified: narrow the "
+                "soft limits, or widen the range if the arm can go there"
             )
     for prof, ctx in cfg.contexts():
         if prof.check is not None:

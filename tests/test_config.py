@@ -167,19 +167,21 @@ def test_an_override_is_held_to_the_checks_across_tables_the_file_is():
     assert ok == (150.0, 15.0)
 
 
-def test_a_target_beyond_the_arms_reachable_range_is_refused():
+def test_soft_limits_beyond_the_arms_reachable_range_are_refused():
     """The regressor bounds (B_G, the certificate's) are computed over the reachable ranges
-    (the URDF's limits here, ±120° on joint 2): a target beyond them, inside wide soft
-    limits, once certified and ran, the arm driven where the bound no longer holds."""
+    (the URDF's limits here, ±120° on joint 2): soft limits beyond them once let an arm
+    started fast leave the ranges before a trip, |u| past the printed bound and past T."""
     from hil.runconfig import load_run_config
 
     path = ROOT / "config" / "arm3dof.toml"
     cfg = load_run_config(path)
-    wide = {"soft_limits_deg": ((-170.0, 170.0),) * 3}
-    assert cfg.with_overrides(safety=wide, run={"q_d_deg": (45.0, 119.0, -30.0)})  # inside
-    with pytest.raises(ConfigError, match=r"run.q_d_deg\[1\] = 125 deg is outside joint 2's "
-                       r"reachable range \[-119.977, 119.977\] deg"):  # fmt: skip
-        cfg.with_overrides(safety=wide, run={"q_d_deg": (45.0, 125.0, -30.0)})
+    inside = ((-165.0, 165.0), (-119.0, 119.0), (-145.0, 145.0))
+    assert cfg.with_overrides(safety={"soft_limits_deg": inside})
+    wide = ((-165.0, 165.0), (-125.0, 119.0), (-145.0, 145.0))
+    message = (r"safety.soft_limits_deg\[1\] = \[-125, 119\] deg reaches beyond joint 2's "
+               r"reachable range \[-119.977, 119.977\] deg")  # fmt: skip
+    with pytest.raises(ConfigError, match=message):
+        cfg.with_overrides(safety={"soft_limits_deg": wide})
 
 
 @pytest.mark.parametrize(
