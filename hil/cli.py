@@ -45,9 +45,10 @@ def cmd_check(args: argparse.Namespace) -> int:
     """Any shipped kind of config, validated whole: experiment, run, robot or controller."""
     from .config import check_dimensions, load_controller, load_robot, read_toml
     from .runconfig import load_run_config
-    from .tuning import check
+    from .tuning import check, clamp_warnings
 
     args.config = resolve(args.config)
+    tau_max: Sequence[float] | None = None  # a run config's safety.tau_max
     data = read_toml(args.config)
     if "experiment" in data:
         if "certify" in data:  # an experiment with the ranges of a `hil certify` campaign
@@ -93,11 +94,15 @@ def cmd_check(args: argparse.Namespace) -> int:
 
             load_certify(args.config)
         runs = [(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d)]
+        tau_max = cfg.safety.tau_max
         loads, notes = bus_loads(cfg)
         for line in [ld.line() for ld in loads] + [f"bus budget: {n}" for n in notes]:
             print(line)
     for robot, gains, period_s, q_d in runs:
-        print("\n".join(check(robot, gains, period_s, q_d).lines()))
+        report = check(robot, gains, period_s, q_d)
+        print("\n".join(report.lines()))
+        for w in clamp_warnings(report, tau_max) if tau_max is not None else ():
+            print(f"  warning: {w}")
     print(f"{args.config}: ok")
     return 0
 

@@ -37,7 +37,7 @@ from .record import LoopState
 from .runconfig import RunConfig
 from .safety import Safety
 from .signals import on_stop_signals
-from .tuning import check
+from .tuning import check, clamp_warnings
 
 
 def make_io(cfg: RunConfig, buses: Sequence[Any]) -> JointIO:
@@ -213,7 +213,7 @@ def _sim_body(node: Any, cfg: RunConfig, warnings: list[str]) -> None:
 def preflight(cfg: RunConfig) -> list[str]:
     """Refuse what must not start; return warnings for what may (e.g. ε > ε_M)."""
     report = check(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d)
-    return list(report.warnings)
+    return list(report.warnings) + clamp_warnings(report, cfg.safety.tau_max)
 
 
 def run(

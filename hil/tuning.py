@@ -96,6 +96,20 @@ class TuningReport:
         return out
 
 
+def clamp_warnings(report: TuningReport, tau_max: Sequence[float]) -> list[str]:
+    """Joints whose guaranteed |u| bound is above the host's ``safety.tau_max``: allowed (a
+    low limit is how a rig is commissioned), but there the host clamp may cut ``u``, and
+    the certificate's premise that the arm gets the torque the law asks for is gone."""
+    if report.input_bound is None:
+        return []
+    return [
+        f"safety.tau_max[{i}] = {tm:g} N m is below joint {i + 1}'s guaranteed |u| bound "
+        f"{u:.4g} N m: the host clamp may cut u there, and the certificate assumes it does not"
+        for i, (u, tm) in enumerate(zip(report.input_bound, tau_max))
+        if u > tm
+    ]
+
+
 def _fmt(v: Sequence[float]) -> str:
     return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
 

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+from conftest import ROOT
 
 from hil.errors import TuningError
 from hil.tuning import check
@@ -80,3 +81,20 @@ def test_hil_check_refuses_a_bad_file_with_one_line(tmp_path, root):
     assert "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "joint 2" in lines[0] and "(5)" in lines[0]
+
+
+def test_a_tau_max_below_the_guaranteed_bound_is_said(tmp_path, capsys):
+    """Allowed (commissioning runs with a low limit), but hil check and the run's start say
+    so: there the host clamp may cut u, which the certificate's |u| < T assumes it never
+    does (the demo's joint 1 bound is M_P1 + M_D1 + B^Ma_g1 = 133 N m, its tau_max 150)."""
+    from hil.cli import main
+    from hil.rig import preflight
+    from hil.runconfig import load_run_config
+
+    demo = ROOT / "config" / "demo.toml"
+    assert main(["check", str(demo)]) == 0
+    assert "host clamp may cut u" not in capsys.readouterr().out
+    low = load_run_config(demo).with_overrides(safety={"tau_max": (60.0, 15.0)})
+    (said,) = [w for w in preflight(low) if "host clamp" in w]
+    assert said.startswith("safety.tau_max[0] = 60 N m is below joint 1's guaranteed |u| bound")
+    assert "bound 133 N m" in said
