@@ -231,6 +231,26 @@ def test_the_host_flags_another_master_and_bad_estimates(rig):
     assert io.bus_fault.reason is FaultReason.FOREIGN_MASTER
 
 
+def test_a_second_different_estimate_for_one_rtr_is_another_nodes(rig):
+    """One estimate answers each RTR (encoder_msg_rate_ms = 0): a copy is counted, a
+    different one is SPOOFED_FEEDBACK. The last to arrive was once the joint's position:
+    a replayed estimate held the host at 1.85° while the arm ran 569° past its soft limit."""
+    io, _, other = rig
+    io.startup(1.0, enable=False)  # its RTR answered: the position the axis gave
+    q0 = io._next_q[0] if io._arrived[0] else io.q[0]
+    genuine = io._answer[0]
+    assert genuine is not None
+    arb = od.frame_id(0, od.Cmd.GET_ENCODER_ESTIMATES)
+    other.send(can.Message(arbitration_id=arb, data=genuine, is_extended_id=False))
+    assert io.wait_until(lambda: io.counters.extra["unsolicited_estimates"] == 1, 0.5)
+    assert io.bus_fault is None  # a copy of the answer changes nothing
+    forged = od.encode_estimates(12.0, 0.0)  # twelve turns away
+    other.send(can.Message(arbitration_id=arb, data=forged, is_extended_id=False))
+    assert io.wait_until(lambda: io.bus_fault is not None, 0.5)
+    assert io.bus_fault.reason is FaultReason.SPOOFED_FEEDBACK and "axis 0" in io.bus_fault.text
+    assert (io._next_q[0] if io._arrived[0] else io.q[0]) == q0  # never taken as the joint's
+
+
 def test_startup_names_a_silent_axis(rig):
     io, node, _ = rig  # node: kept silent for axis 5
     node.stop()

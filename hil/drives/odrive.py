@@ -69,6 +69,12 @@ class OdriveIO(PolledIO):
             for node in self.nodes
         ]
         self._poll_unused = False  # a poll's answers not yet a cycle's positions
+        # One estimate answers each RTR (encoder_msg_rate_ms = 0): per axis whether the
+        # RTR still waits for it, and the payload that answered it, which a second,
+        # different one for the same RTR must equal (else another node sends as the axis).
+        self._asked = [False] * n
+        self._answer: list[bytes | None] = [None] * n
+        self.counters.extra["unsolicited_estimates"] = 0
         self._rtr = [
             can.Message(
                 arbitration_id=frame_id(node, Cmd.GET_ENCODER_ESTIMATES),
@@ -101,7 +107,8 @@ class OdriveIO(PolledIO):
     def poll(self) -> None:
         self.frames_sent()
         self._poll_unused = True
-        for m in self._rtr:
+        for j, m in enumerate(self._rtr):
+            self._asked[j], self._answer[j] = True, None
             self.send(m)
 
     def begin_cycle(self, cycle: int) -> None:
@@ -132,6 +139,10 @@ class OdriveIO(PolledIO):
         try:
             if cmd == Cmd.GET_ENCODER_ESTIMATES:
                 pos, vel = decode_estimates(msg.data)
+                if not self._asked[j]:
+                    self._second_estimate(j, node, bytes(msg.data))
+                    return
+                self._asked[j], self._answer[j] = False, bytes(msg.data)
                 self.velocity[j] = vel * _TURN
                 self.take_position(j, pos * _TURN)
             elif cmd == Cmd.HEARTBEAT:
@@ -141,6 +152,21 @@ class OdriveIO(PolledIO):
         except ProtocolError as exc:
             self.counters.bad_frames += 1
             self.event("warning", "bad_frame", f"{self.label(j)}: {exc}")
+
+    def _second_estimate(self, j: int, node: int, data: bytes) -> None:
+        """An estimate no RTR of ours waits for: a copy of the answer is counted; a different
+        one for the same RTR is another node's (a forged or replayed position, which as the
+        last to arrive would once have been the joint's), or cyclic estimates left on."""
+        first = self._answer[j]
+        if first is not None and first != data:
+            self.spoofed(
+                j,
+                f"{self.label(j)} (axis {node}): two different Get_Encoder_Estimates for one "
+                "RTR (a forged or replayed position, or encoder_msg_rate_ms is not 0)",
+            )
+        else:
+            self.counters.stale_frames += 1
+            self.counters.extra["unsolicited_estimates"] += 1
 
     def _on_heartbeat(self, j: int, node: int, data: bytearray) -> None:
         hb = decode_heartbeat(data)
