@@ -320,6 +320,25 @@ def test_the_host_flags_another_master_and_a_spoofed_reply(rig):
     assert io.bus_fault is not None and io.bus_fault.reason is FaultReason.FOREIGN_MASTER
 
 
+def test_a_reply_in_classic_can_or_under_another_prefix_is_not_a_servos(rig):
+    """A servo answers our CAN-FD frames in CAN-FD, under our prefix (0): a classic frame
+    or a prefixed one on a reply id is another node's, counted, never a position (each
+    was once taken as joint 1's, an 11° jump)."""
+    io, node, other = rig
+    io.startup(1.0, enable=False)
+    node.stop()
+    time.sleep(0.1)  # the twin is silent from here: every reply below is someone else's
+    io.send_torques([0.0, 0.0], 0)
+    io.begin_cycle(1)
+    data = mp.encode_reply(mp.Reply(0, 0.25, 0.0, 0.0, 24.0, 30.0, 0))
+    foreign = io.counters.foreign_frames
+    other.send(can.Message(arbitration_id=0x100, data=data[:8], is_extended_id=False))
+    other.send(can.Message(arbitration_id=0x10100, data=data, is_fd=True, is_extended_id=True))
+    assert not io.collect(1, 0.1)  # neither answered for servo 1
+    assert not io.fresh[0] and io.counters.foreign_frames == foreign + 2
+    assert io.bus_fault is None
+
+
 # --------------------------------------------------------------------------- runs
 
 

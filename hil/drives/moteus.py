@@ -149,7 +149,13 @@ class MoteusIO(RequestIO[bytes]):
             return
         src, dst, _ = split_id(msg.arbitration_id)
         j = self._joint_of.get(src)
-        if j is not None and dst == self.cfg.source_id and not msg.is_remote_frame:
+        if (
+            j is not None
+            and dst == self.cfg.source_id
+            and msg.is_fd  # a servo answers our CAN-FD frames in CAN-FD
+            and not msg.arbitration_id >> 16  # the 13-bit prefix: 0, as ours
+            and not msg.is_remote_frame
+        ):
             try:
                 r = decode_reply(msg.data)
             except ProtocolError as exc:
