@@ -422,6 +422,19 @@ def test_the_host_flags_another_master_and_a_spoofed_feedback(rig):
     assert io.bus_fault.reason is FaultReason.SPOOFED_FEEDBACK
 
 
+def test_a_get_id_to_our_motor_is_another_masters(rig):
+    """This host sends no type 0 (GET_ID): one to its motors is another master's, which
+    also keeps the motor's CAN timeout fed (a silent host's motor once ran on at 5 N m)."""
+    from hil.protocols.robstride import GET_ID, make_id
+
+    io, _, other = rig
+    io.startup(1.0, enable=False)
+    other.send(can.Message(arbitration_id=make_id(GET_ID, 0xAA, 1), is_extended_id=True,
+                           data=bytes(8)))  # fmt: skip
+    assert until(lambda: (io.receive(0.01), io.bus_fault)[1] is not None)
+    assert io.bus_fault.reason is FaultReason.FOREIGN_MASTER and "type 0" in io.bus_fault.text
+
+
 def test_startup_names_a_silent_motor(rig):
     io = rig[0]
     io2 = RobstrideIO(io.bus, RobstrideConfig(node_ids=(1, 9), models=("RS04", "RS01")))

@@ -33,6 +33,7 @@ from ..protocols.robstride import (
     FAULT_FEEDBACK,
     FAULT_WORD_BITS,
     FEEDBACK,
+    GET_ID,
     MODE_RUN,
     MODELS,
     MODES,
@@ -50,7 +51,9 @@ from ..protocols.state import DriveState
 from .base import check_motor_torque
 from .polled import RequestIO
 
-_HOST_KINDS = frozenset({CONTROL, ENABLE, STOP, SET_ZERO, 7, 17, 18})  # frames only a host sends
+#: Frames only a host sends to a motor; this one never sends GET_ID (type 0), so one to its
+#: motors is another master's, which also keeps the motor's CAN timeout fed.
+_HOST_KINDS = frozenset({GET_ID, CONTROL, ENABLE, STOP, SET_ZERO, 7, 17, 18})
 
 
 class RobstrideIO(RequestIO[tuple[int, int]]):
