@@ -178,6 +178,14 @@ def test_check_runs_the_plugins_tuning_check(site, tmp_path):
         assert "satpd joint 1 (shoulder): M_P + M_D + B_g < T fails" in r.stderr, r.stderr
         assert f"100 + 50 + 40.29 = {over:g} >= T = 150 N m" in r.stderr, r.stderr
 
+    # A filter the period makes oscillate: check refuses it as the run would (it passed).
+    fast = text.replace("bandwidth = [50.0, 50.0]", "bandwidth = [500.0, 500.0]")
+    assert fast != text
+    bad.write_text(fast)
+    r = hil("check", str(rig), site=site)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stdout + r.stderr
+    assert "satpd: bandwidth 500 rad/s needs a period below 0.002 s" in r.stderr, r.stderr
+
 
 @pytest.mark.slow
 def test_an_unknown_profile_lists_the_installed_ones(site, tmp_path):

@@ -56,13 +56,7 @@ class SatPd(Controller):
         self, model: RobotModel, gains: SatPdGains, period_s: float, q_d: Sequence[float]
     ) -> None:
         super().__init__(model, period_s, q_d)
-        worst = max(gains.bandwidth)
-        if not period_s * worst < 1.0:
-            # Explicit Euler of ẋ = b(q̄ − x) is monotone only for T_s b < 1.
-            raise ConfigError(
-                f"satpd: bandwidth {worst:g} rad/s needs a period below {1 / worst:g} s, "
-                f"got {period_s:g} s"
-            )
+        check_period(gains, period_s)
         self.gains = gains
         self.q_c = [0.0] * self.n
         self.vartheta = [0.0] * self.n
@@ -106,13 +100,26 @@ def input_bound(model: RobotModel, g: SatPdGains) -> tuple[float, ...]:
     return tuple(mp + md + b for mp, md, b in zip(g.M_P, g.M_D, bg))
 
 
+def check_period(gains: SatPdGains, period_s: float) -> None:
+    """Explicit Euler of ẋ = b(q̄ − x) is monotone only for T_s b < 1."""
+    worst = max(gains.bandwidth)
+    if not period_s * worst < 1.0:
+        raise ConfigError(
+            f"satpd: bandwidth {worst:g} rad/s needs a period below {1 / worst:g} s, "
+            f"got {period_s:g} s"
+        )
+
+
 def check(
     robot: RobotConfig,
     g: SatPdGains,
     period_s: float | None = None,
     q_d: Sequence[float] | None = None,
 ) -> TuningReport:
-    """Refuse gains whose bound ``M_P + M_D + B_g`` reaches an actuator's ``T``."""
+    """Refuse gains whose bound ``M_P + M_D + B_g`` reaches an actuator's ``T``, or whose
+    filter the period makes oscillate (what the controller itself refuses, said first)."""
+    if period_s is not None:
+        check_period(g, period_s)
     model = make_model(robot)
     bg = model.gravity_bound(robot.theta)
     bound = input_bound(model, g)
