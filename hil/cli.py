@@ -50,6 +50,13 @@ def cmd_check(args: argparse.Namespace) -> int:
     args.config = resolve(args.config)
     tau_max: Sequence[float] | None = None  # a run config's safety.tau_max
     data = read_toml(args.config)
+    kind = next((k for k in ("robot", "controller") if set(data) == {k}), "")
+    for flag, wants in (("robot", "controller"), ("controller", "robot")):
+        if getattr(args, flag) is not None and kind != wants:  # once silently ignored
+            raise ConfigError(
+                f"--{flag} goes with a {wants} file; {args.config} is "
+                + (f"a {kind} file" if kind else "a run or experiment config, which names its own")
+            )
     if "experiment" in data:
         if "certify" in data:  # an experiment with the ranges of a `hil certify` campaign
             from .certify import load_certify

@@ -185,6 +185,10 @@ OTHER_COMMANDS = {
     "demo-inject": (["demo", "--inject", "drop_rate=150%", "--no-log"], 2, "drop_rate"),
     "paper-duration": (["paper", "--duration", "-1", "--out", "{tmp}/p"], 2, "--duration"),
     "demo-out-folder": (["demo", "--out", "{tmp}", "--lockstep"], 2, "ending in .mcap"),
+    "check-robot-for-a-run": (["check", "demo.toml", "--robot", "spsdc_ga.toml"], 2,
+                              "--robot goes with a controller file"),
+    "check-controller-for-a-controller": (["check", "spsdc_ga.toml", "--controller", "sk97.toml"],
+                                          2, "--controller goes with a robot file"),
     "demo-out-not-mcap": (["demo", "--out", "{tmp}/run.txt", "--lockstep"], 2, "ending in .mcap"),
 }  # fmt: skip
 BENCH_UNITS = {
