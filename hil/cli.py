@@ -251,7 +251,7 @@ def _run_config(args: argparse.Namespace, default: str | None = None) -> RunConf
     if getattr(args, "dry_run", False):
         run["dry_run"] = True
     log: dict[str, object] = {}
-    if getattr(args, "out", None) is not None:
+    if args.command in ("demo", "run") and args.out is not None:  # calibrate's is a TOML
         log["path"] = str(args.out)
         log["enabled"] = True
     if getattr(args, "no_log", False):

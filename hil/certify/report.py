@@ -145,7 +145,10 @@ def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
         },
         "safety": {
             "tau_max": list(exp.robot.torque_bounds),
-            "soft_limits_deg": [[-720.0, 720.0]] * exp.robot.n,
+            # As wide as the certificate allows: the reachable ranges (two turns without)
+            "soft_limits_deg": [list(r) for r in exp.robot.joint_ranges_deg]
+            if exp.robot.joint_ranges_deg is not None
+            else [[-720.0, 720.0]] * exp.robot.n,
             "stale_limit": 5,
             "max_speed_deg_s": 3600.0,
         },
