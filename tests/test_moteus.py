@@ -300,13 +300,18 @@ def test_a_fault_refuses_enable_with_its_code_and_a_stop_clears_it(rig):
     assert [s.mode for s in node.servos] == [10, 10]
 
 
-def test_the_host_flags_another_master_and_a_spoofed_reply(rig):
-    io, node, other = rig
+def _silent_twin_cycle(io, node):
+    """Start-up, then the twin stopped and cycle 1 begun: every reply after is another's."""
     io.startup(1.0, enable=False)
     node.stop()
-    time.sleep(0.1)  # the twin is silent from here: every reply below is someone else's
+    time.sleep(0.1)
     io.send_torques([0.0, 0.0], 0)
     io.begin_cycle(1)
+
+
+def test_the_host_flags_another_master_and_a_spoofed_reply(rig):
+    io, node, other = rig
+    _silent_twin_cycle(io, node)
     for p in (0.25, 0.5):
         data = mp.encode_reply(mp.Reply(0, p, 0.0, 0.0, 24.0, 30.0, 0))
         other.send(can.Message(arbitration_id=0x200, data=data, is_fd=True, is_extended_id=False))
@@ -325,11 +330,7 @@ def test_a_reply_in_classic_can_or_under_another_prefix_is_not_a_servos(rig):
     or a prefixed one on a reply id is another node's, counted, never a position (each
     was once taken as joint 1's, an 11° jump)."""
     io, node, other = rig
-    io.startup(1.0, enable=False)
-    node.stop()
-    time.sleep(0.1)  # the twin is silent from here: every reply below is someone else's
-    io.send_torques([0.0, 0.0], 0)
-    io.begin_cycle(1)
+    _silent_twin_cycle(io, node)
     data = mp.encode_reply(mp.Reply(0, 0.25, 0.0, 0.0, 24.0, 30.0, 0))
     foreign = io.counters.foreign_frames
     other.send(can.Message(arbitration_id=0x100, data=data[:8], is_extended_id=False))
