@@ -9,14 +9,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from hil.config import Vec, all_positive, require, same_length
+from hil.config import MAX_SPEED_DEG_S, Vec, all_positive, require, same_length
 
 MAX_G = 100.0  # m/s^2: a plant on any planet, or on a centrifuge
 #: Integration steps per period: more is no more accurate than RK4 already is, only slower
 #: (a 1e8 once hung a one-second lockstep demo).
 MAX_SUBSTEPS = 1000
 MAX_START_DEG = 3600.0  # a start pose of ten turns at most
-MAX_SPEED_DEG_S = 3600.0  # as the host's safety.max_speed_deg_s: 10 rev/s
 
 
 def _check_substeps(n: int) -> None:

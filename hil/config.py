@@ -432,6 +432,14 @@ def check_dimensions(robot: RobotConfig, gains: Gains, source: Path | str) -> No
         raise ConfigError(f"{source}: controller has {p} parameters, robot has {robot.p}")
 
 
+#: The fastest a joint is taken to move, 10 rev/s (600 rpm): the host's highest accepted
+#: ``safety.max_speed_deg_s`` and the simulator's highest start speed. Above what the
+#: paper's arm can reach: driven from rest at its torque bounds through its whole
+#: soft-limit range, its simulated plant peaks at about 2300 deg/s (joint 2). Beyond, the
+#: jump check is off in all but name (1e300 let a 45° jump through in one 2.5 ms cycle).
+MAX_SPEED_DEG_S = 3600.0
+
+
 # --------------------------------------------------------------------------- experiment
 
 #: The longest run a duration may ask for (a year); 0 runs until stopped.

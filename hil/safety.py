@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from .config import Vec, require
+from .config import MAX_SPEED_DEG_S, Vec, require
 from .protocols.state import DriveState
 
 if TYPE_CHECKING:
@@ -52,11 +52,6 @@ class FaultReaction(enum.Enum):
 #: any more. 100 ms is also the usual fieldbus watchdog default (EtherCAT's sync manager);
 #: the fault matrix's real-time rows use 60 ms, the demo 12.5 ms.
 MAX_BLIND_S = 0.1
-#: The highest ``max_speed_deg_s`` accepted: 10 rev/s (600 rpm), above what the paper's
-#: arm can reach: driven from rest at its torque bounds through its whole soft-limit
-#: range, its simulated plant peaks at about 2300 deg/s (joint 2). Beyond, the jump check
-#: is off in all but name (1e300 let a 45° jump through in one 2.5 ms cycle).
-MAX_SPEED_DEG_S = 3600.0
 
 
 #: The longest fault reaction (its drives enabled under zero or damping torque).
