@@ -21,6 +21,7 @@ import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import NoReturn
 
 from ..config import require
 from ..errors import ProtocolError
@@ -504,6 +505,10 @@ class WireConfig:
         _frame_ids(self)
 
 
+def _refuse_torque(torque_nm: float) -> NoReturn:
+    raise ProtocolError(f"cannot send non-finite torque {torque_nm!r}")
+
+
 def raw_toward_zero(torque_nm: float, lsb: float, limit: int) -> int:
     """The integer ``r``, ``|r| <= limit``, of largest magnitude with ``|r * lsb| <= |torque|``.
 
@@ -623,7 +628,7 @@ class Codec:
         field's range covers ``tau_max``, so the int32 bound is never what limits a torque.
         """
         if not math.isfinite(torque_nm):
-            raise ProtocolError(f"cannot send non-finite torque {torque_nm!r}")
+            _refuse_torque(torque_nm)
         return raw_toward_zero(torque_nm, self._lsb, TORQUE_RAW_MAX)
 
     def raw_to_torque(self, raw: int) -> float:
@@ -666,8 +671,8 @@ class Codec:
         checked before any frame is sent."""
         pack, c16, lsb, finite = self._pack_torque_into, cycle & 0xFFFF, self._lsb, math.isfinite
         for buf, torque_nm in zip(bufs, torques):
-            if not finite(torque_nm):
-                self.torque_to_raw(torque_nm)  # raises, naming the torque
+            if not finite(torque_nm):  # torque_to_raw's check, without its call per torque
+                _refuse_torque(torque_nm)
             pack(buf, 0, raw_toward_zero(torque_nm, lsb, TORQUE_RAW_MAX), c16, 0)
 
     def decode_heartbeat_fast(self, arbitration_id: int, data: Buffer) -> tuple[DriveState, int]:
