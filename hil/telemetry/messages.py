@@ -178,15 +178,24 @@ def check_message(topic: str, msg: Any) -> str | None:
 
 
 _NUMBER, _BOOLS = frozenset({int, float, type(None)}), frozenset({bool})
+
+
+def is_number(v: Any) -> bool:
+    """A JSON number of a message, or null (NaN or inf as :func:`dumps` writes them)."""
+    return type(v) in _NUMBER
+
+
+def is_numbers(v: Any) -> bool:
+    """An array of :func:`is_number` values."""
+    return type(v) is list and all(map(_NUMBER.__contains__, map(type, v)))
+
+
 _PREDICATES: dict[str, tuple[Any, str]] = {
-    "number": (lambda v: type(v) in _NUMBER, "a number"),
+    "number": (is_number, "a number"),
     "integer": (lambda v: type(v) is int, "an integer"),
     "string": (lambda v: type(v) is str, "a string"),
     "boolean": (lambda v: type(v) is bool, "a boolean"),
-    "array number": (
-        lambda v: type(v) is list and all(map(_NUMBER.__contains__, map(type, v))),
-        "an array of numbers",
-    ),
+    "array number": (is_numbers, "an array of numbers"),
     "array boolean": (
         lambda v: type(v) is list and all(map(_BOOLS.__contains__, map(type, v))),
         "an array of booleans",

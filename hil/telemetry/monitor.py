@@ -27,7 +27,15 @@ from typing import IO, Any
 from ..errors import HilError
 from . import identity
 from .config import TelemetryConfig, read_secret
-from .messages import CONTROL, EVENTS, JOINT_STATE, LIVE_KEYS, check_message
+from .messages import (
+    CONTROL,
+    EVENTS,
+    JOINT_STATE,
+    LIVE_KEYS,
+    check_message,
+    is_number,
+    is_numbers,
+)
 from .zenoh_io import open_session
 
 REFRESH_S = 0.2
@@ -72,10 +80,6 @@ def _is_num(v: Any) -> bool:
     return type(v) in (int, float)
 
 
-def _is_nums(v: Any) -> bool:
-    return type(v) is list and all(x is None or _is_num(x) for x in v)
-
-
 def _too_long(msg: dict[str, Any]) -> str | None:
     for key, v in msg.items():
         if type(v) is list and len(v) > MAX_ARRAY:
@@ -103,7 +107,7 @@ def sample_problem(key: str, msg: Any) -> str | None:
     problem = _too_long(msg)
     if problem is None and topic == JOINT_STATE:
         for name in _FEEDBACK:
-            if name in msg and not _is_nums(msg[name]):
+            if name in msg and not is_numbers(msg[name]):
                 return f"{name!r} is not an array of numbers"
         problem = _same_length(msg, ("q", "q_d", "q_err", *_FEEDBACK))
     elif problem is None and topic == CONTROL:
@@ -115,14 +119,14 @@ _STATS = ("p50", "p99", "max")
 
 
 def _is_stats(v: Any) -> bool:
-    return type(v) is dict and all(k in v and (v[k] is None or _is_num(v[k])) for k in _STATS)
+    return type(v) is dict and all(k in v and is_number(v[k]) for k in _STATS)
 
 
 _STATUS_FIELDS: dict[str, tuple[bool, Any, str]] = {  # required, check, what
     "controller": (True, lambda v: type(v) is str, "a string"),
     "state": (True, lambda v: type(v) is str, "a string"),
     "run_id": (True, lambda v: type(v) is str, "a string"),
-    "torque_bounds": (True, _is_nums, "an array of numbers"),
+    "torque_bounds": (True, is_numbers, "an array of numbers"),
     "faults": (True, lambda v: type(v) is list, "an array"),
     "counters": (True, lambda v: type(v) is dict, "an object"),
     "timing": (True, lambda v: type(v) is dict, "an object"),
