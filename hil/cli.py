@@ -251,8 +251,8 @@ def _run_config(args: argparse.Namespace, default: str | None = None) -> RunConf
     if getattr(args, "dry_run", False):
         run["dry_run"] = True
     log: dict[str, object] = {}
-    if args.command in ("demo", "run") and args.out is not None:  # calibrate's is a TOML
-        log["path"] = str(args.out)
+    if getattr(args, "log_out", None) is not None:
+        log["path"] = str(args.log_out)
         log["enabled"] = True
     if getattr(args, "no_log", False):
         log["enabled"] = False
@@ -448,7 +448,14 @@ def _add_run_options(
         action="store_true",
         help="no real time: one period per SYNC, as fast as possible",
     )
-    p.add_argument("--out", type=log_path, default=None, help="MCAP log path (FILE.mcap)")
+    p.add_argument(
+        "--out",
+        dest="log_out",
+        metavar="FILE.mcap",
+        type=log_path,
+        default=None,
+        help="MCAP log path",
+    )
     p.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
     p.add_argument("--no-telemetry", action="store_true", help="do not publish on Zenoh")
     p.add_argument("--quiet", action="store_true", help="no live status line")
