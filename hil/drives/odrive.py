@@ -73,7 +73,7 @@ class OdriveIO(PolledIO):
         # RTR still waits for it, and the payload that answered it, which a second,
         # different one for the same RTR must equal (else another node sends as the axis).
         self._asked = [False] * n
-        self._answer: list[bytes | None] = [None] * n
+        self._answer: list[bytearray | None] = [None] * n
         self.counters.extra["unsolicited_estimates"] = 0
         self._rtr = [
             can.Message(
@@ -140,9 +140,10 @@ class OdriveIO(PolledIO):
             if cmd == Cmd.GET_ENCODER_ESTIMATES:
                 pos, vel = decode_estimates(msg.data)
                 if not self._asked[j]:
-                    self._second_estimate(j, node, bytes(msg.data))
+                    self._second_estimate(j, node, msg.data)
                     return
-                self._asked[j], self._answer[j] = False, bytes(msg.data)
+                # the received Message is ours alone (a bus builds one per frame): no copy
+                self._asked[j], self._answer[j] = False, msg.data
                 self.velocity[j] = vel * _TURN
                 self.take_position(j, pos * _TURN)
             elif cmd == Cmd.HEARTBEAT:
@@ -153,7 +154,7 @@ class OdriveIO(PolledIO):
             self.counters.bad_frames += 1
             self.event("warning", "bad_frame", f"{self.label(j)}: {exc}")
 
-    def _second_estimate(self, j: int, node: int, data: bytes) -> None:
+    def _second_estimate(self, j: int, node: int, data: bytearray) -> None:
         """An estimate no RTR of ours waits for: a copy of the answer is counted; a different
         one for the same RTR is another node's (a forged or replayed position, which as the
         last to arrive would once have been the joint's), or cyclic estimates left on."""
