@@ -223,17 +223,22 @@ def rerun(log: LogData) -> RerunResult:
     timing = {m["cycle"]: m for m in log.messages(TIMING)}
     states = [m for m in log.messages(JOINT_STATE) if m["cycle"] in logged_u]
     # The controller's state after lost data is unknown: the chain ends before it.
-    start_ns, limit_t, stopped = log.start_ns or 0, math.inf, ""
+    # In integer log-time ns, as the recorder stamps a slot (start_ns + round(t * 1e9)): a
+    # float comparison of t with (lo - start_ns) / 1e9 dropped the gap's last whole cycle
+    # whenever t * 1e9 rounded down.
+    start_ns, limit_ns, stopped = log.start_ns or 0, math.inf, ""
     for lo, why in log.gaps:
-        t = -math.inf if lo is None else (lo - start_ns) / 1e9
-        if t < limit_t:
-            limit_t = t
-            where = "before the first message" if lo is None else f"after t = {t:.3f} s"
+        at = -math.inf if lo is None else lo
+        if at < limit_ns:
+            limit_ns = at
+            where = "before the first message"
+            if lo is not None:
+                where = f"after t = {(lo - start_ns) / 1e9:.3f} s"
             stopped = f"stopped {where}: {why}"
     worst = 0.0
     compared = 0
     for m in states:
-        if m["t"] > limit_t:
+        if start_ns + round(m["t"] * 1e9) > limit_ns:
             break
         # Cycle numbers are time slots: a slot skipped in real time is no gap. The chain
         # breaks at a dropped record (the counter is read at drain time, so this stops at or

@@ -19,7 +19,7 @@ from tel_helpers import record_controller_run
 
 from hil.errors import LogError
 from hil.telemetry.mcap_io import read_log, recover
-from hil.telemetry.messages import TOPICS
+from hil.telemetry.messages import CONTROL, JOINT_STATE, TIMING, TOPICS
 from hil.telemetry.replay import rerun
 
 CYCLES = 1113
@@ -96,6 +96,21 @@ def _count(path: Path, k: int) -> int:
     return sum(len(v) for v in _chunks(path)[k].values())
 
 
+def _rerunnable(path: Path) -> int:
+    """The leading cycles that a rerun can compare when every chunk after the first is lost:
+    those whose joint state, control and timing messages all lie in chunk 1, read from the
+    undamaged file. A cycle's messages may straddle two chunks (a chunk ends where its bytes
+    do, not where a cycle does), and rerun stops at the first cycle without all three."""
+    first = _chunks(path)[0]
+    held = [{m["cycle"] for m in first.get(t, [])} for t in (JOINT_STATE, CONTROL, TIMING)]
+    cycles = [m["cycle"] for m in _expected(path, set())[JOINT_STATE]]
+    n = 0
+    while n < len(cycles) and all(cycles[n] in h for h in held):
+        n += 1
+    assert n > 0
+    return n
+
+
 def _hil(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=120
@@ -117,8 +132,29 @@ def test_a_bad_chunk_is_skipped_and_every_other_one_read(recorded: Path, tmp_pat
     assert "chunk 2 of 6" in line and f"{_count(recorded, 1)} messages" in line
     # rerun compares the unbroken start and stops at the gap, rather than diverging after it
     r = rerun(log)
-    assert r.max_abs_du == 0.0 and r.cycles == len(_chunks(recorded)[0]["/control"])
+    assert r.max_abs_du == 0.0 and r.cycles == _rerunnable(recorded)
     assert "the skipped chunk 2 of 6" in r.stopped
+
+
+def test_rerun_compares_every_whole_cycle_before_the_lost_chunk(
+    root: Path, tmp_path: Path
+) -> None:
+    """Wherever chunk 1 ends, inside a cycle's messages or between two cycles, the rerun
+    compares exactly the cycles it holds whole (a float comparison of slot and log times
+    once dropped the last of them when t * 1e9 rounded down)."""
+    kinds: set[bool] = set()
+    for size in range(212_000, 218_000, 400):
+        path = tmp_path / f"run{size}.mcap"
+        record_controller_run(root, path, CYCLES, chunk_size=size)
+        if len(_chunks(path)) != 6:
+            continue
+        r = rerun(read_log(_chunk_2_damaged(path, tmp_path)))
+        whole = _rerunnable(path)
+        assert (r.cycles, r.max_abs_du) == (whole, 0.0), size
+        kinds.add(whole < len(_chunks(path)[0][CONTROL]))  # a cycle straddles chunks 1 and 2
+        if len(kinds) == 2:
+            return
+    pytest.fail(f"no chunk size gave both layouts: {kinds}")
 
 
 def test_hil_replay_analyses_the_rest_and_exits_6_naming_the_loss(
@@ -151,7 +187,7 @@ def test_recover_keeps_every_good_chunk_and_never_overwrites(
     assert _messages(again) == _expected(recorded, {1})
     assert again.recovery is not None and "chunk 2 of 6" in again.recovery["lost"]
     assert "recovered from bad.mcap" in r.stderr and "chunk 2 of 6" in r.stderr
-    assert f"rerun: {len(_chunks(recorded)[0]['/control'])} of" in r.stdout
+    assert f"rerun: {_rerunnable(recorded)} of" in r.stdout
     with pytest.raises(LogError, match="never overwrites"):
         recover(bad, taken)
     assert taken.read_bytes() == b"an earlier recovery"
