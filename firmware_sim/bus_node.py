@@ -78,6 +78,7 @@ class BusNode(ABC):
         self._hb_wall = 0.0  # the next periodic heartbeat, in wall time ...
         self._hb_node = 0.0  # ... and node time: a lockstep node also reports when idle
         self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
         self.bad_rx = 0  # receive errors reported by the bus itself
 
     @classmethod
@@ -180,7 +181,12 @@ class BusNode(ABC):
         """How long :meth:`run` may block on the bus between timer checks."""
 
     def stop(self) -> None:
+        """Stop serving; from another thread, return once :meth:`start_thread`'s thread has
+        ended, so no frame is answered after (a test's "the twin is silent from here")."""
         self._stop.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            t.join(10.0)  # bounded: a wedged twin must not hang its host
 
     def run(self) -> None:
         """Serve the bus until :meth:`stop`; heartbeats keep going while the host is silent."""
@@ -211,5 +217,6 @@ class BusNode(ABC):
         t = threading.Thread(
             target=self.run, name=f"firmware-sim-{type(self).__name__}", daemon=True
         )
+        self._thread = t
         t.start()
         return t

@@ -228,6 +228,55 @@ def run(
     ring: Any = None,
 ) -> RunReport:
     """Start everything, run the loop in its own thread, shut down cleanly whatever happens."""
+    stops = _StopSignals()
+    with on_stop_signals(stops):
+        return _run(cfg, stops, with_sim, out, quiet, record, on_loop, sim_hook, ring)
+
+
+class _StopSignals:
+    """Ctrl-C, SIGTERM and SIGHUP for the whole of a run, none of them lost.
+
+    Before the loop runs a stop signal raises :class:`KeyboardInterrupt`, so start-up ends
+    at once, and is latched too: raised inside a finalizer (Python prints "Exception
+    ignored in" and drops it), a Ctrl-C during ENABLE once let the run go on with the
+    drives enabled, so the latch is checked before the loop starts. While the loop runs a
+    signal stops it; during the shutdown it is only recorded, so a second Ctrl-C cannot
+    cut the disabling short.
+    """
+
+    def __init__(self) -> None:
+        self.signal = ""  # the first stop signal's name
+        self.loop: ControlLoop | None = None
+        self.raising = True
+
+    def __call__(self, signum: int) -> None:
+        self.signal = self.signal or signal.Signals(signum).name
+        if self.loop is not None:
+            self.loop.stop()
+        elif self.raising:
+            raise KeyboardInterrupt
+
+    def start(self, loop: ControlLoop) -> None:
+        """``loop`` is about to run: a signal latched during start-up ends the run first."""
+        if self.signal:
+            raise KeyboardInterrupt
+        self.loop = loop
+
+    def shutting_down(self) -> None:
+        self.raising = False
+
+
+def _run(
+    cfg: RunConfig,
+    stops: _StopSignals,
+    with_sim: bool,
+    out: TextIO | None,
+    quiet: bool,
+    record: bool,
+    on_loop: Callable[[ControlLoop], None] | None,
+    sim_hook: Callable[[Any], None] | None,
+    ring: Any,
+) -> RunReport:
     out = out or sys.stdout
     warnings = preflight(cfg) + apply_process(cfg.realtime)
     lockstep = cfg.run.lockstep
@@ -349,6 +398,7 @@ def run(
             ring=telemetry.ring if telemetry else ring,
             on_event=telemetry.event if telemetry else None,
         )
+        stops.start(loop)
         if on_loop is not None:
             on_loop(loop)
         faults.on_loop(loop, telemetry)
@@ -372,22 +422,17 @@ def run(
             except BaseException as exc:  # surfaced to the main thread below
                 result["error"] = exc
 
-        def interrupt(signum: int) -> None:
-            assert loop is not None
-            report.interrupted = report.interrupted or signal.Signals(signum).name
-            loop.stop()
-
         worker = threading.Thread(target=body, name="control-loop")
-        with on_stop_signals(interrupt):
-            worker.start()
-            try:
-                while worker.is_alive():
-                    worker.join(cfg.run.status_period_s)
-                    printer.tick()
-            finally:  # whatever ends the wait (a status line that cannot be written): the
-                # loop stops before it is shut down, never sending beside the shutdown
-                loop.stop()
-                worker.join(_STOP_JOIN_S)
+        worker.start()
+        try:
+            while worker.is_alive():
+                worker.join(cfg.run.status_period_s)
+                printer.tick()
+        finally:  # whatever ends the wait (a status line that cannot be written): the
+            # loop stops before it is shut down, never sending beside the shutdown
+            stops.shutting_down()
+            loop.stop()
+            worker.join(_STOP_JOIN_S)
         loop.shutdown()
         printer.tick(final=True)
         report.stats = loop.stats
@@ -395,6 +440,8 @@ def run(
         if "error" in result:
             raise result["error"]
     finally:
+        stops.shutting_down()
+        report.interrupted = stops.signal
         gc_pause.close()  # the collector back, whatever ended the run
         report.wall_s = time.perf_counter() - t_wall
         if loop is not None and loop.stats.state is not LoopState.STOPPED:

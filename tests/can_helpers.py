@@ -123,8 +123,11 @@ class WireTap:
         self.bus.shutdown()
 
 
-def until(pred: Any, timeout_s: float = 2.0) -> bool:
-    """Poll ``pred()`` until it holds (a simulated node in its own thread catching up)."""
+def until(pred: Any, timeout_s: float = 10.0) -> bool:
+    """Poll ``pred()`` until it holds (a simulated node in its own thread catching up).
+
+    The deadline only bounds a failing test: a loaded machine may deschedule that thread
+    for a long while, and a passing test returns as soon as ``pred()`` holds."""
     end = time.monotonic() + timeout_s
     while not pred():
         if time.monotonic() > end:

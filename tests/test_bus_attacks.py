@@ -16,7 +16,7 @@ import re
 
 import can
 import pytest
-from can_helpers import demo_config
+from can_helpers import demo_config, until
 from fault_cases import watch_arm
 from test_drive import Host
 
@@ -266,8 +266,27 @@ def _enable(h: Host) -> None:
     assert h.wait_state(DriveState.ENABLED)
 
 
-def _states(h: Host, seconds: float = 0.05) -> dict[int, JointState]:
-    return {m.node: m for m in h.pump(seconds) if isinstance(m, JointState)}
+def _states(h: Host, cycle: int) -> dict[int, JointState]:
+    """Both drives' STATE frames answering SYNC ``cycle`` (however long the node takes)."""
+    got: dict[int, JointState] = {}
+    assert until(lambda: got.update({m.node: m for m in h.pump(0.01) if isinstance(m, JointState)
+                                     and m.cycle == cycle & 0xFFFF}) or len(got) == 2)  # fmt: skip
+    return got
+
+
+def _acks(h: Host, nodes: set[int]) -> dict[int, int]:
+    """The torque-limit acknowledgements of ``nodes``, each awaited, then a moment more for
+    any other: a node that should not answer has had its chance."""
+    from hil.protocols.default import TorqueLimitAck
+
+    got: dict[int, int] = {}
+
+    def take() -> None:
+        got.update({m.node: m.raw for m in h.pump(0.01) if isinstance(m, TorqueLimitAck)})
+
+    assert until(lambda: take() or nodes <= got.keys())
+    take()
+    return got
 
 
 def test_conflicting_setpoints_in_one_cycle_fault_the_drive(lockstep_host):
@@ -279,6 +298,8 @@ def test_conflicting_setpoints_in_one_cycle_fault_the_drive(lockstep_host):
     h.send(TorqueCommand(2, h.codec.torque_to_raw(1.0), 5))
     h.send(TorqueCommand(2, h.codec.torque_to_raw(1.0), 5))  # a copy: ignored
     assert h.wait_state(DriveState.FAULT)
+    # Node 1 reports its FAULT while its drive handles the second frame: wait for the last.
+    assert until(lambda: h.node.counters.duplicate_setpoints >= 1)
     assert h.plant.tau == [0.0, 1.0]
     emcy = [m for m in h.heard if isinstance(m, Emergency) and m.node == 1]
     assert emcy and emcy[0].code is FaultCode.SETPOINT_CONFLICT
@@ -294,43 +315,39 @@ def test_the_drive_acknowledges_the_setpoint_it_applied(lockstep_host):
     h.send(Sync(10))
     h.send(TorqueCommand(1, h.codec.torque_to_raw(2.0), 10))
     h.send(TorqueCommand(2, h.codec.torque_to_raw(99.0), 10))  # beyond T_2 = 15
-    h.pump(0.02)
     h.send(Sync(11))
-    st = _states(h)
+    st = _states(h, 11)
     assert decode_ack(st[1].flags) == (10 & 0x3F, SetpointAck.APPLIED)
     assert decode_ack(st[2].flags) == (10 & 0x3F, SetpointAck.LIMITED)
     # cycle 11: no set-point at all; cycle 12: another master's SYNC 500 before ours
     h.send(Sync(12))
-    assert decode_ack(_states(h)[1].flags) == (11 & 0x3F, SetpointAck.NONE)
+    assert decode_ack(_states(h, 12)[1].flags) == (11 & 0x3F, SetpointAck.NONE)
     h.send(Sync(500))
     h.send(TorqueCommand(1, h.codec.torque_to_raw(2.0), 12))  # now "late": refused
-    h.pump(0.02)
     h.send(Sync(13))  # the drive's previous SYNC is not the host's 12: the host sees that
-    assert decode_ack(_states(h)[1].flags) == (500 & 0x3F, SetpointAck.NONE)
+    assert decode_ack(_states(h, 13)[1].flags) == (500 & 0x3F, SetpointAck.NONE)
     h.send(TorqueCommand(1, h.codec.torque_to_raw(2.0), 400))  # answers no SYNC of the drive
-    h.pump(0.02)
     h.send(Sync(14))
-    assert decode_ack(_states(h)[1].flags) == (13, SetpointAck.REFUSED)
+    assert decode_ack(_states(h, 14)[1].flags) == (13, SetpointAck.REFUSED)
     assert h.node.drives[0].torque == pytest.approx(2.0)  # still cycle 10's set-point
 
 
 def test_the_drive_takes_a_torque_limit_only_while_disabled(lockstep_host):
-    from hil.protocols.default import TorqueLimit, TorqueLimitAck
+    from hil.protocols.default import TorqueLimit
 
     h = lockstep_host
     lsb = h.codec.cfg.torque_lsb
     h.send(TorqueLimit(1, h.codec.torque_to_raw(7.5)))
     h.send(TorqueLimit(2, h.codec.torque_to_raw(40.0)))  # beyond T_2 = 15: it keeps 15
-    acks = {m.node: m.raw for m in h.pump(0.05) if isinstance(m, TorqueLimitAck)}
+    acks = _acks(h, {1, 2})
     assert acks == {1: h.codec.torque_to_raw(7.5), 2: h.codec.torque_to_raw(15.0)}
     _enable(h)
     h.send(TorqueLimit(1, h.codec.torque_to_raw(100.0)))  # enabled: refused, 7.5 stands
-    acks = {m.node: m.raw for m in h.pump(0.05) if isinstance(m, TorqueLimitAck)}
+    acks = _acks(h, {1})
     assert acks == {1: h.codec.torque_to_raw(7.5)}
     h.send(Sync(3))
     h.send(TorqueCommand(1, h.codec.torque_to_raw(-50.0), 3))
-    h.pump(0.02)
-    assert h.plant.tau[0] == pytest.approx(-7.5, abs=lsb)
+    assert until(lambda: h.plant.tau[0] == pytest.approx(-7.5, abs=lsb))
 
 
 def test_a_backwards_or_far_sync_does_not_integrate_the_lockstep_plant():

@@ -7,7 +7,7 @@ import time
 
 import can
 import pytest
-from can_helpers import demo_config
+from can_helpers import demo_config, until
 
 from firmware_sim.bus_node import NodeTiming, TimeMode
 from firmware_sim.drive import TRANSITIONS, Drive, Event, Setpoint
@@ -75,7 +75,9 @@ def test_setpoint_rules():
 class Host:
     """A hand-driven host: raw frames on a virtual bus next to a SimNode thread."""
 
-    def __init__(self, mode: TimeMode, watchdog_s: float = 0.02, silence_s: float = 0.5):
+    # A lockstep host silent for silence_s of wall time is taken for gone: only a test of
+    # that silence may set it short enough for a descheduled test thread to reach.
+    def __init__(self, mode: TimeMode, watchdog_s: float = 0.02, silence_s: float = 30.0):
         cfg = demo_config()
         self.codec = Codec(WireConfig())
         self.plant = Arm2DofPlant(cfg.robot.plant, cfg.robot.torque_bounds)
@@ -100,13 +102,19 @@ class Host:
         self.heard += out
         return out
 
-    def wait_state(self, state: DriveState, timeout: float = 2.0) -> bool:
+    def wait_state(self, state: DriveState, timeout: float = 10.0) -> bool:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             for m in self.pump(0.02):
                 if isinstance(m, Heartbeat | JointState) and m.state is state and m.node == 1:
                     return True
         return False
+
+    def no_watchdog(self) -> None:
+        """For tests whose point is not the watchdog: in real time a descheduled test
+        thread must not trip it."""
+        for d in self.node.drives:
+            d.watchdog_s = 1e9
 
     def close(self) -> None:
         self.node.stop()
@@ -117,21 +125,22 @@ class Host:
 
 @pytest.fixture(params=[TimeMode.LOCKSTEP, TimeMode.REALTIME], ids=["lockstep", "realtime"])
 def host(request):
-    # Real time needs a watchdog long enough for this hand-driven host to look in between.
-    h = Host(request.param, watchdog_s=0.02 if request.param is TimeMode.LOCKSTEP else 0.2)
+    # Real time needs a watchdog long enough for this hand-driven host to look in between,
+    # also while the machine is loaded and the test thread descheduled.
+    h = Host(request.param, watchdog_s=0.02 if request.param is TimeMode.LOCKSTEP else 1.0)
     yield h
     h.close()
 
 
 def test_boot_heartbeat_enable_and_torque(host):
+    host.no_watchdog()
     assert host.wait_state(DriveState.DISABLED)
     host.send(DriveCommand(Command.ENABLE, 0))
     assert host.wait_state(DriveState.ENABLED)
     host.send(Sync(1))
     host.send(TorqueCommand(1, host.codec.torque_to_raw(5.0), 1))
     host.send(TorqueCommand(2, host.codec.torque_to_raw(-99.0), 1))
-    host.pump(0.01)
-    assert host.plant.tau == pytest.approx([5.0, -15.0])  # joint 2 limited at T_2
+    assert until(lambda: host.plant.tau == pytest.approx([5.0, -15.0]))  # joint 2 limited at T_2
     assert host.node.drives[1].limited
 
 
@@ -145,8 +154,7 @@ def test_watchdog_zeroes_torque_and_latches_timeout(host):
         host.send(TorqueCommand(2, host.codec.torque_to_raw(1.0), k))
         if host.node.mode is TimeMode.REALTIME:
             time.sleep(0.0025)
-    host.pump(0.01)
-    assert host.plant.tau == pytest.approx([2.0, 1.0])
+    assert until(lambda: host.plant.tau == pytest.approx([2.0, 1.0]))
     # The host keeps sending SYNC (lockstep time advances) but no torque, or goes silent.
     if host.node.mode is TimeMode.LOCKSTEP:
         for k in range(20, 40):  # 20 periods = 50 ms of simulated time > 20 ms
@@ -155,10 +163,11 @@ def test_watchdog_zeroes_torque_and_latches_timeout(host):
     assert host.plant.tau == [0.0, 0.0]
     assert any(getattr(m, "code", None) is FaultCode.WATCHDOG_TIMEOUT for m in host.heard)
     # Latched: set-points and ENABLE are refused until RESET.
+    refused = host.node.counters.rejected_setpoints
     host.send(DriveCommand(Command.ENABLE, 0))
     host.send(Sync(50))
     host.send(TorqueCommand(1, host.codec.torque_to_raw(2.0), 50))
-    host.pump(0.1)
+    assert until(lambda: host.node.counters.rejected_setpoints > refused)  # all three handled
     assert host.node.drives[0].state is DriveState.TIMEOUT and host.plant.tau[0] == 0.0
     host.send(DriveCommand(Command.RESET, 0))
     assert host.wait_state(DriveState.DISABLED)
@@ -170,12 +179,13 @@ def test_lockstep_silence_trips_the_watchdog():
         assert h.wait_state(DriveState.DISABLED)
         h.send(DriveCommand(Command.ENABLE, 0))
         assert h.wait_state(DriveState.ENABLED)
-        assert h.wait_state(DriveState.TIMEOUT, timeout=3.0)  # no SYNC at all for 0.2 s
+        assert h.wait_state(DriveState.TIMEOUT)  # no SYNC at all for 0.2 s
     finally:
         h.close()
 
 
 def test_foreign_and_garbage_frames_are_not_obeyed(host):
+    host.no_watchdog()
     assert host.wait_state(DriveState.DISABLED)
     host.send(DriveCommand(Command.ENABLE, 0))
     assert host.wait_state(DriveState.ENABLED)
@@ -190,7 +200,7 @@ def test_foreign_and_garbage_frames_are_not_obeyed(host):
             is_extended_id=False,
         )
     )
-    host.pump(0.05)
+    assert until(lambda: host.node.counters.rejected_setpoints >= 1)  # the last frame handled
     assert host.plant.tau == [0.0, 0.0]
     assert host.node.counters.bad_frames >= 1  # 0x201 with 2 bytes
     assert host.node.counters.foreign_frames >= 1  # 0x203: node 3 is another device

@@ -392,8 +392,7 @@ def test_bad_frames_are_not_obeyed_by_the_motor(rig):
 def test_the_host_flags_another_master_a_spoofed_reply_and_bad_replies(rig):
     io, node, other = rig
     io.startup(1.0, enable=False)
-    node.stop()
-    time.sleep(0.1)  # the twin is silent from here: every reply below is someone else's
+    node.stop()  # the twin is silent from here: every reply below is someone else's
     codec = Codec(MODELS["AK80-9"])
     io.send_torques([0.0, 0.0], 0)
     io.begin_cycle(1)
@@ -416,7 +415,6 @@ def test_the_host_flags_another_master_a_spoofed_reply_and_bad_replies(rig):
 def test_startup_names_a_silent_motor(rig):
     io, node, _ = rig
     node.stop()
-    time.sleep(0.1)
     with pytest.raises(StartupError, match=r"no MIT reply .* joint 1 \(motor 1\): silent"):
         io.startup(0.2, enable=False)
 

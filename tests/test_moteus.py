@@ -304,7 +304,6 @@ def _silent_twin_cycle(io, node):
     """Start-up, then the twin stopped and cycle 1 begun: every reply after is another's."""
     io.startup(1.0, enable=False)
     node.stop()
-    time.sleep(0.1)
     io.send_torques([0.0, 0.0], 0)
     io.begin_cycle(1)
 

@@ -174,8 +174,8 @@ def test_torque_only_in_closed_loop_and_the_axis_watchdog(rig):
     io.enable(1.0)
     io.send_torques([2.0, 1.0], 1)
     assert until(lambda: node.plant.tau == [2.0, 1.0])
-    time.sleep(0.25)  # > 0.1 s without Set_Input_Torque
-    assert io.wait_until(lambda: io.drive_fault is not None, 0.5)
+    # > 0.1 s without Set_Input_Torque: the heartbeat that says so, however late it runs
+    assert io.wait_until(lambda: io.drive_fault is not None, 10.0)
     assert io.drive_fault.state is DriveState.TIMEOUT
     assert until(lambda: all(a.error & od.WATCHDOG_TIMER_EXPIRED for a in node.axes))
     assert node.plant.tau == [0.0, 0.0]
@@ -254,7 +254,6 @@ def test_a_second_different_estimate_for_one_rtr_is_another_nodes(rig):
 def test_startup_names_a_silent_axis(rig):
     io, node, _ = rig  # node: kept silent for axis 5
     node.stop()
-    time.sleep(0.1)
     io2 = OdriveIO(io.bus, od.OdriveConfig(node_ids=(5,)))
     with pytest.raises(StartupError, match=r"joint 1 \(axis 5\): silent"):
         io2.startup(0.2, enable=False)

@@ -71,6 +71,52 @@ def test_ctrl_c_while_the_drives_enable_disables_them():
     assert box["states"] == ["DISABLED", "DISABLED"]
 
 
+class _SwallowsCtrlC:
+    """An object whose finalizer takes a Ctrl-C: Python runs the handler inside ``__del__``,
+    prints "Exception ignored in" and drops the KeyboardInterrupt (a shared-memory ring of
+    an earlier run collected during ENABLE did so in the suite)."""
+
+    def __del__(self) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        sum(range(1000))  # the handler runs here, between bytecodes of the finalizer
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_ctrl_c_lost_in_a_finalizer_during_enable_still_ends_the_run_before_the_loop():
+    cfg = demo_config(run={"lockstep": False, "duration_s": 3.0})
+    box: dict[str, Any] = {}
+    loops: list[Any] = []
+    hook = _watch(box, lambda node: _SwallowsCtrlC())
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, with_sim=True, quiet=True, record=False, sim_hook=hook, on_loop=loops.append)
+    assert loops == []  # no cycle ran: the latched signal ended start-up
+    assert box["commands"] == ["ENABLE", "DISABLE"]
+    assert box["states"] == ["DISABLED", "DISABLED"]
+
+
+def test_a_ctrl_c_during_the_shutdown_does_not_cut_the_disabling_short():
+    cfg = demo_config(run={"lockstep": False, "duration_s": 0.3})
+    box: dict[str, Any] = {}
+
+    def hook(node: Any) -> None:
+        take, stop = node._on_command, node.stop
+
+        def on_command(data: Any) -> None:
+            if node.codec.decode(node.codec.cfg.command_id, data).command.name == "DISABLE":
+                os.kill(os.getpid(), signal.SIGINT)  # before the drive acts on it
+            take(data)
+
+        def stopped() -> None:
+            box["states"] = [d.state.name for d in node.drives]
+            stop()
+
+        node._on_command, node.stop = on_command, stopped
+
+    report = run(cfg, with_sim=True, quiet=True, record=False, sim_hook=hook)
+    assert report.interrupted == "SIGINT"  # recorded, not raised through the DISABLE
+    assert box["states"] == ["DISABLED", "DISABLED"]
+
+
 class _ClosedAfter(io.StringIO):
     """A standard output that breaks after a few writes (``hil demo | head``)."""
 

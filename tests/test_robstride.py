@@ -12,7 +12,6 @@ import itertools
 import json
 import math
 import shutil
-import time
 from functools import partial
 
 import can
@@ -368,8 +367,8 @@ def test_enable_torque_and_the_can_timeout(rig):
     hand_cycle(io, [5.0, 1.0], 0)
     assert until(lambda: node.counters.commands >= 2)
     assert node.plant.tau[0] == pytest.approx(5.0, abs=2 * 120 / 65535)
-    time.sleep(0.35)  # > 0.2 s timeout
-    assert node.counters.timeouts == 2 and node.plant.tau == [0.0, 0.0]
+    # no command for > 0.2 s: both time out (the twin's thread checks when it next runs)
+    assert until(lambda: node.counters.timeouts == 2 and node.plant.tau == [0.0, 0.0])
     hand_cycle(io, [5.0, 1.0], 1)
     io.begin_cycle(2)
     assert io.collect(2, 0.5)

@@ -169,7 +169,10 @@ def publish(
             for topic in TOPICS
         }
         deadline = time.monotonic() + wait_s
-        while time.monotonic() < deadline and not any(p.matching_status for p in pubs.values()):
+        # A MatchingStatus is always truthy: its .matching says whether a subscriber is there.
+        while time.monotonic() < deadline and not any(
+            p.matching_status.matching for p in pubs.values()
+        ):
             time.sleep(0.02)
         wall0 = time.perf_counter()
         t0 = msgs[0][0] if msgs else 0.0

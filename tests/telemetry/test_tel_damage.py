@@ -136,9 +136,7 @@ def test_a_bad_chunk_is_skipped_and_every_other_one_read(recorded: Path, tmp_pat
     assert "the skipped chunk 2 of 6" in r.stopped
 
 
-def test_rerun_compares_every_whole_cycle_before_the_lost_chunk(
-    root: Path, tmp_path: Path
-) -> None:
+def test_rerun_compares_every_whole_cycle_before_the_lost_chunk(root: Path, tmp_path: Path) -> None:
     """Wherever chunk 1 ends, inside a cycle's messages or between two cycles, the rerun
     compares exactly the cycles it holds whole (a float comparison of slot and log times
     once dropped the last of them when t * 1e9 rounded down)."""
