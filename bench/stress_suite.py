@@ -56,9 +56,7 @@ def failures(junit: Path) -> tuple[list[str], dict[str, int]]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5, help="suite runs in a row (default 5)")
-    ap.add_argument(
-        "--burners", type=int, default=os.cpu_count() or 2, help="CPU-burner processes"
-    )
+    ap.add_argument("--burners", type=int, default=os.cpu_count() or 2, help="CPU-burner processes")
     args, pytest_args = ap.parse_known_args()
     if pytest_args[:1] == ["--"]:
         pytest_args = pytest_args[1:]
@@ -74,14 +72,25 @@ def main() -> int:
             for r in range(1, args.rounds + 1):
                 junit = Path(tmp) / f"round{r}.xml"
                 t0 = time.monotonic()
-                cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                       f"--junitxml={junit}", *pytest_args]
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "pytest",
+                    "-q",
+                    "-p",
+                    "no:cacheprovider",
+                    f"--junitxml={junit}",
+                    *pytest_args,
+                ]
                 rc = subprocess.run(cmd, cwd=ROOT, check=False).returncode
                 bad, totals = failures(junit)
                 seen.update(bad)
-                print(f"stress round {r}/{args.rounds}: rc {rc}, {totals.get('tests', 0)} tests,"
-                      f" {len(bad)} failed or errored, {time.monotonic() - t0:.0f} s,"
-                      f" {args.burners} burners", flush=True)
+                print(
+                    f"stress round {r}/{args.rounds}: rc {rc}, {totals.get('tests', 0)} tests,"
+                    f" {len(bad)} failed or errored, {time.monotonic() - t0:.0f} s,"
+                    f" {args.burners} burners",
+                    flush=True,
+                )
                 for b in bad:
                     print(f"  FAILED {b}", flush=True)
     finally:
@@ -90,8 +99,9 @@ def main() -> int:
             p.join(timeout=5)
             if p.is_alive():
                 p.terminate()
-    print(f"\nstress: {args.rounds} rounds with {args.burners} burners;"
-          f" {len(seen)} tests ever failed")
+    print(
+        f"\nstress: {args.rounds} rounds with {args.burners} burners; {len(seen)} tests ever failed"
+    )
     for name, n in seen.most_common():
         print(f"  {n}/{args.rounds}  {name}")
     return 1 if seen else 0

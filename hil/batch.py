@@ -41,19 +41,38 @@ Arr = NDArray[np.float64]
 Mask = NDArray[np.bool_]
 
 
-def saturate(s: Saturation, x: Arr) -> Arr:
-    """The scalar saturation ``s`` element-wise (same branches, same rounding guards)."""
-    m = s.bound
-    if isinstance(s, Sat):
+@dataclass(frozen=True)
+class Stacked:
+    """One saturation per sample, of one kind: ``bound`` (and ``linear``) as arrays (B)."""
+
+    kind: type[Saturation]
+    bound: Arr
+    linear: Arr
+
+    @classmethod
+    def of(cls, sats: Sequence[Saturation]) -> Stacked:
+        kinds = {type(s) for s in sats}
+        if len(kinds) != 1:
+            raise ValueError("a stacked saturation has one kind")
+        lin = [s.linear if isinstance(s, LinTanh) else s.bound for s in sats]
+        return cls(kinds.pop(), np.array([s.bound for s in sats]), np.array(lin))
+
+
+def saturate(s: Saturation | Stacked, x: Arr) -> Arr:
+    """The scalar saturation ``s`` element-wise (same branches, same rounding guards);
+    a :class:`Stacked` one applies sample ``b``'s own bound to column ``b``."""
+    kind, m = (s.kind, s.bound) if isinstance(s, Stacked) else (type(s), s.bound)
+    if kind is Sat:
         return np.clip(x, -m, m)
-    if isinstance(s, Tanh):
+    if kind is Tanh:
         return m * np.tanh(x / m)
-    if isinstance(s, LinTanh):
-        lim, tail = s.linear, s.bound - s.linear
+    if kind is LinTanh:
+        lim = s.linear if isinstance(s, (Stacked, LinTanh)) else m
+        tail = m - lim
         hi = np.minimum(m, lim + tail * np.tanh((x - lim) / tail))
         lo = np.maximum(-m, -lim + tail * np.tanh((x + lim) / tail))
         return np.where(x > lim, hi, np.where(x < -lim, lo, x))
-    raise TypeError(f"no batched form of {type(s).__name__}")
+    raise TypeError(f"no batched form of {kind.__name__}")
 
 
 # --------------------------------------------------------------------------- controllers
@@ -101,22 +120,41 @@ class BatchController:
 
 
 class BatchSpsdcGa(BatchController):
+    """SP-SDc-ga over the batch; ``samples``: one controller per sample (their own gains,
+    same period and target), for a campaign over gain sets; default ``ctrl``'s for all."""
+
+    def __init__(self, ctrl: Controller, size: int, samples: Sequence[SpsdcGa] = ()) -> None:
+        super().__init__(ctrl, size)
+        assert isinstance(ctrl, SpsdcGa)
+        cs: list[SpsdcGa] = list(samples) or [ctrl]
+        if len(cs) not in (1, size) or any(
+            c.period_s != ctrl.period_s or tuple(c.q_d) != tuple(ctrl.q_d) for c in cs
+        ):
+            raise ValueError("per-sample controllers: one per sample, same period and target")
+
+        def col(name: str) -> Arr:
+            return np.array([getattr(c, name) for c in cs], dtype=float).T  # 2×(B or 1)
+
+        self.K_P, self.K_D, self.B = col("K_P"), col("K_D"), col("B")
+        self.Gamma, self.qc_gain, self.phi_gain = col("Gamma"), col("_qc_gain"), col("_phi_gain")
+        self.s_P = [Stacked.of([c.s_P[i] for c in cs]) for i in range(2)]
+        self.s_D = [Stacked.of([c.s_D[i] for c in cs]) for i in range(2)]
+        self.s_a = [Stacked.of([c.s_a[j] for c in cs]) for j in range(2)]
+
     def law(self, q: Arr, q_c: Arr, phi_c: Arr) -> tuple[Arr, Arr, Arr]:
-        c = self.ctrl
-        assert isinstance(c, SpsdcGa)
         s1, s12 = np.sin(q[0]), np.sin(q[0] + q[1])
         qs = self.q_star
         y = (math.cos(qs[0]) - np.cos(q[0]), math.cos(qs[0] + qs[1]) - np.cos(q[0] + q[1]))
-        th = [saturate(c.s_a[j], phi_c[j] - c.Gamma[j] * y[j]) for j in range(2)]
+        th = [saturate(self.s_a[j], phi_c[j] - self.Gamma[j] * y[j]) for j in range(2)]
         e = q - self.q_d[:, None]
-        v = q_c + np.array(c.B)[:, None] * e
-        sp = [saturate(c.s_P[i], c.K_P[i] * e[i]) for i in range(2)]
-        sd = [saturate(c.s_D[i], c.K_D[i] * v[i]) for i in range(2)]
+        v = q_c + self.B * e
+        sp = [saturate(self.s_P[i], self.K_P[i] * e[i]) for i in range(2)]
+        sd = [saturate(self.s_D[i], self.K_D[i] * v[i]) for i in range(2)]
         gc = (s1 * th[0] + s12 * th[1], 0.0 * th[0] + s12 * th[1])
         u = np.stack([-sp[i] - sd[i] + gc[i] for i in range(2)])
-        q_c_next = np.stack([q_c[i] - c._qc_gain[i] * sd[i] for i in range(2)])
+        q_c_next = np.stack([q_c[i] - self.qc_gain[i] * sd[i] for i in range(2)])
         acc = (s1 * sp[0] + 0.0 * sp[1], s12 * sp[0] + s12 * sp[1])
-        phi_next = np.stack([phi_c[j] - c._phi_gain[j] * acc[j] for j in range(2)])
+        phi_next = np.stack([phi_c[j] - self.phi_gain[j] * acc[j] for j in range(2)])
         return u, q_c_next, phi_next
 
 
@@ -400,6 +438,59 @@ class Draws:
 
 
 @dataclass
+class Motion:
+    """Per joint and sample (n×B), what ``hil certify`` judges beyond the torque margin:
+    the peak measured speed (``|Δq| / T_s``, as the host's jump check sees it), the range
+    of the measured position, the peak ``|u|``, and over the run's last ``tail`` periods
+    the position's peak-to-peak swing and the number of reversals of its motion."""
+
+    peak_speed: Arr
+    q_lo: Arr
+    q_hi: Arr
+    u_peak: Arr
+    tail_swing: Arr
+    tail_reversals: NDArray[np.int64]
+    tail: int
+
+    @classmethod
+    def joined(cls, parts: Sequence[Motion], stack: bool = False) -> Motion:
+        """Runs side by side: ``parts``' arrays concatenated along the run axis (``stack``:
+        single runs, n-vectors, stacked into n×B)."""
+        join = (lambda a: np.stack(a, axis=-1)) if stack else (lambda a: np.concatenate(a, -1))
+        return cls(
+            join([m.peak_speed for m in parts]),
+            join([m.q_lo for m in parts]),
+            join([m.q_hi for m in parts]),
+            join([m.u_peak for m in parts]),
+            join([m.tail_swing for m in parts]),
+            join([m.tail_reversals for m in parts]),
+            parts[0].tail,
+        )
+
+    @classmethod
+    def of(cls, q: Arr, u: Arr, period_s: float, tail: int) -> Motion:
+        """From a recorded run (steps×n×B), the reference the online form is tested on."""
+        dq = np.diff(q, axis=0) / period_s
+        t = q[-tail:]
+        d = np.sign(np.diff(t, axis=0))
+        rev = np.zeros(q.shape[1:], dtype=np.int64)
+        last = np.zeros(q.shape[1:])
+        for row in d:
+            moving = row != 0
+            rev += (moving & (last != 0) & (row != last)).astype(np.int64)
+            last = np.where(moving, row, last)
+        return cls(
+            np.abs(dq).max(axis=0) if len(dq) else np.zeros(q.shape[1:]),
+            q.min(axis=0),
+            q.max(axis=0),
+            np.abs(u).max(axis=0),
+            t.max(axis=0) - t.min(axis=0),
+            rev,
+            tail,
+        )
+
+
+@dataclass
 class BatchResult:
     """Per sample: the worst margin ``T_i − |u_i|`` and when, the settling, the end state."""
 
@@ -411,6 +502,7 @@ class BatchResult:
     q: Arr | None = None  # steps×2×B (measured), when recorded
     u: Arr | None = None
     tau: Arr | None = None
+    motion: Motion | None = None  # when asked for (``tail``)
 
 
 def closed_loop(
@@ -420,8 +512,10 @@ def closed_loop(
     steps: int,
     band_rad: float,
     record: bool = False,
+    tail: int = 0,
 ) -> BatchResult:
-    """:func:`hil.experiment.closed_loop` for the batch, plus missed samples and jitter."""
+    """:func:`hil.experiment.closed_loop` for the batch, plus missed samples and jitter;
+    ``tail`` > 0: the :class:`Motion` figures too, the swing over the last ``tail`` steps."""
     B = ctrl.size
     Ts = ctrl.ctrl.period_s
     ctrl.reset(draws.q_c0, draws.phi_c0)
@@ -443,6 +537,7 @@ def closed_loop(
     rec = {k: np.empty((steps, 2, B)) for k in ("q", "u", "tau")} if record else {}
     q_d = ctrl.q_d[:, None]
     qm = np.zeros((2, B))
+    mo = _MotionTracker(B, Ts, steps, tail) if tail else None
     for k in range(steps):
         dt = full
         if draws.jitter is not None:
@@ -453,6 +548,8 @@ def closed_loop(
         if quant_q:
             qm = np.where(enc > 0, np.round(qm / enc_div) * enc_div, qm)
         u = ctrl.step(qm, None if draws.missed is None else ~draws.missed[k])
+        if mo is not None:
+            mo.add(k, qm, u)
         uq = np.where(lsb > 0, np.trunc(u / lsb_div) * lsb_div, u) if quant_u else u
         if delayed:
             act = np.where(draws.delay, queued, uq)
@@ -471,5 +568,45 @@ def closed_loop(
         x = arm.advance(x, tau, dt)
     finite = np.all(np.isfinite(np.stack(x)), axis=0) & np.all(np.isfinite(min_margin), axis=0)
     return BatchResult(
-        min_margin, min_step, last_out, qm - q_d, finite, rec.get("q"), rec.get("u"), rec.get("tau")
+        min_margin,
+        min_step,
+        last_out,
+        qm - q_d,
+        finite,
+        rec.get("q"),
+        rec.get("u"),
+        rec.get("tau"),
+        mo.result() if mo is not None else None,
     )
+
+
+class _MotionTracker:
+    """:class:`Motion` sample by sample, without keeping the run."""
+
+    def __init__(self, size: int, period_s: float, steps: int, tail: int) -> None:
+        z = np.zeros((2, size))
+        self.Ts, self.tail_from, self.tail = period_s, steps - tail, tail
+        self.speed, self.u = z.copy(), z.copy()
+        self.lo, self.hi = np.full((2, size), np.inf), np.full((2, size), -np.inf)
+        self.t_lo, self.t_hi = self.lo.copy(), self.hi.copy()
+        self.prev, self.last = z.copy(), z.copy()
+        self.rev = np.zeros((2, size), dtype=np.int64)
+
+    def add(self, k: int, q: Arr, u: Arr) -> None:
+        if k:
+            self.speed = np.maximum(self.speed, np.abs(q - self.prev) / self.Ts)
+        self.lo, self.hi = np.minimum(self.lo, q), np.maximum(self.hi, q)
+        self.u = np.maximum(self.u, np.abs(u))
+        if k >= self.tail_from:
+            self.t_lo, self.t_hi = np.minimum(self.t_lo, q), np.maximum(self.t_hi, q)
+            if k > self.tail_from:
+                row = np.sign(q - self.prev)
+                moving = row != 0
+                self.rev += moving & (self.last != 0) & (row != self.last)
+                self.last = np.where(moving, row, self.last)
+        self.prev = q.copy()
+
+    def result(self) -> Motion:
+        return Motion(
+            self.speed, self.lo, self.hi, self.u, self.t_hi - self.t_lo, self.rev, self.tail
+        )

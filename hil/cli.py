@@ -64,8 +64,8 @@ def cmd_check(args: argparse.Namespace) -> int:
             exp, _ = load_certify(args.config)
         else:
             exp = load_experiment(args.config)
-        runs: list[tuple[Any, Any, float | None, Any]] = [
-            (exp.robot, gains, exp.period_s, exp.q_d) for gains in exp.controllers.values()
+        runs: list[tuple[Any, Any, float | None, Any, Any]] = [
+            (exp.robot, gains, exp.period_s, exp.q_d, None) for gains in exp.controllers.values()
         ]
     elif set(data) == {"robot"}:
         robot = load_robot(args.config)
@@ -81,7 +81,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         if args.controller is not None:
             gains = load_controller(resolve(args.controller))
             check_dimensions(robot, gains, args.controller)
-            runs = [(robot, gains, None, None)]
+            runs = [(robot, gains, None, None, None)]
     elif set(data) == {"controller"}:
         gains = load_controller(args.config)
         print(f"controller {gains.kind!r}: gains valid")
@@ -89,7 +89,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         if args.robot is not None:
             robot = load_robot(resolve(args.robot))
             check_dimensions(robot, gains, args.config)
-            runs = [(robot, gains, None, None)]
+            runs = [(robot, gains, None, None, None)]
         else:
             print("tuning conditions not checked: give the robot with --robot FILE")
     else:
@@ -100,13 +100,13 @@ def cmd_check(args: argparse.Namespace) -> int:
             from .certify import load_certify
 
             load_certify(args.config)
-        runs = [(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d)]
+        runs = [(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d, cfg.loop_timing())]
         tau_max = cfg.safety.tau_max
         loads, notes = bus_loads(cfg)
         for line in [ld.line() for ld in loads] + [f"bus budget: {n}" for n in notes]:
             print(line)
-    for robot, gains, period_s, q_d in runs:
-        report = check(robot, gains, period_s, q_d)
+    for robot, gains, period_s, q_d, timing in runs:
+        report = check(robot, gains, period_s, q_d, timing)
         print("\n".join(report.lines()))
         for w in clamp_warnings(report, tau_max) if tau_max is not None else ():
             print(f"  warning: {w}")
@@ -136,7 +136,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
     robot = load_robot(robot_path)
     if q_d is not None and len(q_d) != robot.n:
         raise ConfigError(f"{args.config}: run.q_d_deg must have {robot.n} entries")
-    prop = propose(robot, period_s or 0.0025, q_d, strict=args.strict)
+    timing = _tune_timing(args, data, robot)
+    prop = propose(
+        robot,
+        period_s or 0.0025,
+        q_d,
+        strict=args.strict,
+        timing=timing,
+        rig=_tune_rig(data, robot),
+    )
     text = prop.toml(robot_path.name)
     if args.out is None:
         print(text, end="")
@@ -148,6 +156,53 @@ def cmd_tune(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}")
     print("\n".join(prop.report.lines()), file=sys.stderr if args.out is None else sys.stdout)
     return 0
+
+
+def _tune_rig(data: dict[str, Any], robot: Any) -> Any:
+    """A run config's start pose (``sim.q0_deg``) and ``safety.max_speed_deg_s`` (or their
+    defaults), for the proposal's simulated run; a robot file alone has neither."""
+    from .safety import SafetyConfig
+    from .tune import RigRun
+
+    if "run" not in data:
+        return None
+    sim, safety = data.get("sim", {}), data.get("safety", {})
+    q0 = sim.get("q0_deg", [0.0] * robot.n) if isinstance(sim, dict) else [0.0] * robot.n
+    speed = safety.get("max_speed_deg_s") if isinstance(safety, dict) else None
+    if not isinstance(speed, (int, float)):
+        speed = float(SafetyConfig.max_speed_deg_s)  # the default a run would take
+    if not (isinstance(q0, list) and len(q0) == robot.n):
+        raise ConfigError(f"sim.q0_deg must have {robot.n} entries")
+    return RigRun(tuple(math.radians(float(v)) for v in q0), float(speed))
+
+
+def _tune_timing(args: argparse.Namespace, data: dict[str, Any], robot: Any) -> Any:
+    """``--delay``, else a run config's drive profiles' timing (the config loaded whole
+    where it can be: its controller file may not exist yet, being what tune writes; then
+    each profile's fixed declaration, one period assumed for one that depends on its
+    table), else none."""
+    from .regulation import Timing
+    from .runconfig import load_run_config
+
+    if args.delay is not None:
+        return Timing.uniform(robot.n, args.delay, 0, "--delay")
+    if "run" not in data:
+        return None
+    try:
+        return load_run_config(args.config).loop_timing()
+    except ConfigError:
+        pass
+    from .plugins import LoopTiming, drive_profiles
+
+    run = data["run"]
+    names = [run.get("profile", "hil")] if "drives" not in run else []
+    names += [d.get("profile", "hil") for d in run.get("drives", ()) if isinstance(d, dict)]
+    delays = []
+    for name in names:
+        t = drive_profiles.get(str(name), "run.profile").timing
+        delays.append(t.actuation_delay if isinstance(t, LoopTiming) else 1)
+    d = max(delays, default=1)
+    return Timing.uniform(robot.n, d, 0, f"the drive profiles ({', '.join(map(str, names))})")
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
@@ -207,7 +262,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
     report = certify(args.config, opts)
     print("\n".join(lines(report)))
     print(f"wrote {args.out / 'report.json'} and {args.out / 'report.png'}")
-    return 0
+    failed = [n for n, r in report["controllers"].items() if r["verdict"] != "pass"]
+    return EXIT_CERTIFY_FAILED if failed else 0
 
 
 def _count(lo: int) -> Callable[[str], int]:
@@ -498,6 +554,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--strict", action="store_true", help="also satisfy (8): epsilon = 0.9 eps_M (slow)"
     )
+    p.add_argument(
+        "--delay",
+        type=_count(0),
+        default=None,
+        help="periods of actuation delay (default: a run config's drive profiles', else 0)",
+    )
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("paper", help="run the paper's experiment (no CAN) and plot it")
@@ -533,7 +595,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--runs", type=_count(1), required=True, help="runs per controller")
     p.add_argument(
-        "--duration", type=seconds(MAX_EXPERIMENT_S), default=None, help="seconds per run"
+        "--duration",
+        type=seconds(MAX_EXPERIMENT_S),
+        default=None,
+        help="seconds per run (default: [certify] duration_s, else the config's)",
     )
     p.add_argument("--seed", type=_count(0), default=0, help="the campaign's seed")
     p.add_argument("--out", type=Path, default=Path("out/certify"))
@@ -646,6 +711,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: A command whose standard output was closed under it (128 + SIGPIPE, as a shell says).
 EXIT_BROKEN_PIPE = 141
+#: ``hil certify``: some run did not converge, ended in a limit cycle, exceeded T or would
+#: trip the rig's safety (the report's ``verdict`` and ``failures``).
+EXIT_CERTIFY_FAILED = 7
 
 
 def main(argv: Sequence[str] | None = None) -> int:

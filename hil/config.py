@@ -470,6 +470,15 @@ class ExperimentSection:
 
 
 @dataclass(frozen=True)
+class RigLimits:
+    """A rig's ``[safety]`` limits that a campaign judges its runs by (joint side)."""
+
+    tau_max: Vec
+    soft_limits_deg: tuple[tuple[float, float], ...]
+    max_speed_deg_s: float
+
+
+@dataclass(frozen=True)
 class Experiment:
     """An experiment with its referenced files resolved."""
 
@@ -482,6 +491,7 @@ class Experiment:
     period_s: float
     settle_band_deg: float
     files: tuple[Path, ...] = field(default=())
+    limits: RigLimits | None = None  # a run config's [safety]; None: an experiment's none
 
 
 def _resolve(base: Path, ref: str) -> Path:

@@ -25,6 +25,7 @@ from .controllers import Controller
 from .drives.base import JointIO
 from .record import LoopState, RecordLayout, RecordRing
 from .safety import FaultReason, Safety
+from .settling import SettleTracker
 
 _NAN = float("nan")  # a joint whose drive does not measure a feedback field
 
@@ -43,10 +44,6 @@ class LoopTiming:
     record_wait_s: float = 10.0  # lockstep: how long a full ring may go unread (then LogError)
 
 
-#: The band of the settle time in the run summary (the issue's 1°).
-SETTLE_BAND_RAD = math.radians(1.0)
-
-
 @dataclass
 class LoopStats:
     """What the loop measured; read by the UI thread while it runs (plain attributes)."""
@@ -59,8 +56,8 @@ class LoopStats:
     clamp_events: int = 0
     max_abs_u: list[float] = field(default_factory=list)
     min_margin: list[float] = field(default_factory=list)
-    #: Time of the last cycle with some |q_i − q_di| > SETTLE_BAND_RAD (-1: none yet).
-    last_unsettled_s: float = -1.0
+    #: Every cycle's settling, as :mod:`hil.settling` defines it (what the summary says).
+    settle: SettleTracker = field(default_factory=SettleTracker)
     t: float = 0.0
     state: LoopState = LoopState.STARTING
     fault: str = ""
@@ -72,6 +69,12 @@ class LoopStats:
     compute_us: Any = None
     host_us: Any = None  # SYNC sent -> record written, less the inline drives' time (optional)
     busy_s: float = 0.0  # with host_us: the cycles' work, SYNC sent -> record written, drives in
+
+    @property
+    def last_unsettled_s(self) -> float:
+        """Time of the last cycle that did not count toward settling (-1: none yet)."""
+        t = self.settle.last_out_t
+        return -1.0 if t is None else t
 
 
 def percentiles(values: Any, n: int) -> dict[str, float]:
@@ -298,7 +301,7 @@ class ControlLoop:
         )
         q_last, q_prev = self._q_last, [0.0] * n
         fresh_samples = 0
-        settle_band = SETTLE_BAND_RAD
+        settle = stats.settle
         while not self._stop.is_set() and slot < end_slot:
             target = t0 + slot * Ts
             clock.sleep_until(target)  # a ManualClock (lockstep) just jumps there
@@ -386,6 +389,7 @@ class ControlLoop:
                         h, t_done = stats.cycles % hist, perf()
                         lat[h], latency[h] = late * 1e6, (t_done - t_sync) * 1e6
                         comp[h] = (t_done - t_rx) * 1e6
+                        settle.update(t, io.q, ctrl.q_d, stats.state, all_fresh)
                         self._record(
                             t, slot, stamp, u, lat[h], comp[h], (t_rx - t_sync) * 1e6,
                             missed_now, 0 if all_fresh else 1,
@@ -406,11 +410,10 @@ class ControlLoop:
             lat[h] = lat_us
             latency[h] = (t_done - t_sync) * 1e6
             comp[h] = comp_us
-            q_now, q_d = io.q, ctrl.q_d
+            # every recorded cycle, as the log has it (the state the record carries)
+            settle.update(t, io.q, ctrl.q_d, stats.state, all_fresh)
             max_u, margin, bounds = stats.max_abs_u, stats.min_margin, self.torque_bounds
             for i in range(n):
-                if abs(q_now[i] - q_d[i]) > settle_band:
-                    stats.last_unsettled_s = t
                 a = abs(u[i])
                 if a > max_u[i]:  # min(b - |u|) is b - max|u|: b - a falls as a grows
                     max_u[i] = a

@@ -18,6 +18,7 @@ from .bounds import FULL_TURN, Range, RegressorSup, resolve_regressor_bounds, su
 from .config import Property1, RobotConfig
 from .errors import ConfigError
 from .plugins import RobotModelPlugin, robot_models
+from .regulation import Dynamics
 
 
 class RobotModel(ABC):
@@ -85,6 +86,12 @@ class RobotModel(ABC):
         G = self.regressor(q)
         return [sum(Gi[j] * theta[j] for j in range(self.p)) for Gi in G]
 
+    def dynamics(self) -> Dynamics | None:
+        """``H(q)`` and viscous friction where the robot file gives them (its simulated
+        plant, a URDF), for the sampled-data conditions (:mod:`hil.regulation`); None:
+        those fall back on Property 1."""
+        return None
+
     def gravity_bound(self, bounds: Sequence[float]) -> list[float]:
         """``B_gi = Σ_j B_Gij |y_j|``: a valid bound of ``|G_i(x) y|`` for ``|y_j| <= bounds_j``.
 
@@ -120,6 +127,22 @@ class Arm2Dof(RobotModel):
             argmax=(((a1, lo2), at12), ((lo1, lo2), at12)),
             exact=True,
         )
+
+    def dynamics(self) -> Dynamics | None:
+        """Eq. 14's ``H(q)`` (Reyes & Kelly 2001) from ``[robot.plant]``, when given."""
+        p = self.cfg.plant
+        if p is None or not all(
+            hasattr(p, k) for k in ("m1", "l1", "lc1", "I1", "m2", "lc2", "I2", "viscous")
+        ):
+            return None
+        a11 = p.m1 * p.lc1**2 + p.m2 * (p.l1**2 + p.lc2**2) + p.I1 + p.I2
+        a12, h = p.m2 * p.lc2**2 + p.I2, p.m2 * p.l1 * p.lc2
+
+        def inertia(q: Sequence[float]) -> np.ndarray:
+            c2 = math.cos(q[1])
+            return np.array([[a11 + 2 * h * c2, a12 + h * c2], [a12 + h * c2, a12]])
+
+        return Dynamics(inertia, tuple(p.viscous), "the robot file's [robot.plant] (eq. 14)")
 
     def potential_into(self, q: Sequence[float], out: list[float]) -> None:
         qs = self.q_star

@@ -36,6 +36,7 @@ if TYPE_CHECKING:
     from .controllers.base import Controller
     from .drives.base import JointIO
     from .model import RobotModel
+    from .regulation import LinearForm
     from .runconfig import RunConfig
     from .tuning import TuningReport
 
@@ -55,6 +56,18 @@ class DriveContext:
     joints: tuple[int, ...]
     tau_max: tuple[float, ...]
     torque_bounds: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class LoopTiming:
+    """How a drive group's loop is timed, in whole control periods: from a sample to its
+    torque acting on the arm (``actuation_delay``), and from the position's measurement to
+    the cycle that uses it (``measurement_age``). ``hil check``, ``hil tune``, ``hil
+    certify`` and the CAN-free simulations model exactly this (:mod:`hil.regulation`)."""
+
+    actuation_delay: int
+    measurement_age: int = 0
+    why: str = ""  # the protocol's cycle in a few words, printed by ``hil check``
 
 
 @dataclass(frozen=True)
@@ -81,6 +94,15 @@ class DriveProfile:
     #: The feedback beyond position the group's ``JointIO`` fills (of ``dq``,
     #: ``tau_meas``, ``temp_c``): recorded as optional ``/joint_state`` fields.
     measures: Callable[[DriveContext], Sequence[str]] | None = None
+    #: The group's loop timing (:class:`LoopTiming`), fixed or from its context (a mode of
+    #: the protocol); None: not declared, and one period of actuation delay is assumed.
+    timing: LoopTiming | Callable[[DriveContext], LoopTiming] | None = None
+
+    def loop_timing(self, ctx: DriveContext) -> LoopTiming:
+        t = self.timing
+        if t is None:
+            return LoopTiming(1, 0, f"profile {self.name!r} declares none: one period assumed")
+        return t(ctx) if callable(t) else t
 
     def sim_factory(self) -> Callable[..., Any]:
         if self.sim_node is None:
@@ -113,6 +135,10 @@ class ControllerPlugin:
     controller: Callable[[RobotModel, Any, float, Sequence[float]], Controller]
     check: Callable[[RobotConfig, Any, float | None, Sequence[float] | None], TuningReport]
     doc: str = ""
+    #: The controller linearised at its equilibrium (``(model, gains, period_s, q_d) ->``
+    #: :class:`hil.regulation.LinearForm`), for the sampled-data conditions that
+    #: :func:`hil.tuning.check` adds; None: those are not checked, and check says so.
+    linear: Callable[..., LinearForm] | None = None
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ from .realtime import GcPause, apply_process, apply_thread
 from .record import LoopState
 from .runconfig import RunConfig
 from .safety import Safety
+from .settling import settling_lines
 from .signals import on_stop_signals
 from .tuning import check, clamp_warnings
 
@@ -212,7 +213,7 @@ def _sim_body(node: Any, cfg: RunConfig, warnings: list[str]) -> None:
 
 def preflight(cfg: RunConfig) -> list[str]:
     """Refuse what must not start; return warnings for what may (e.g. ε > ε_M)."""
-    report = check(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d)
+    report = check(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d, cfg.loop_timing())
     return list(report.warnings) + clamp_warnings(report, cfg.safety.tau_max)
 
 
@@ -474,15 +475,16 @@ def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
         f" stale cycles {s.stale_cycles}, clamp events {s.clamp_events}",
         "max |u| [N m] " + ", ".join(f"{v:.2f}" for v in s.max_abs_u) + f" (bounds T {bound});"
         " min margin " + ", ".join(f"{v:.2f}" for v in s.min_margin),
-        "settled within 1 deg of q_d on every joint "
-        + (
-            "from the start"
-            if s.last_unsettled_s < 0
-            else f"at t = {s.last_unsettled_s + cfg.run.period_s:.3f} s"
-            if s.last_unsettled_s < s.t - 1e-9
-            else "never (still outside at the end)"
-        ),
     ]
+    # The settling and final error as `hil replay` words them for the run's log: one
+    # definition (hil.settling), fed the cycles the log records.
+    lines += settling_lines(
+        s.settle,
+        fault_reason=s.fault_reason.name if s.fault else "",
+        last_cycle=round(s.t / cfg.run.period_s) if s.cycles else -1,
+        period_s=cfg.run.period_s,
+        duration_s=cfg.run.duration_s,
+    )
     c = report.io_counters
     if c is not None:
         lines.append(

@@ -36,6 +36,7 @@ from .errors import ConfigError
 from .faults import FaultConfig
 from .plugins import DriveContext, DriveProfile, drive_profiles, load_simulator, simulator_installed
 from .realtime import RealtimeConfig
+from .regulation import Timing
 from .safety import SafetyConfig
 from .telemetry.config import LogConfig, TelemetryConfig
 from .transmission import Transmission, TransmissionConfig
@@ -169,6 +170,18 @@ class RunConfig:
                 )
             )
         return out
+
+    def loop_timing(self) -> Timing:
+        """Per joint, its drive group's loop timing (``DriveProfile.timing``): what ``hil
+        check``, ``hil tune`` and ``hil certify`` model, never less than the rig has."""
+        n = self.robot.n
+        delay, age, why = [0] * n, [0] * n, []
+        for prof, ctx in self.contexts():
+            t = prof.loop_timing(ctx)
+            for j in ctx.joints:
+                delay[j], age[j] = t.actuation_delay, t.measurement_age
+            why.append(f"{prof.name}: {t.why}" if t.why else prof.name)
+        return Timing(tuple(delay), tuple(age), "; ".join(dict.fromkeys(why)))
 
     def with_overrides(self, **tables: Any) -> RunConfig:
         """A copy with some tables' fields replaced, e.g. ``run={"lockstep": True}``, each

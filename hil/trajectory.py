@@ -1,7 +1,8 @@
 """A run's per-cycle signals as arrays, and the summary the paper's claims are checked on.
 
 Both the CAN-free experiment and log replay produce a :class:`Trajectory`, so
-the summary (`hil paper`, `hil replay`) is computed by one function.
+the summary (`hil paper`, `hil replay`) is computed by one function; its settling is
+:mod:`hil.settling`'s, which the run summary uses too.
 """
 
 from __future__ import annotations
@@ -11,6 +12,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from .record import LoopState
+from .settling import SettleTracker
 
 
 @dataclass
@@ -30,6 +34,11 @@ class Trajectory:
     vartheta: np.ndarray
     torque_bounds: tuple[float, ...]
     meta: dict[str, Any] = field(default_factory=dict)
+    #: Per row, the loop's state (a :class:`~hil.record.LoopState` value; -1: unknown) and
+    #: whether some joint's feedback was stale, as a run's record carries them; None: a
+    #: simulation, every row RUNNING on fresh feedback.
+    state: np.ndarray | None = None
+    stale: np.ndarray | None = None
 
     @property
     def q_err(self) -> np.ndarray:
@@ -62,20 +71,50 @@ class Trajectory:
         )
 
 
-def settle_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
-    """Earliest time from which on every ``|err_i| <= band``; None if the last sample is outside."""
-    inside = np.all(np.abs(err) <= band, axis=1)
-    if len(inside) == 0 or not inside[-1]:
-        return None
-    outside = np.flatnonzero(~inside)
-    return float(t[0]) if len(outside) == 0 else float(t[outside[-1] + 1])
+def settle_time(
+    t: np.ndarray,
+    err: np.ndarray,
+    band: float,
+    state: np.ndarray | None = None,
+    stale: np.ndarray | None = None,
+) -> float | None:
+    """When the samples settled into ``|err_i| <= band`` (:mod:`hil.settling`'s definition,
+    the run summary's); None if never. ``state``/``stale`` as :class:`Trajectory`'s."""
+    return settle_tracker(t, err, band, state, stale).settle_time_s
+
+
+_STATES = {int(s): s for s in LoopState}
+
+
+def settle_tracker(
+    t: np.ndarray,
+    err: np.ndarray,
+    band: float,
+    state: np.ndarray | None = None,
+    stale: np.ndarray | None = None,
+) -> SettleTracker:
+    """The samples fed, in order, to a :class:`~hil.settling.SettleTracker` (as the loop
+    feeds its cycles), ``err`` as the positions against a target of zero."""
+    tr = SettleTracker(band)
+    e = np.asarray(err, dtype=float)
+    zero = [0.0] * (e.shape[1] if e.ndim == 2 else 0)
+    st = [LoopState.RUNNING] * len(t) if state is None else [_STATES.get(int(v)) for v in state]
+    fresh = [True] * len(t) if stale is None else [not bool(v) for v in stale]
+    for k, tk in enumerate(np.asarray(t, dtype=float).tolist()):
+        tr.update(tk, e[k].tolist(), zero, st[k], fresh[k])
+    return tr
+
+
+def trajectory_settling(traj: Trajectory, settle_band_deg: float = 1.0) -> SettleTracker:
+    """A trajectory's settling, as the loop that recorded it tracked it."""
+    return settle_tracker(traj.t, traj.q_err, math.radians(settle_band_deg), traj.state, traj.stale)
 
 
 def summarize(traj: Trajectory, settle_band_deg: float = 1.0) -> dict[str, Any]:
     """The figures `hil paper` and `hil replay` report (keys are a contract)."""
     bounds = np.asarray(traj.torque_bounds)
     err = traj.q_err
-    st = settle_time(traj.t, err, math.radians(settle_band_deg))
+    st = trajectory_settling(traj, settle_band_deg).settle_time_s
     n_samples = len(traj.t)
     return {
         "settle_time_s": st,

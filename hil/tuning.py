@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -22,8 +22,16 @@ import numpy as np
 from .bounds import regressor_sup
 from .config import RobotConfig
 from .discrete import Margin, margins_l00, margins_sk97, margins_spsdc_ga, verdict
-from .errors import TuningError
+from .errors import ConfigError, TuningError
 from .model import RobotModel, make_model
+from .regulation import (
+    RHO_REFUSE,
+    Regulation,
+    Timing,
+    property1_findings,
+    property1_of,
+    regulation,
+)
 from .saturation import make_saturation
 
 if TYPE_CHECKING:
@@ -55,6 +63,7 @@ class TuningReport:
     discrete: tuple[Margin, ...] = ()
     gram_condition: float | None = None  # cond(G(q_d)ᵀG(q_d)) of Corollary 1
     robot_notes: tuple[str, ...] = ()  # how the robot model obtained what it computed
+    regulation: Regulation | None = None  # the sampled-data conditions (hil.regulation)
 
     def lines(self) -> list[str]:
         out = [f"{self.controller}: torque bounds T = {_fmt(self.torque_bounds)} N m"]
@@ -84,6 +93,8 @@ class TuningReport:
                 " T_s lambda < 2):"
             )
             out.extend(f"    {m.line()}, rate {m.rate:.4g} 1/s" for m in self.discrete)
+        if self.regulation is not None:
+            out.extend(self.regulation.lines())
         if self.gram_condition is not None:
             out.append(
                 f"  Corollary 1: cond(G(q_d)^T G(q_d)) = {self.gram_condition:.3g}"
@@ -281,13 +292,78 @@ def check(
     gains: Gains,
     period_s: float | None = None,
     q_d: Sequence[float] | None = None,
+    timing: Timing | None = None,
 ) -> TuningReport:
     """Refuse a config that breaks a guarantee; report bounds, margins and warnings otherwise.
 
     Each controller plug-in brings its own check (``ControllerPlugin.check``). ``period_s``
     enables the discrete-time conditions, ``q_d`` the target-dependent ones (Corollary 1,
-    the adaptation loop at the target rather than its bound for any target).
+    the adaptation loop at the target rather than its bound for any target). With a
+    period, the sampled-data conditions of :mod:`hil.regulation` follow, at the rig's
+    ``timing`` (its drive profiles' delays, :meth:`hil.runconfig.RunConfig.loop_timing`;
+    None: the CAN-free loop's, no delay).
     """
     from .plugins import controllers
 
-    return controllers.get(gains.kind).check(robot, gains, period_s, q_d)
+    plugin = controllers.get(gains.kind)
+    report = plugin.check(robot, gains, period_s, q_d)
+    model = make_model(robot)
+    report = replace(report, warnings=(*report.warnings, *_property1(model)))
+    if period_s is None:
+        return report
+    if plugin.linear is None:
+        return replace(
+            report,
+            warnings=(
+                *report.warnings,
+                f"controller {gains.kind!r} gives no linear form (ControllerPlugin.linear):"
+                " regulation at the sampling period and delay is not checked",
+            ),
+        )
+    timing = timing or Timing.uniform(robot.n, 0, 0, "no drive profile: the CAN-free loop")
+    if model.dynamics() is None and model.property1 is None:
+        return replace(
+            report,
+            warnings=(
+                *report.warnings,
+                "regulation at the sampling period and delay is not checked: the robot model"
+                " has no H(q) and the robot file no [robot.property1]",
+            ),
+        )
+    reg = regulation(model, plugin.linear(model, gains, period_s, q_d), period_s, q_d, timing)
+    return replace(report, regulation=reg, warnings=(*report.warnings, *judge(reg)))
+
+
+def _property1(model: RobotModel) -> tuple[str, ...]:
+    """The stated Property 1 against the model's ``H(q)`` and friction, where it has them
+    (as stated regressor bounds are checked): a wrong bound refuses, a rounded one warns."""
+    dyn, stated = model.dynamics(), model.property1
+    if dyn is None or stated is None:
+        return ()
+    refused, warned = property1_findings(stated, property1_of(dyn, model.n, model.joint_ranges))
+    if refused:
+        raise ConfigError(f"{refused[0]}: a Property 1 bound must hold for the model")
+    return tuple(f"{w}: rounded, within half its last digit" for w in warned)
+
+
+def judge(reg: Regulation) -> tuple[str, ...]:
+    """Refuse (:class:`TuningError`) what :meth:`Regulation.judged` refuses; warnings for
+    the rest it flags."""
+    refused, warned = reg.judged()
+    at = f"T_s = {reg.period_s * 1e3:g} ms, {reg.timing.text()}"
+    if refused:
+        what, rho = max(refused, key=lambda c: c[1])
+        raise TuningError(
+            f"regulation: {what} has rho = {rho:.4f} >= {RHO_REFUSE:g} at {at}: the sampled loop"
+            " is unstable at its equilibrium and cannot settle there (it limit-cycles); lower"
+            " K_D or K_P, or sample faster"
+        )
+    return tuple(
+        f"regulation: {what} has rho = {rho:.4f} >= {RHO_REFUSE:g} at {at}: "
+        + (
+            "it may not settle at another target where the joint has that inertia"
+            if what.startswith("joint")
+            else "a large error may end in that limit cycle instead of settling"
+        )
+        for what, rho in warned
+    )

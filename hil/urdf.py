@@ -39,6 +39,7 @@ from .config import Property1, RobotConfig, require
 from .errors import ConfigError
 from .model import RobotModel
 from .plugins import RobotModelPlugin
+from .regulation import Dynamics, property1_of
 
 #: Relative rank tolerance of the base-parameter QR (|R_kk| / |R_00|).
 RANK_TOL = 1e-8
@@ -438,7 +439,10 @@ def property1(chain: Chain, ranges: Sequence[tuple[float, float]]) -> tuple[Prop
     ``μ_m, μ_M``: extreme eigenvalues of ``H(q)``. ``k_c``: ``C(q, v) = Σ_k C_k(q) v_k``, so
     ``‖C(q, v)‖ ≤ sqrt(Σ_k ‖C_k(q)‖²) ‖v‖`` (Cauchy–Schwarz); its largest value found.
     ``f_m, f_M``: the URDF joints' viscous damping, exact. Sampled extremes can miss a
-    narrow extremum: the margin covers small misses, not a guarantee.
+    narrow extremum (by 6 % for bench/bench_models.py's 7-DOF chain): the eigenvalues'
+    are refined from the best samples (:func:`hil.regulation.property1_of`, the search
+    ``hil check`` holds a stated Property 1 to); the margin covers small misses, not a
+    guarantee.
     """
     key = ("property1", tuple(ranges))
     if key not in chain.cache:
@@ -462,6 +466,13 @@ def _property1(chain: Chain, ranges: Sequence[tuple[float, float]]) -> tuple[Pro
             Ck = pin.computeCoriolisMatrix(chain.model, chain.data, qa, eye[k])
             s += float(np.linalg.norm(Ck, 2)) ** 2
         kc = max(kc, math.sqrt(s))
+
+    # the eigenvalues' extremes refined from the best samples, as hil check finds them
+    def inertia(q: Sequence[float]) -> np.ndarray:
+        return chain.inertia(np.asarray(q, dtype=float))
+
+    refined = property1_of(Dynamics(inertia, tuple(chain.damping), ""), n, ranges)
+    lo, hi = min(lo, refined["mu_m"]), max(hi, refined["mu_M"])
     f = chain.damping
     if not (f > 0).all():
         bad = [i for i, v in enumerate(f) if not v > 0]
@@ -475,8 +486,9 @@ def _property1(chain: Chain, ranges: Sequence[tuple[float, float]]) -> tuple[Pro
     )
     how = (
         f"Property 1 computed from the URDF: mu_m = {p1.mu_m:.4g}, mu_M = {p1.mu_M:.4g} kg m^2"
-        f" (eigenvalues of H(q)), k_c = {p1.k_c:.4g} kg m^2 (sqrt(sum_k |C_k(q)|^2)), each the"
-        f" extreme of {len(pts)} sampled q in the joint ranges with a {100 * m:g} % margin;"
+        f" (eigenvalues of H(q), refined by a pattern search), k_c = {p1.k_c:.4g} kg m^2"
+        f" (sqrt(sum_k |C_k(q)|^2)), each the extreme of {len(pts)} sampled q in the joint"
+        f" ranges with a {100 * m:g} % margin;"
         f" f_m = {p1.f_m:.4g}, f_M = {p1.f_M:.4g} kg m^2/s (URDF joint damping)"
     )
     return p1, how
@@ -600,6 +612,15 @@ class UrdfArm(RobotModel):
         buf[:] = q
         row = c.pin.computePotentialEnergyRegressor(c.model, c.data, buf)  # 1-D, 10 per body
         out[:] = (row[self._cols] * self._inv_g - self._pot0).tolist()
+
+    def dynamics(self) -> Dynamics:
+        """Pinocchio's CRBA ``H(q)`` and the URDF joints' damping."""
+        c = self.chain
+
+        def inertia(q: Sequence[float]) -> np.ndarray:
+            return c.inertia(np.asarray(q, dtype=float))
+
+        return Dynamics(inertia, tuple(float(f) for f in c.damping), "the URDF (Pinocchio CRBA)")
 
     def regressor_sup(self, ranges: Sequence[Range]) -> RegressorSup:
         """Sampled (:func:`hil.bounds.sampled_regressor_sup`), once per process and box."""

@@ -266,3 +266,19 @@ def check_set_zero(io: Any, node: Any, enabled_mode: str) -> None:
         io.set_zero(1.0)
     time.sleep(0.05)
     assert node.counters.frames == frames
+
+
+def init_demo(tmp_path: Path) -> Path:
+    """``hil init``'s demo config in ``tmp_path/cfg``, editable; a lockstep cycle waits
+    20 ms (not 0.25 s) for positions that do not come (a dead node's)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "init", str(tmp_path / "cfg")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    cfg = tmp_path / "cfg" / "demo.toml"
+    cfg.write_text(cfg.read_text().replace("[run]\n", "[run]\nlockstep_rx_timeout_s = 0.02\n", 1))
+    return cfg

@@ -43,9 +43,11 @@ BASE = {
                "overrun_limit": 0, "max_speed_deg_s": 1000.0},
     "sim": {"watchdog_timeout_s": 0.02},
 }  # fmt: skip
-#: Real-time cases run slower, with margins for a shared 2-core machine.
+#: Real-time cases run slower, with margins for a shared 2-core machine; at 10 ms the
+#: paper's ε = 3 limit-cycles (hil check refuses it there), ε = 1.5 settles.
 REALTIME = {
     "run": {"lockstep": False, "period_s": 0.01, "rx_deadline_fraction": 0.9, "inline_sim": False},
+    "gains": {"epsilon": 1.5},
     "sim": {"watchdog_timeout_s": 0.25},
     "safety": {"stale_limit": 6},
 }

@@ -131,3 +131,43 @@ def test_the_compiled_loop_equals_the_numpy_one(draws, name):
     assert np.max(np.abs(got.min_margin - ref.min_margin)) < 1e-9
     assert np.max(np.abs(got.final_error - ref.final_error)) < 1e-9
     assert np.array_equal(got.last_outside, ref.last_outside)
+
+
+def test_each_sample_s_own_gains_equal_the_scalar_loop_with_them(draws):
+    """SP-SDc-ga with one gain set per sample (a campaign over gains,
+    bench/regulation_campaign.py), saturations of both kinds: each sample equals the
+    scalar loop of its own gains; and the online motion figures equal the recorded run's."""
+    exp, robots, d = draws
+    base = exp.controllers["spsdc-ga"]
+    rng = np.random.default_rng(3)
+    sets = [
+        dataclasses.replace(
+            base,
+            K_P=tuple(k * rng.uniform(0.5, 2) for k in base.K_P),
+            K_D=tuple(k * rng.uniform(0.5, 5) for k in base.K_D),
+            M_D=tuple(m * rng.uniform(0.5, 1) for m in base.M_D),
+            epsilon=float(rng.uniform(0.5, 5)),
+            sat_P="tanh" if b % 2 else "sat",
+        )
+        for b in range(B)
+    ]
+    model = make_model(exp.robot)
+    cs = [make_controller(model, g, exp.period_s, exp.q_d) for g in sets]
+    sats = {type(c.s_P[0]).__name__ for c in cs}
+    arm = batch.ArmBatch.of(
+        [load_simulator().make_plant(r) for r in robots], exp.robot.torque_bounds
+    )
+    with pytest.raises(ValueError, match="one kind"):
+        batch.BatchSpsdcGa(cs[0], B, cs)  # sat_P differs between samples
+    same = [dataclasses.replace(g, sat_P="sat") for g in sets]
+    cs = [make_controller(model, g, exp.period_s, exp.q_d) for g in same]
+    bc = batch.BatchSpsdcGa(cs[0], B, cs)
+    res = batch.closed_loop(bc, arm, d, STEPS, math.radians(1.0), record=True, tail=100)
+    for b in range(B):
+        ref = scalar(exp, robots[b], same[b], d, b)
+        assert np.max(np.abs(res.q[:, :, b] - ref.q)) < 1e-9, b
+        assert np.max(np.abs(res.u[:, :, b] - ref.u)) < 1e-9, b
+    assert len(sats) == 2 and len({g.K_P for g in same}) == B
+    ref = batch.Motion.of(res.q, res.u, exp.period_s, 100)
+    for f in ("peak_speed", "q_lo", "q_hi", "u_peak", "tail_swing", "tail_reversals"):
+        assert np.allclose(getattr(res.motion, f), getattr(ref, f), rtol=0, atol=1e-12), f

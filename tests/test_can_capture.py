@@ -9,6 +9,7 @@ from pathlib import Path
 
 import can
 import pytest
+from can_helpers import init_demo
 
 from hil.canlog import RX, CaptureBus, FrameRing, capture_on, frame_dict
 from hil.protocols.default import Codec, Command, DriveCommand, TorqueCommand, WireConfig
@@ -18,16 +19,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def demo_config(tmp_path: Path, can_frames: str = "on") -> Path:
-    """The shipped demo config, editable, with ``[log] can_frames`` set; a lockstep cycle
-    waits 20 ms (not 0.25 s) for positions that do not come (a dead node's)."""
-    r = subprocess.run(
-        [sys.executable, "-m", "hil.cli", "init", str(tmp_path / "cfg")],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    cfg = tmp_path / "cfg" / "demo.toml"
-    text = cfg.read_text().replace("[run]\n", "[run]\nlockstep_rx_timeout_s = 0.02\n", 1)
-    cfg.write_text(text + f'\ncan_frames = "{can_frames}"\n')
+    """The shipped demo config, editable, with ``[log] can_frames`` set."""
+    cfg = init_demo(tmp_path)
+    cfg.write_text(cfg.read_text() + f'\ncan_frames = "{can_frames}"\n')
     return cfg
 
 

@@ -229,9 +229,21 @@ def test_a_filter_gain_beyond_eulers_edge_is_refused(exp, spsdc):
     assert "joint 1" in msg and "T_s A_1 sigma'_D1 = 2.5 >= 2" in msg and "800" in msg
 
 
+def euler_check(robot, gains, period_s, q_d):
+    """The controller's own conditions alone (torque bound, Euler edges), without the
+    sampled-data regulation condition that :func:`hil.tuning.check` adds: near the Euler
+    edge that one refuses these gains (the loop through the arm does not settle there)."""
+    from hil.plugins import controllers
+
+    return controllers.get(gains.kind).check(robot, gains, period_s, q_d)
+
+
 def test_a_filter_gain_near_the_edge_warns(exp, spsdc):
-    rep = check(exp.robot, dataclasses.replace(spsdc, A=(700.0, 60.0)), period_s=T_S, q_d=exp.q_d)
+    near = dataclasses.replace(spsdc, A=(700.0, 60.0))
+    rep = euler_check(exp.robot, near, T_S, exp.q_d)
     assert any("q_c filter" in w and "joint 1" in w and "1.75" in w for w in rep.warnings)
+    with pytest.raises(TuningError, match="regulation"):
+        check(exp.robot, near, period_s=T_S, q_d=exp.q_d)
     rep = check(exp.robot, spsdc, period_s=T_S, q_d=exp.q_d)
     assert not any("q_c filter" in w for w in rep.warnings)
 
@@ -246,10 +258,10 @@ def test_the_filter_edge_is_where_the_controllers_own_filter_stops_converging(
     A = ts_a / T_S
     gains = dataclasses.replace(spsdc, A=(A, A))
     if converges:
-        check(exp.robot, gains, period_s=T_S, q_d=exp.q_d)
+        euler_check(exp.robot, gains, T_S, exp.q_d)
     else:
         with pytest.raises(TuningError):
-            check(exp.robot, gains, period_s=T_S, q_d=exp.q_d)
+            euler_check(exp.robot, gains, T_S, exp.q_d)
     c = make_controller(make_model(exp.robot), gains, T_S, exp.q_d)
     q = [exp.q_d[0] + 0.01, exp.q_d[1] - 0.02]
     c.reset(q_c0=[0.3, -0.4])

@@ -6,6 +6,7 @@ import json
 import math
 import socket
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from conftest import CONFIG
 from hil.certify import Options, certify
 from hil.certify.campaign import ChunkResult, execute, jobs
 from hil.certify.spec import load_certify
-from hil.cli import main
+from hil.cli import EXIT_CERTIFY_FAILED, main
 from hil.runconfig import load_run_config
 from hil.tuning import check
 
@@ -100,11 +101,11 @@ def test_the_refused_a1000_config_needs_no_check_and_does_not_converge(tmp_path,
     )
     out = tmp_path / "a"
     argv = ["certify", str(cfg), "--runs", "40", "--duration", "3", "--out", str(out)]
-    assert main([*argv, "--no-check", "--quiet"]) == 0
+    assert main([*argv, "--no-check", "--quiet"]) == EXIT_CERTIFY_FAILED
     assert "UNCERTIFIED" in capsys.readouterr().out
     rep = json.loads((out / "report.json").read_text())["controllers"]["spsdc-ga"]
     assert rep["certificate"].startswith("refused:")
-    assert rep["non_converged"] >= 30
+    assert rep["non_converged"] >= 30 and rep["verdict"] == "fail"
 
 
 def test_spsdc_ga_keeps_its_certified_bound_and_l00_overshoots_t2(tmp_path, capsys):
@@ -138,8 +139,9 @@ def test_spsdc_ga_keeps_its_certified_bound_and_l00_overshoots_t2(tmp_path, caps
 
 def test_progress_line_on_stderr(tmp_path, capsys):
     p = write(tmp_path, 'controllers = ["spsdc-ga"]\nworst_cases = 0\n')
-    assert main(["certify", str(p), "--runs", "20", "--chunk", "10", "--duration", "0.2",
-                 "--workers", "0", "--out", str(tmp_path / "o")]) == 0  # fmt: skip
+    argv = ["certify", str(p), "--runs", "20", "--chunk", "10", "--duration", "0.2"]
+    # 0.2 s runs do not converge: the verdict fails, the progress lines are what is tested
+    assert main([*argv, "--workers", "0", "--out", str(tmp_path / "o")]) == EXIT_CERTIFY_FAILED
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and "10/20 runs" in err[0] and "20/20 runs" in err[1]
     assert all("worst margin" in ln and "ETA" in ln for ln in err)
@@ -217,12 +219,20 @@ def test_results_do_not_depend_on_chunking_or_workers(tmp_path):
     assert not np.array_equal(a.min_margin, other.min_margin)
 
 
-def run_config_with(tmp_path, name, table):
-    """A shipped run config, its files by absolute path, with a ``[certify]`` table."""
+def run_config_with(tmp_path, name, table, gains=None):
+    """A shipped run config, its files by absolute path, with a ``[certify]`` table;
+    ``gains``: controller lines (``{"K_P": "[...]"}``) replaced in a copy of its file."""
     text = (CONFIG / name).read_text()
     for key in ("robot", "controller"):
         ref = next(ln for ln in text.splitlines() if ln.startswith(f"{key} = "))
-        text = text.replace(ref, f'{key} = "{CONFIG / ref.split(chr(34))[1]}"')
+        path = CONFIG / ref.split(chr(34))[1]
+        if key == "controller" and gains:
+            lines = path.read_text().splitlines()
+            for k, v in gains.items():
+                lines = [f"{k} = {v}" if ln.startswith(f"{k} = ") else ln for ln in lines]
+            path = tmp_path / f"gains_{name}"
+            path.write_text("\n".join(lines) + "\n")
+        text = text.replace(ref, f'{key} = "{path}"')
     p = tmp_path / name
     p.write_text(text + "\n[certify]\n" + table)
     return p
@@ -231,11 +241,14 @@ def run_config_with(tmp_path, name, table):
 def test_an_n_dof_run_config_runs_one_by_one_and_its_worst_case_replays(tmp_path):
     """The 3-DOF URDF arm has no batched form: its runs go through the scalar closed loop
     (Pinocchio's ABA), and the worst case, every timing fault on, replays over CAN with
-    the campaign's margin (same arithmetic as the 2-DOF case: 1e-9 N m)."""
+    the campaign's margin (same arithmetic as the 2-DOF case: 1e-9 N m). The shipped
+    gains, tuned for the default protocol's drives, do not settle behind a period of delay
+    (hil check refuses them there); half their K_P and K_D do."""
     table = (
         "q0_deg = [[-30.0, 30.0], [-30.0, 30.0], [-30.0, 30.0]]\n" + TIMING + "worst_cases = 1\n"
     )
-    p = run_config_with(tmp_path, "arm3dof.toml", table)
+    half = {"K_P": "[128.9, 217.5, 161.4]", "K_D": "[61.5, 78.9, 20.5]"}
+    p = run_config_with(tmp_path, "arm3dof.toml", table, half)
     rep = certify(p, Options(runs=3, duration_s=0.5, out=tmp_path / "o", quiet=True))
     s = rep["controllers"]["spsdc-ga"]
     assert (
@@ -329,3 +342,131 @@ def test_run_by_run_results_do_not_depend_on_chunking(tmp_path):
     for f in ("min_margin", "min_margin_step", "settle_step", "final_error", "theta"):
         assert np.array_equal(getattr(a, f), getattr(b, f)), f
     assert a.min_margin.shape == (3, 4)
+
+
+# --------------------------------------------------------------------------- the verdict
+
+
+def _verdict(tmp_path, capsys, p, *argv):
+    out = tmp_path / "v"
+    code = main(["certify", str(p), "--out", str(out), "--quiet", "--workers", "0", *argv])
+    err = capsys.readouterr().err
+    assert code in (0, EXIT_CERTIFY_FAILED), err
+    return code, json.loads((out / "report.json").read_text())["controllers"]
+
+
+def test_the_paper_s_gains_pass_and_a_large_elbow_K_D_ends_in_a_limit_cycle(tmp_path, capsys):
+    """Same draws (start anywhere within ±30°, at rest): the paper's gains converge in
+    every run (exit 0); with K_D = [50, 1000] (refused by hil check) the elbow ends in a
+    limit cycle, reported with its amplitude and frequency per joint (exit 7). The figures
+    equal those of the recorded run (:meth:`hil.batch.Motion.of`)."""
+    from hil.batch import Motion
+    from hil.certify.campaign import Job, draws_of, simulate, tail_steps
+
+    table = 'controllers = ["spsdc-ga"]\nq0_deg = [[15.0, 75.0], [15.0, 75.0]]\nworst_cases = 0\n'
+    code, rep = _verdict(tmp_path, capsys, write(tmp_path, table), "--runs", "8")
+    assert code == 0 and rep["spsdc-ga"]["verdict"] == "pass", rep["spsdc-ga"]["failures"]
+    ctrl = (
+        (CONFIG / "spsdc_ga.toml").read_text().replace("K_D = [50.0, 8.0]", "K_D = [50.0, 1000.0]")
+    )
+    (tmp_path / "kd.toml").write_text(ctrl)
+    head = HEAD.replace(f'"{CONFIG / "spsdc_ga.toml"}"', f'"{tmp_path / "kd.toml"}"')
+    p = tmp_path / "kd_exp.toml"
+    p.write_text(head + "\n[certify]\n" + table)
+    code, rep = _verdict(tmp_path, capsys, p, "--runs", "8", "--no-check")
+    s = rep["spsdc-ga"]
+    assert code == EXIT_CERTIFY_FAILED and s["verdict"] == "fail"
+    assert s["limit_cycles"] >= 4 and any("limit cycle" in f for f in s["failures"])
+    cyc = s["limit_cycle_runs"][0]
+    exp, spec = load_certify(p)
+    job = Job(exp, spec, "spsdc-ga", 0, cyc["run"], cyc["run"] + 1, exp.duration_s)
+    res = simulate(job, draws_of(job, [cyc["run"]]), record=True)
+    ref = Motion.of(res.q, res.u, exp.period_s, tail_steps(job))
+    assert cyc["amplitude_deg"] == pytest.approx(np.degrees(ref.tail_swing[:, 0]) / 2, rel=1e-9)
+    tail_s = tail_steps(job) * exp.period_s
+    assert cyc["frequency_hz"] == pytest.approx(ref.tail_reversals[:, 0] / (2 * tail_s))
+    assert cyc["amplitude_deg"][1] > 0.5 and cyc["frequency_hz"][1] > 1.0  # the elbow swings
+
+
+def test_runs_beyond_T_fail_the_verdict(tmp_path, capsys):
+    """L00's u_2 exceeds T_2 = 15 N m at the paper's start (test above, by hand)."""
+    p = write(tmp_path, 'controllers = ["l00"]\nworst_cases = 0\n')
+    code, rep = _verdict(tmp_path, capsys, p, "--runs", "2", "--duration", "1")
+    assert code == EXIT_CERTIFY_FAILED
+    assert rep["l00"]["runs_beyond_T"] == 2 and "2 runs exceed T" in rep["l00"]["failures"]
+
+
+def test_a_run_that_would_trip_the_rig_s_safety_fails_the_verdict(tmp_path, capsys):
+    """A run config's own [safety]: the run from its start, its peak speed and overshoot
+    measured with the shipped limits (none tripped); with the speed limit at half that
+    peak, and with the elbow's soft limit between its target and its overshoot, the same
+    run fails the verdict on that limit."""
+    text = (CONFIG / "sim_vcan.toml").read_text()
+    p = tmp_path / "rig.toml"
+    for key in ("robot", "controller"):
+        ref = next(ln for ln in text.splitlines() if ln.startswith(f"{key} = "))
+        text = text.replace(ref, f'{key} = "{CONFIG / ref.split(chr(34))[1]}"')
+    p.write_text(text + "\n[certify]\nworst_cases = 0\nq0_deg = [[0.0, 0.0], [0.0, 0.0]]\n")
+    code, rep = _verdict(tmp_path, capsys, p, "--runs", "1", "--duration", "3")
+    s = rep["spsdc-ga"]
+    cfg = load_run_config(p)
+    assert code == 0 and s["safety_trips"] == {"speed": 0, "soft_limits": 0, "tau_max": 0}, s[
+        "failures"
+    ]
+    peak = s["peak_speed_deg_s"]
+    assert 50 < max(peak) < cfg.safety.max_speed_deg_s
+    slow = {"max_speed_deg_s": round(max(peak) / 2, 1)}
+    lim = [list(v) for v in cfg.safety.soft_limits_deg]
+    top = s["q_range_deg"][1][1]  # the elbow overshoots its target of 45 deg
+    assert top > 46.0
+    lim[1][1] = round((45.0 + top) / 2, 2)  # between the target and the overshoot
+    for table, key in ((slow, "speed"), ({"soft_limits_deg": lim}, "soft_limits")):
+        q = tmp_path / f"{key}.toml"
+        body = p.read_text().replace("[safety]", "[safety]\n" + "\n".join(
+            f"{k} = {v!r}".replace("'", '"') for k, v in table.items()))  # fmt: skip
+        q.write_text(_without_dupes(body, table))
+        code, rep = _verdict(tmp_path, capsys, q, "--runs", "1", "--duration", "3")
+        assert code == EXIT_CERTIFY_FAILED and rep["spsdc-ga"]["safety_trips"][key] == 1, key
+
+
+def _without_dupes(body, table):
+    """The [safety] table with ``table``'s keys once (the first, inserted, wins)."""
+    seen: set[str] = set()
+    out = []
+    section = ""
+    for ln in body.splitlines():
+        if ln.startswith("["):
+            section = ln
+        key = ln.split("=")[0].strip()
+        if section == "[safety]" and key in table:
+            if key in seen:
+                continue
+            seen.add(key)
+        out.append(ln)
+    return "\n".join(out) + "\n"
+
+
+def test_a_rig_s_worst_case_replays_through_the_rig_s_own_profile(tmp_path):
+    """certify of the MIT rig: the worst case keeps its [mit] drives (their twin gives the
+    period of delay: no sim.actuation_delay_periods), [transmission] and [safety], on
+    virtual buses; it replays in lockstep without a fault, its margin within the MIT
+    wire's torque step of the campaign's (the campaign has no model of that wire)."""
+    src = (CONFIG / "sim_mit.toml").read_text()
+    text = src
+    for key in ("robot", "controller"):
+        ref = next(ln for ln in text.splitlines() if ln.startswith(f"{key} = "))
+        text = text.replace(ref, f'{key} = "{CONFIG / ref.split(chr(34))[1]}"')
+    p = tmp_path / "mit.toml"
+    p.write_text(text + "\n[certify]\nworst_cases = 1\nq0_deg = [[-20.0, 20.0], [-20.0, 20.0]]\n")
+    rep = certify(p, Options(runs=2, duration_s=1.0, out=tmp_path / "o", quiet=True))
+    case = rep["controllers"]["spsdc-ga"]["worst_cases"][0]
+    cfg = load_run_config(Path(case["config"]))
+    rig = load_run_config(p)
+    assert [g.profile for g in cfg.groups] == ["mit"] and cfg.bus.interface == "virtual"
+    assert cfg.safety == rig.safety and cfg.transmission == rig.transmission
+    assert getattr(cfg.sim, "actuation_delay_periods", 0) == 0
+    assert cfg.loop_timing().actuation_delay == (1, 1)
+    report, rec = run_recorded(cfg)
+    assert not report.faulted and report.stats.cycles == 400
+    margin = np.min(np.array(cfg.robot.torque_bounds) - np.abs(rec["u"]), axis=0)
+    assert margin == pytest.approx(case["margin_per_joint_Nm"], abs=0.05)

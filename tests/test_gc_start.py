@@ -36,6 +36,7 @@ def test_a_big_heap_does_not_time_the_drives_out_at_start():
         run={"lockstep": False, "duration_s": 0.3, "inline_sim": False, "period_s": 0.01,
              "rx_deadline_fraction": 0.9},
         sim={"watchdog_timeout_s": WATCHDOG_S},
+        gains={"epsilon": 1.5},  # at 10 ms the paper's 3 limit-cycles: hil check refuses it
     )  # fmt: skip
     try:
         rep = run(cfg, with_sim=True, quiet=True)

@@ -18,7 +18,7 @@ import pytest
 from can_helpers import demo_config
 
 from hil.errors import StartupError
-from hil.rig import run
+from hil.rig import preflight, run
 
 
 def _watch(box: dict[str, Any], on_enable: Any, before: bool = False) -> Any:
@@ -137,7 +137,9 @@ def test_a_status_line_that_cannot_be_written_stops_the_loop_before_the_shutdown
     hook = _watch(box, lambda node: None)
     loops: list[Any] = []
     with pytest.raises(BrokenPipeError):
-        run(cfg, with_sim=True, out=_ClosedAfter(3), record=False, sim_hook=hook,
+        # the start-up's warning lines first (preflight), then three status lines
+        breaks = _ClosedAfter(3 + len(preflight(cfg)))
+        run(cfg, with_sim=True, out=breaks, record=False, sim_hook=hook,
             on_loop=loops.append)  # fmt: skip
     assert "control-loop" not in [t.name for t in threading.enumerate()]
     (loop,) = loops

@@ -52,3 +52,48 @@ def test_strict_tuning_satisfies_8(tmp_path, capsys):
     assert main(["tune", str(CONFIG / "arm3dof.toml"), "--strict", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "warning: (8)" not in printed and "(8): 0.9 eps_M" in out.read_text()
+
+
+def _tuned_rig(tmp_path, name, argv=()):
+    """``hil tune`` of a shipped run config (its robot, period, target, drive profiles),
+    written beside a copy of the config that uses it."""
+    out = tmp_path / "tuned.toml"
+    code = main(["tune", str(CONFIG / name), "--out", str(out), *argv])
+    text = (CONFIG / name).read_text()
+    for key in ("robot", "controller"):
+        ref = next(ln for ln in text.splitlines() if ln.startswith(f"{key} = "))
+        path = out if key == "controller" else CONFIG / ref.split('"')[1]
+        text = text.replace(ref, f'{key} = "{path}"')
+    (tmp_path / "rig.toml").write_text(text)
+    return code, out, tmp_path / "rig.toml"
+
+
+def test_tuned_for_a_delayed_rig_the_first_lockstep_run_through_can_settles(tmp_path, capsys):
+    """The paper's arm on MIT motors (one period of delay, the profile's): the proposal
+    passes hil check at that delay, and its first lockstep run through the CAN stack (the
+    MIT twin) settles within 1 deg in 10 s with no fault and under the speed limit."""
+    from can_helpers import run_recorded
+
+    code, out, rig = _tuned_rig(tmp_path, "sim_mit.toml")
+    assert code == 0, capsys.readouterr().err
+    assert "actuation delay 1" in out.read_text()  # the comments say what bounded it
+    capsys.readouterr()
+    assert main(["check", str(rig)]) == 0
+    assert "actuation delay 1" in capsys.readouterr().out
+    cfg = load_run_config(rig).with_overrides(run={"lockstep": True})
+    rep, rec = run_recorded(cfg)
+    assert not rep.faulted, rep.stats.fault
+    err = np.degrees(rec["q"] - np.asarray(cfg.q_d))
+    assert np.abs(err[-1]).max() < 1.0
+    tail = err[-round(2.0 / cfg.run.period_s) :]
+    assert (tail.max(axis=0) - tail.min(axis=0)).max() < 0.2
+
+
+def test_tune_says_which_limit_stops_it(tmp_path, capsys):
+    """At 10 ms behind a period of delay no proposal for the paper's arm settles within
+    10 s (measured: the best ends 12.8 deg off): refused in one line, nothing written."""
+    code, out, _ = _tuned_rig(tmp_path, "sim_vcan.toml", ["--period", "0.01", "--delay", "1"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and not out.exists()
+    assert len(err.splitlines()) == 1 and "none settles within 1 deg" in err
+    assert "actuation delay 1" in err and "T_s = 10 ms" in err

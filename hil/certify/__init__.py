@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError, TuningError
+from ..regulation import Timing
 from ..tuning import check
 from .campaign import ChunkResult, ProgressLine, batchable, compiled, execute, jobs
 from .report import plot, summarize, worst_cases, write_json
@@ -75,7 +76,7 @@ def default_workers(runs: int, chunk: int, batched: bool = True, duration_s: flo
 def certify(config: Path, opts: Options) -> dict[str, Any]:
     """Run the campaign of ``config`` for each of its controllers; write the report."""
     exp, spec = load_certify(config)
-    duration = opts.duration_s if opts.duration_s is not None else exp.duration_s
+    duration = opts.duration_s if opts.duration_s is not None else spec.duration_s or exp.duration_s
     names = list(opts.controllers or spec.controllers or exp.controllers)
     for name in names:
         if name not in exp.controllers:
@@ -84,9 +85,12 @@ def certify(config: Path, opts: Options) -> dict[str, Any]:
             )
     certs: dict[str, str] = {}
     bounds: dict[str, list[float] | None] = {}
+    # the regulation condition at the campaign's worst timing: its delayed runs' one period
+    d = 0 if spec.delay == "off" else 1
+    timing = Timing.uniform(exp.robot.n, d, 0, f"[certify] delay = {spec.delay!r}")
     for name in names:
         try:
-            tuning = check(exp.robot, exp.controllers[name], exp.period_s, exp.q_d)
+            tuning = check(exp.robot, exp.controllers[name], exp.period_s, exp.q_d, timing)
         except TuningError as exc:
             if not opts.no_check:
                 raise TuningError(
@@ -152,4 +156,18 @@ def lines(report: dict[str, Any]) -> list[str]:
             f"not converged: {r['non_converged']} (non-finite {r['non_finite']})",
         ]
         out += [f"  worst case: {c['config']} ({c['margin_Nm']:.4f} N m)" for c in r["worst_cases"]]
+        for c in r.get("limit_cycle_runs", [])[:3]:
+            amp = ", ".join(f"{v:.3g}" for v in c["amplitude_deg"])
+            hz = ", ".join(f"{v:.3g}" for v in c["frequency_hz"])
+            out.append(f"  limit cycle: run {c['run']}, amplitude ({amp}) deg at ({hz}) Hz")
+        if "safety_trips" in r:
+            trips = ", ".join(f"{k} {v}" for k, v in r["safety_trips"].items())
+            tm = ", ".join(f"{v:.4g}" for v in r["worst_margin_tau_max_Nm"])
+            out.append(
+                f"  rig safety: runs that would trip it: {trips}; margin to tau_max ({tm}) N m"
+            )
+        if "motion" in r:
+            out.append(f"  limit cycles and rig safety: {r['motion']}")
+        verdict = "PASS" if r["verdict"] == "pass" else "FAIL: " + "; ".join(r["failures"])
+        out.append(f"  verdict: {verdict}")
     return out

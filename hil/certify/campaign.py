@@ -58,6 +58,7 @@ class ChunkResult:
     final_error: np.ndarray  # 2×b
     finite: np.ndarray  # b
     theta: np.ndarray  # 2×b, the drawn arm's true θ
+    motion: batch.Motion | None = None  # None: the compiled engine, which keeps none
 
     @staticmethod
     def concat(parts: Sequence[ChunkResult]) -> ChunkResult:
@@ -66,11 +67,14 @@ class ChunkResult:
             f: np.concatenate([getattr(c, f) for c in parts], axis=-1)
             for f in ("min_margin", "min_margin_step", "settle_step", "final_error")
         }
+        ms = [c.motion for c in parts if c.motion is not None]
+        motion = batch.Motion.joined(ms) if len(ms) == len(parts) else None
         return ChunkResult(
             0,
             **cat,
             finite=np.concatenate([c.finite for c in parts]),
             theta=np.concatenate([c.theta for c in parts], axis=-1),
+            motion=motion,
         )
 
 
@@ -112,7 +116,19 @@ def simulate(job: Job, draws: Sequence[Draw], record: bool = False) -> batch.Bat
         from .. import batch_numba
 
         return batch_numba.closed_loop(bc, arm, inputs, steps, band)
-    return batch.closed_loop(bc, arm, inputs, steps, band, record)
+    return batch.closed_loop(bc, arm, inputs, steps, band, record, tail_steps(job))
+
+
+#: The shortest window [s] a run's end is judged over for a limit cycle.
+TAIL_S = 1.0
+
+
+def tail_steps(job: Job) -> int:
+    """The periods at a run's end its swing is measured over: ``converged_for_s``, at least
+    :data:`TAIL_S`, at most the run."""
+    steps = steps_of(job.duration_s, job.exp.period_s)
+    hold = max(job.spec.converged_for_s, TAIL_S)
+    return max(2, min(steps, round(hold / job.exp.period_s)))
 
 
 def scalar_run(job: Job, d: Draw, plant: PlantLike | None = None) -> Trajectory:
@@ -149,7 +165,10 @@ def scalar_runs(job: Job, draws: Sequence[Draw], record: bool = False) -> batch.
     T = np.array(exp.robot.torque_bounds)
     q_d = np.array(exp.q_d)
     band = math.radians(exp.settle_band_deg)
-    cols: dict[str, list[Any]] = {k: [] for k in ("m", "ms", "last", "err", "fin", "q", "u", "t")}
+    cols: dict[str, list[Any]] = {
+        k: [] for k in ("m", "ms", "last", "err", "fin", "q", "u", "t", "mo")
+    }
+    tail = tail_steps(job)
     plant, made_for = None, None
     for d in draws:
         if d.plant is not made_for:  # a URDF arm's plant is not drawn: made once
@@ -162,16 +181,21 @@ def scalar_runs(job: Job, draws: Sequence[Draw], record: bool = False) -> batch.
         cols["last"].append(int(out[-1]) if out.size else -1)
         cols["err"].append(tr.q[-1] - q_d)
         cols["fin"].append(bool(np.isfinite(tr.q).all() and np.isfinite(tr.u).all()))
+        cols["mo"].append(batch.Motion.of(tr.q, tr.u, exp.period_s, tail))
         if record:
             for k, v in (("q", tr.q), ("u", tr.u), ("t", tr.tau)):
                 cols[k].append(v)
+    rec = {k: np.stack(cols[k], axis=-1) if record else None for k in ("q", "u", "t")}
     return batch.BatchResult(
         np.array(cols["m"]).T,
         np.array(cols["ms"], dtype=np.int64).T,
         np.array(cols["last"], dtype=np.int64),
         np.array(cols["err"]).T,
         np.array(cols["fin"], dtype=bool),
-        *(np.stack(cols[k], axis=-1) if record else None for k in ("q", "u", "t")),
+        q=rec["q"],
+        u=rec["u"],
+        tau=rec["t"],
+        motion=batch.Motion.joined(cols["mo"], stack=True),
     )
 
 
@@ -215,6 +239,7 @@ def run_chunk(job: Job) -> ChunkResult:
         res.final_error,
         res.finite,
         np.array([theta_of(job.exp, d.plant) for d in draws]).T,
+        res.motion,
     )
 
 

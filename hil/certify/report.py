@@ -57,7 +57,76 @@ def summarize(job: Job, res: ChunkResult, runs: int) -> dict[str, Any]:
         "theta_outside_robot_bound": int(np.count_nonzero(np.any(res.theta > theta_max, axis=0))),
         "margin_histogram": _hist(per_run),
         "settle_histogram": _hist(times),
+        **judged(job, res, settled),
     }
+
+
+#: Peak to peak [deg] over a run's last window above which a run that did not converge
+#: is reported as a limit cycle (the regulation campaign's criterion, docs/regulation.md).
+SWING_DEG = 0.2
+
+
+def judged(job: Job, res: ChunkResult, settled: np.ndarray) -> dict[str, Any]:
+    """The verdict: every run converged, none beyond ``T``, none that would trip the rig's
+    own safety (speed, soft limits, the host's ``tau_max`` clamp); the limit cycles among
+    the runs that did not converge, with their amplitude and frequency per joint."""
+    exp = job.exp
+    failures = []
+    out: dict[str, Any] = {}
+    mo = res.motion
+    if mo is None:
+        out["motion"] = "not recorded (the compiled engine): HIL_CERTIFY_ENGINE=numpy does"
+    else:
+        tail_s = mo.tail * exp.period_s
+        swing = np.degrees(mo.tail_swing)
+        cycling = ~settled & res.finite & np.any(swing > SWING_DEG, axis=0)
+        runs = np.flatnonzero(cycling)
+        out["limit_cycles"] = int(runs.size)
+        out["limit_cycle_runs"] = [
+            {
+                "run": int(r),
+                "amplitude_deg": [float(v) / 2 for v in swing[:, r]],
+                "frequency_hz": [float(v) / (2 * tail_s) for v in mo.tail_reversals[:, r]],
+            }
+            for r in runs[:20]
+        ]
+        if runs.size:
+            failures.append(f"{runs.size} runs end in a limit cycle")
+        lim = exp.limits
+        if lim is not None:
+            speed = np.degrees(mo.peak_speed)
+            lo = np.array([v[0] for v in lim.soft_limits_deg])[:, None]
+            hi = np.array([v[1] for v in lim.soft_limits_deg])[:, None]
+            tau_max = np.asarray(lim.tau_max)[:, None]
+            trips = {
+                "speed": np.any(speed > lim.max_speed_deg_s, axis=0),
+                "soft_limits": np.any(
+                    (np.degrees(mo.q_lo) < lo) | (np.degrees(mo.q_hi) > hi), axis=0
+                ),
+                "tau_max": np.any(mo.u_peak > tau_max, axis=0),
+            }
+            out["safety_trips"] = {k: int(np.count_nonzero(v)) for k, v in trips.items()}
+            out["peak_speed_deg_s"] = [float(v) for v in speed.max(axis=1)]
+            out["q_range_deg"] = [
+                [float(a), float(b)]
+                for a, b in zip(np.degrees(mo.q_lo.min(axis=1)), np.degrees(mo.q_hi.max(axis=1)))
+            ]
+            out["max_speed_deg_s"] = lim.max_speed_deg_s
+            out["worst_margin_tau_max_Nm"] = [
+                float(v) for v in (tau_max[:, 0] - mo.u_peak.max(axis=1))
+            ]
+            for k, v in out["safety_trips"].items():
+                if v:
+                    failures.append(f"{v} runs would trip the rig's safety ({k})")
+    non_converged = int(np.count_nonzero(~settled))
+    if non_converged:
+        failures.insert(0, f"{non_converged} runs did not converge")
+    beyond = int(np.count_nonzero(np.min(res.min_margin, axis=0) < 0))
+    if beyond:
+        failures.append(f"{beyond} runs exceed T")
+    out["verdict"] = "fail" if failures else "pass"
+    out["failures"] = failures
+    return out
 
 
 def _hist(values: np.ndarray, bins: int = 30) -> dict[str, list[float]]:
@@ -104,39 +173,27 @@ def _toml_value(v: Any) -> str:
     raise TypeError(f"no TOML for {v!r}")
 
 
-def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
-    """The draw as a run config (robot, controller and sim files beside it) for `hil demo`.
+def _drawn_property1(exp: Any, d: Draw, stated: dict[str, Any]) -> dict[str, Any]:
+    """Property 1 of the drawn arm (its ``H(q)`` and friction), where the model has them:
+    a drawn arm heavier than the nominal one is beyond the stated ``μ_M``, which ``hil
+    check`` refuses (the controller never reads Property 1; only the checks do)."""
+    from ..model import make_model
+    from ..regulation import property1_of
 
-    It carries the plant's parameters and friction, the start state (``[sim] q0_deg``,
-    ``dq0_deg_s``, ``[run] q_c0``, ``phi_c0``), the wire's quantization, the one-period
-    delay (``sim.actuation_delay_periods``) and the late and missed samples (``[faults]``:
-    the same :class:`hil.sample_faults.SampleFaults` stream as the campaign's). A draw
-    with exact positions or torques (encoder or torque step 0) has no wire form and is
-    marked not replayable.
-    """
+    model = make_model(dataclasses.replace(exp.robot, plant=d.plant))
+    dyn = model.dynamics()
+    if dyn is None:
+        return stated
+    got = property1_of(dyn, model.n, model.joint_ranges)
+    return {**stated, **{k: float(v) for k, v in got.items()}}
+
+
+def _default_run(job: Job, d: Draw, src: dict[str, Any]) -> dict[str, Any]:
+    """An experiment's draw on the default protocol's simulated drives, its limits as wide
+    as the certificate allows (an experiment has no rig)."""
     exp = job.exp
-    names = list(exp.controllers)
-    src_robot, src_ctrl = exp.files[1], exp.files[2 + names.index(job.controller)]
-    robot = dict(read_toml(src_robot)["robot"])
-    plant = {k: v for k, v in dataclasses.asdict(d.plant).items() if v is not None}  # type: ignore[call-overload]
-    robot["plant"] = plant
-    params = dict(robot.get("params", {}))
-    urdf = src_robot.parent / params["urdf"] if isinstance(params.get("urdf"), str) else None
-    if urdf is not None:  # copied beside the drawn robot.toml, as the controller file is
-        robot["params"] = {**params, "urdf": urdf.name}
-    src = read_toml(exp.path)
-    q_d_deg = src["experiment" if "experiment" in src else "run"]["q_d_deg"]
-    run = {
-        "run": {
-            "robot": "robot.toml",
-            "controller": "controller.toml",
-            "q_d_deg": q_d_deg,
-            "period_s": exp.period_s,
-            "duration_s": job.duration_s,
-            "lockstep": True,
-            "q_c0": list(d.q_c0),
-            "phi_c0": list(d.phi_c0),
-        },
+    return {
+        "run": _run_table(job, d, src["experiment"]["q_d_deg"]),
         "bus": {"interface": "virtual", "channel": f"hil-certify-{d.run}"},
         "protocol": {
             "node_ids": list(range(1, exp.robot.n + 1)),
@@ -152,23 +209,95 @@ def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
             "stale_limit": 5,
             "max_speed_deg_s": 3600.0,
         },
-        "sim": {
-            "time_mode": "lockstep",
-            "q0_deg": list(d.q0_deg),
-            "dq0_deg_s": list(d.dq0_deg_s),
-            "actuation_delay_periods": int(d.delay),
-        },
-        "telemetry": {"enabled": False},
-        "faults": {
+        "sim": _sim_table(d, {}, delay=True),
+        **_quiet(job, d),
+    }
+
+
+def _rig_run(job: Job, d: Draw, src: dict[str, Any]) -> dict[str, Any]:
+    """A run config's draw on that rig: its drive profiles (through their twins), buses
+    (made virtual), transmission and ``[safety]`` as they are; the draw's start, plant
+    (the robot file beside it) and timing faults. The delay is the profiles' own; only
+    the default protocol's twin takes ``sim.actuation_delay_periods``."""
+    out = {k: v for k, v in src.items() if k not in ("certify", "telemetry", "log", "faults")}
+    base = job.exp.path.parent
+    for name, table in list(out.items()):
+        if isinstance(table, dict) and isinstance(table.get("eds"), str):  # CiA 402's file
+            out[name] = {**table, "eds": str((base / table["eds"]).resolve())}
+    out["run"] = {**src["run"], **_run_table(job, d, src["run"]["q_d_deg"])}
+    out["bus"] = {"interface": "virtual", "channel": f"hil-certify-{d.run}"}
+    if isinstance(src.get("buses"), dict):
+        out["buses"] = {
+            k: {"interface": "virtual", "channel": f"hil-certify-{d.run}-{k}"} for k in src["buses"]
+        }
+    profiles = {g.get("profile", "hil") for g in src["run"].get("drives", ()) or ()}
+    profiles |= {src["run"].get("profile", "hil")} if "drives" not in src["run"] else set()
+    out["sim"] = _sim_table(d, dict(src.get("sim", {})), delay=profiles == {"hil"})
+    return {**out, **_quiet(job, d)}
+
+
+def _run_table(job: Job, d: Draw, q_d_deg: Any) -> dict[str, Any]:
+    return {
+        "robot": "robot.toml",
+        "controller": "controller.toml",
+        "q_d_deg": q_d_deg,
+        "period_s": job.exp.period_s,
+        "duration_s": job.duration_s,
+        "lockstep": True,
+        "q_c0": list(d.q_c0),
+        "phi_c0": list(d.phi_c0),
+    }
+
+
+def _sim_table(d: Draw, sim: dict[str, Any], delay: bool) -> dict[str, Any]:
+    sim = {**sim, "time_mode": "lockstep", "q0_deg": list(d.q0_deg)}
+    sim["dq0_deg_s"] = list(d.dq0_deg_s)
+    if delay:
+        sim["actuation_delay_periods"] = int(d.delay)
+    return sim
+
+
+def _quiet(job: Job, d: Draw) -> dict[str, Any]:
+    """No telemetry, no log; the draw's late and missed samples as ``[faults]``."""
+    faults = (
+        {
             "seed": job.seed,
             "sample_stream": d.run,
             "sample_jitter_s": job.spec.jitter_s,
             "missed_sample_p": job.spec.missed_sample_p,
         }
         if d.jitter is not None or d.missed is not None
-        else None,
-        "log": {"enabled": False},
-    }
+        else None
+    )
+    return {"telemetry": {"enabled": False}, "faults": faults, "log": {"enabled": False}}
+
+
+def write_run_config(job: Job, d: Draw, folder: Path) -> Path:
+    """The draw as a run config (robot, controller and sim files beside it) for `hil demo`:
+    a run config's on its own rig (:func:`_rig_run`), an experiment's on the default
+    protocol's simulated drives (:func:`_default_run`).
+
+    It carries the plant's parameters and friction, the start state (``[sim] q0_deg``,
+    ``dq0_deg_s``, ``[run] q_c0``, ``phi_c0``), the wire's quantization, the one-period
+    delay (``sim.actuation_delay_periods``) and the late and missed samples (``[faults]``:
+    the same :class:`hil.sample_faults.SampleFaults` stream as the campaign's). A draw
+    with exact positions or torques (encoder or torque step 0) has no wire form and is
+    marked not replayable.
+    """
+    exp = job.exp
+    names = list(exp.controllers)
+    src_robot, src_ctrl = exp.files[1], exp.files[2 + names.index(job.controller)]
+    robot = dict(read_toml(src_robot)["robot"])
+    plant = {k: v for k, v in dataclasses.asdict(d.plant).items() if v is not None}  # type: ignore[call-overload]
+    robot["plant"] = plant
+    if "property1" in robot:  # the drawn arm's own: the stated one bounds the nominal arm
+        robot["property1"] = _drawn_property1(exp, d, dict(robot["property1"]))
+    params = dict(robot.get("params", {}))
+    urdf = src_robot.parent / params["urdf"] if isinstance(params.get("urdf"), str) else None
+    if urdf is not None:  # copied beside the drawn robot.toml, as the controller file is
+        robot["params"] = {**params, "urdf": urdf.name}
+    src = read_toml(exp.path)
+    run = _rig_run(job, d, src) if "run" in src else _default_run(job, d, src)
     try:
         folder.mkdir(parents=True, exist_ok=True)
         head = "# drawn by hil certify: the campaign's arm for this run\n"

@@ -18,7 +18,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..config import Experiment, Mat, Vec, load_experiment, read_toml, require
+from ..config import Experiment, Mat, RigLimits, Vec, load_experiment, read_toml, require
 from ..errors import ConfigError
 from ..sample_faults import SampleFaults
 
@@ -50,7 +50,9 @@ class CertifySection:
     half of them (drawn). A run has converged when it stays within
     ``experiment.settle_band_deg`` over at least its last ``converged_for_s`` (a run
     merely passing through the band at the end has not); ``settle_by_s`` is the time the
-    share within the band is reported at.
+    share within the band is reported at. ``duration_s`` (0: the experiment's or run's)
+    is each run's length, ``--duration`` overriding it: the verdict fails any run that has
+    not converged by then.
     """
 
     controllers: tuple[str, ...] = ()  # of the experiment; empty: all
@@ -72,6 +74,7 @@ class CertifySection:
     settle_by_s: float = 2.0
     converged_for_s: float = 0.5
     worst_cases: int = 3
+    duration_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("mass_scale", "length_scale", "inertia_scale", "viscous_scale"):
@@ -93,13 +96,17 @@ class CertifySection:
         require(self.settle_by_s > 0, "certify.settle_by_s must be positive")
         require(self.converged_for_s >= 0, "certify.converged_for_s must be >= 0")
         require(self.worst_cases >= 0, "certify.worst_cases must be >= 0")
+        require(
+            math.isfinite(self.duration_s) and self.duration_s >= 0,
+            "certify.duration_s must be >= 0 (0: the experiment's)",
+        )
 
 
 def load_certify(path: object) -> tuple[Experiment, CertifySection]:
     """An experiment config with a ``[certify]`` table, or a run config with or without
     one (its controller, target, start pose and duration, 10 s when it has none; unless
     the table says otherwise, its wire's encoder and torque steps, and the one-period
-    delay of drives that act from the next SYNC), validated whole."""
+    delay its drive profiles declare, always), validated whole."""
     from ..config import load_section
 
     p = Path(str(path))
@@ -133,11 +140,13 @@ def _of_run(p: Path, table: dict[str, object] | None) -> tuple[Experiment, dict[
     if wire is not None:  # the default protocol's steps, as its worst cases replay them
         table.setdefault("encoder_counts", [wire.counts_per_rev])
         table.setdefault("torque_lsb_Nm", [wire.torque_lsb])
-    if getattr(cfg.sim, "actuation_delay_periods", 0) or (
-        any(g.profile == "cia402" for g in cfg.groups)
-        and getattr(cfg.sim, "rpdo_actuation", "") == "next_sync"
-    ):  # the rig's drives act a period late (CiA 301's synchronous RPDO): so do its runs
-        table.setdefault("delay", "on")
+    timing = cfg.loop_timing()
+    # the rig's profiles declare a period of delay: so do its runs, always
+    if max(timing.total) > 0 and table.setdefault("delay", "on") != "on":
+        raise ConfigError(
+            f"{p}: certify.delay = {table['delay']!r} would model less delay than the rig"
+            f' has ({timing.text()}): leave it out or set "on"'
+        )
     exp = Experiment(
         path=p,
         robot=cfg.robot,
@@ -148,6 +157,9 @@ def _of_run(p: Path, table: dict[str, object] | None) -> tuple[Experiment, dict[
         period_s=cfg.run.period_s,
         settle_band_deg=1.0,
         files=cfg.files,
+        limits=RigLimits(
+            cfg.safety.tau_max, cfg.safety.soft_limits_deg, cfg.safety.max_speed_deg_s
+        ),
     )
     return exp, table
 

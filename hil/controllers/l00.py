@@ -10,6 +10,7 @@ from typing import Literal
 from ..config import all_positive
 from ..model import RobotModel
 from ..plugins import ControllerPlugin
+from ..regulation import l00_form
 from ..tuning import check_l00
 from .base import Gains, PaperController
 
@@ -102,5 +103,10 @@ class L00(PaperController):
 
 
 PLUGIN = ControllerPlugin(
-    "l00", L00Gains, L00, check_l00, "L00 (paper ref. [16], eq. 16): the adaptive baseline"
+    "l00",
+    L00Gains,
+    L00,
+    check_l00,
+    "L00 (paper ref. [16], eq. 16): the adaptive baseline",
+    linear=l00_form,
 )

@@ -9,6 +9,7 @@ from typing import Literal
 from ..config import Vec, all_positive, same_length
 from ..model import RobotModel
 from ..plugins import ControllerPlugin
+from ..regulation import sk97_form
 from ..saturation import Sat
 from ..tuning import check_sk97
 from .base import Gains, PaperController
@@ -83,5 +84,10 @@ class Sk97(PaperController):
 
 
 PLUGIN = ControllerPlugin(
-    "sk97", Sk97Gains, Sk97, check_sk97, "SK97 (paper ref. [8], eq. 17): non-adaptive baseline"
+    "sk97",
+    Sk97Gains,
+    Sk97,
+    check_sk97,
+    "SK97 (paper ref. [8], eq. 17): non-adaptive baseline",
+    linear=sk97_form,
 )

@@ -11,6 +11,7 @@ import numpy as np
 from ..config import Vec, all_positive, require, same_length
 from ..model import RobotModel
 from ..plugins import ControllerPlugin
+from ..regulation import spsdc_ga_form
 from ..saturation import Saturation, make_saturation
 from ..tuning import check_spsdc_ga
 from .base import Gains, PaperController
@@ -171,4 +172,5 @@ PLUGIN = ControllerPlugin(
     SpsdcGa,
     check_spsdc_ga,
     "SP-SDc-ga: saturated P, saturated dirty-derivative D, bounded adaptive gravity compensation",
+    linear=spsdc_ga_form,
 )

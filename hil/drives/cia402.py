@@ -56,7 +56,7 @@ from canopen.nmt import NMT_STATES
 
 from ..budget import FrameSpec
 from ..errors import ConfigError, StartupError
-from ..plugins import DriveContext, DriveProfile
+from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.cia402 import (
     _FAULTY,
     CW_DISABLE_VOLTAGE,
@@ -845,6 +845,14 @@ def frames(ctx: DriveContext) -> list[FrameSpec]:
     ]
 
 
+def timing(ctx: DriveContext) -> LoopTiming:
+    """A synchronous RPDO acts at the next SYNC (CiA 301 v4.2): one period; the twin's
+    ``sim.rpdo_actuation = "on_receipt"`` (a non-standard drive) none."""
+    if getattr(ctx.cfg.sim, "rpdo_actuation", "next_sync") == "on_receipt":
+        return LoopTiming(0, 0, "RPDO applied on receipt (sim.rpdo_actuation)")
+    return LoopTiming(1, 0, "synchronous RPDO: the torque acts from the next SYNC")
+
+
 PROFILE = DriveProfile(
     "cia402",
     "cia402",
@@ -854,4 +862,5 @@ PROFILE = DriveProfile(
     "CANopen CiA 402 drives in cyclic synchronous torque mode (SDO set-up, PDO cycle)",
     frames,
     check,
+    timing=timing,
 )

@@ -20,7 +20,7 @@ import can
 
 from ..budget import FrameSpec
 from ..errors import ProtocolError, StartupError
-from ..plugins import DriveContext, DriveProfile
+from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.default import (
     ACK_CYCLE_MASK,
     LAYOUTS,
@@ -374,6 +374,14 @@ def check(ctx: DriveContext) -> None:
     check_position_range(ctx, ctx.section.counts_per_rev, "protocol.counts_per_rev")
 
 
+def timing(ctx: DriveContext) -> LoopTiming:
+    """The default protocol's drives apply a torque on receipt; simulated ones told to act
+    at the next SYNC (``sim.actuation_delay_periods = 1``) one period later."""
+    d = int(getattr(ctx.cfg.sim, "actuation_delay_periods", 0) or 0)
+    why = "torque from the next SYNC (sim.actuation_delay_periods)" if d else "torque on receipt"
+    return LoopTiming(d, 0, why)
+
+
 PROFILE = DriveProfile(
     "hil",
     "protocol",
@@ -383,4 +391,5 @@ PROFILE = DriveProfile(
     "the default protocol: SYNC-driven, per-node STATE/TORQUE frames (docs in README)",
     frames,
     check,
+    timing=timing,
 )

@@ -34,7 +34,7 @@ import can
 
 from ..budget import FrameSpec
 from ..errors import ProtocolError
-from ..plugins import DriveContext, DriveProfile
+from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.mit import (
     ENTER_MOTOR_MODE,
     ERRORS,
@@ -225,6 +225,10 @@ def measures(ctx: DriveContext) -> tuple[str, ...]:
     return ("dq", "tau_meas", "temp_c") if ctx.section.reply_bytes == 8 else ("dq", "tau_meas")
 
 
+#: Command k's reply is cycle k+1's position, so the torque computed from a sample acts
+#: from the next command on: one period after its sample (README, the cycle).
+TIMING = LoopTiming(1, 0, "request/response: command k's reply is cycle k+1's position")
+
 PROFILE = DriveProfile(
     "mit",
     "mit",
@@ -235,4 +239,5 @@ PROFILE = DriveProfile(
     frames,
     check,
     measures=measures,
+    timing=TIMING,
 )

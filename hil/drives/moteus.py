@@ -32,7 +32,7 @@ import can
 
 from ..budget import FrameSpec
 from ..errors import ConfigError, ProtocolError
-from ..plugins import DriveContext, DriveProfile
+from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.moteus import (
     FAULTS,
     Mode,
@@ -239,6 +239,10 @@ def check(ctx: DriveContext) -> None:
             raise ConfigError(f"{cfg.path}: {name}: moteus servos need CAN-FD: set fd = true")
 
 
+#: Command k's reply is cycle k+1's position, so the torque computed from a sample acts
+#: from the next command on: one period after its sample (README, the cycle).
+TIMING = LoopTiming(1, 0, "request/response: command k's reply is cycle k+1's position")
+
 PROFILE = DriveProfile(
     "moteus",
     "moteus",
@@ -248,4 +252,5 @@ PROFILE = DriveProfile(
     "moteus (mjbots) over CAN-FD: position mode with kp = kd = 0, feed-forward torque",
     frames,
     check,
+    timing=TIMING,
 )

@@ -24,7 +24,7 @@ import can
 
 from ..budget import FrameSpec
 from ..errors import ProtocolError, StartupError
-from ..plugins import DriveContext, DriveProfile
+from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.odrive import (
     HOST_CMDS,
     WATCHDOG_TIMER_EXPIRED,
@@ -271,4 +271,5 @@ PROFILE = DriveProfile(
     "ODrive CANSimple (S1/Pro, firmware 0.6): torque control, estimates polled by RTR",
     frames,
     measures=measures,
+    timing=LoopTiming(0, 0, "estimates polled by RTR as the cycle starts; torque on receipt"),
 )

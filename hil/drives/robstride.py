@@ -26,7 +26,7 @@ import can
 
 from ..budget import FrameSpec
 from ..errors import ProtocolError
-from ..plugins import DriveContext, DriveProfile
+from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.robstride import (
     CONTROL,
     ENABLE,
@@ -230,6 +230,10 @@ def measures(ctx: DriveContext) -> tuple[str, ...]:
     return ("dq", "tau_meas", "temp_c")
 
 
+#: Command k's reply is cycle k+1's position, so the torque computed from a sample acts
+#: from the next command on: one period after its sample (README, the cycle).
+TIMING = LoopTiming(1, 0, "request/response: command k's reply is cycle k+1's position")
+
 PROFILE = DriveProfile(
     "robstride",
     "robstride",
@@ -240,4 +244,5 @@ PROFILE = DriveProfile(
     frames,
     check,
     measures=measures,
+    timing=TIMING,
 )

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import LogError
+from ..record import LoopState
 from ..trajectory import Trajectory
 from .messages import (
     CAN,
@@ -28,6 +29,7 @@ from .messages import (
     LIBRARY,
     PART,
     RECOVERY,
+    TIMING,
     TOPICS,
     check_message,
     schema,
@@ -405,6 +407,15 @@ def to_trajectory(log: LogData) -> Trajectory:
                 )
         return np.array([msgs[c][key] for c in cycles], dtype=float).reshape(len(cycles), width)
 
+    # The loop's state and staleness of each cycle (what settling counts); a cycle whose
+    # /timing message is missing counts as unknown.
+    tm = {m["cycle"]: m for m in log.messages(TIMING)}
+    names = {s.name: int(s) for s in LoopState}
+    state = np.array(
+        [names.get(str(tm[c].get("state")), -1) if c in tm else -1 for c in cycles],
+        dtype=np.int64,
+    )
+    stale = np.array([bool(tm[c].get("stale", 1)) if c in tm else True for c in cycles], bool)
     return Trajectory(
         controller=controller,
         period_s=period,
@@ -419,4 +430,6 @@ def to_trajectory(log: LogData) -> Trajectory:
         vartheta=column(ESTIMATOR, "vartheta", n),
         torque_bounds=bounds,
         meta={"run": run, "cycles": np.array(cycles, dtype=np.int64), "path": str(log.path)},
+        state=state,
+        stale=stale,
     )

@@ -23,7 +23,8 @@ from ..config import (
     load_robot_table,
 )
 from ..errors import ConfigError, LogError
-from ..trajectory import format_table, summarize
+from ..settling import settling_lines
+from ..trajectory import Trajectory, format_table, summarize, trajectory_settling
 from .config import KEY_SEGMENT, TelemetryConfig
 from .mcap_io import LogData, read_logs, recover, to_trajectory
 from .messages import (
@@ -43,9 +44,31 @@ DEFAULT_ENDPOINT = TelemetryConfig().listen[0]
 
 
 def summary(log: LogData, settle_band_deg: float = 1.0) -> str:
-    """The `hil paper` table for the logged run."""
+    """The `hil paper` table for the logged run, then its settling and final error worded
+    as the run's own summary words them (:func:`hil.settling.settling_lines`)."""
     traj = to_trajectory(log)
-    return format_table({traj.controller: summarize(traj, settle_band_deg)})
+    table = format_table({traj.controller: summarize(traj, settle_band_deg)})
+    return "\n".join([table, *run_settling_lines(log, traj, settle_band_deg)])
+
+
+def run_settling_lines(log: LogData, traj: Trajectory, settle_band_deg: float = 1.0) -> list[str]:
+    """What the run summary said of settling, from the log: its cycles with the state and
+    staleness the loop recorded, the last fault event's reason, the configured duration."""
+    faults = [e["code"] for e in log.messages(EVENTS) if str(e["code"]).startswith("fault_")]
+    cycles = traj.meta.get("cycles")
+    try:
+        duration: float | None = float(log.config["run"]["duration_s"])
+    except (LogError, KeyError, TypeError, ValueError):  # an old or hand-made log: unknown
+        duration = None
+    if duration is not None and not math.isfinite(duration):
+        duration = None
+    return settling_lines(
+        trajectory_settling(traj, settle_band_deg),
+        fault_reason=faults[-1].removeprefix("fault_").upper() if faults else "",
+        last_cycle=int(cycles[-1]) if cycles is not None and len(cycles) else -1,
+        period_s=traj.period_s,
+        duration_s=duration,
+    )
 
 
 def plot(log: LogData, png: Path) -> None:

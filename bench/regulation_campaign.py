@@ -1,0 +1,296 @@
+"""Does ``hil check``'s regulation condition tell gains that settle from gains that do not?
+
+Random SP-SDc-ga gain sets around the shipped ones (per entry, log-uniform: K_P ×0.3–3,
+K_D ×0.2–50, A and B ×0.3–3, Γ ×0.1–10; ε in 0.3–30), each checked and run at every
+period and actuation delay asked for. A run is the project's CAN-free closed loop for
+12 s from the experiment's start to its target (:mod:`hil.batch` for the paper's 2-DOF
+arm, every set of one period in one batch, tested equal to the scalar loop; the scalar
+loop run by run on every core for the 3-DOF URDF arm, ``--arm arm3dof``); it
+**settles** when every joint ends within 1° of its target and swings by at most 0.2°
+peak to peak over the last 2 s. The verdict is :func:`hil.tuning.check` at that period
+and delay: refused (a :class:`TuningError`), warned (a ``regulation:`` warning) or
+accepted. Prints, per period and delay, how many sets the torque-bound conditions alone
+accept, and of those: accepted and settled, accepted and not settled, refused though
+settled, refused and not settled; then the totals with the two rates the issue bounds
+(accepted but not settled ≤ 5 %, settled but refused ≤ 15 %), and the ρ of the worst
+accepted run that did not settle. Exits 1 when a bound is broken.
+
+    python bench/regulation_campaign.py [--sets 200] [--seed 1] [--periods 2.5,5,10]
+                                        [--delays 0,1] [--duration 12] [--arm arm3dof]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hil import batch
+from hil.config import Experiment, load_experiment
+from hil.controllers import make_controller
+from hil.errors import TuningError
+from hil.model import make_model
+from hil.plugins import controllers, load_simulator
+from hil.regulation import Timing
+from hil.tuning import check
+
+ROOT = Path(__file__).resolve().parent.parent
+EXPERIMENT = ROOT / "config" / "experiment_paper.toml"
+SETTLE_DEG, SWING_DEG, TAIL_S = 1.0, 0.2, 2.0
+#: The draw of the issue: per-entry factor ranges (log-uniform) and ε's own range.
+FACTORS = {"K_P": (0.3, 3.0), "K_D": (0.2, 50.0), "A": (0.3, 3.0), "B": (0.3, 3.0)}
+GAMMA, EPSILON = (0.1, 10.0), (0.3, 30.0)
+
+
+def draw(base: object, rng: np.random.Generator) -> object:
+    def scaled(v: Sequence[float], lo_hi: tuple[float, float]) -> tuple[float, ...]:
+        lo, hi = np.log(lo_hi[0]), np.log(lo_hi[1])
+        return tuple(float(x * np.exp(rng.uniform(lo, hi))) for x in v)
+
+    fields = {k: scaled(getattr(base, k), r) for k, r in FACTORS.items()}
+    fields["Gamma"] = scaled(base.Gamma, GAMMA)
+    fields["epsilon"] = float(np.exp(rng.uniform(np.log(EPSILON[0]), np.log(EPSILON[1]))))
+    return dataclasses.replace(base, **fields)  # type: ignore[type-var]
+
+
+@dataclass(frozen=True)
+class Case:
+    period_s: float
+    delay: int
+    torque_ok: bool  # the torque-bound conditions (the controller's own check) accept it
+    verdict: str  # "accept", "warn", "refuse" (hil.tuning.check at this period and delay)
+    rho: float  # the worst ρ check computed (nan: it refused before the condition)
+    settled: bool
+    final_deg: float
+    swing_deg: float
+
+
+def verdict(exp: Experiment, g: object, period_s: float, delay: int) -> tuple[bool, str, float]:
+    """Whether the torque-bound conditions accept ``g``, and hil check's verdict and ρ."""
+    try:
+        controllers.get("spsdc-ga").check(exp.robot, g, period_s, exp.q_d)
+    except TuningError:
+        return False, "refuse", math.nan
+    timing = Timing.uniform(exp.robot.n, delay)
+    try:
+        rep = check(exp.robot, g, period_s, exp.q_d, timing)  # type: ignore[arg-type]
+    except TuningError as exc:
+        rho = float(str(exc).split("rho = ")[1].split()[0]) if "rho = " in str(exc) else math.nan
+        return True, "refuse", rho
+    assert rep.regulation is not None
+    warned = any(w.startswith("regulation:") for w in rep.warnings)
+    return True, "warn" if warned else "accept", rep.regulation.worst()[1]
+
+
+def simulate(
+    exp: Experiment, sets: Sequence[object], period_s: float, delays: Sequence[int], dur: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every set at every delay in one batch: final |error| and swing (deg), set × delay × joint."""
+    model = make_model(exp.robot)
+    cs = [make_controller(model, g, period_s, exp.q_d) for d in delays for g in sets]
+    size = len(cs)
+    sim = load_simulator()
+    arm = batch.ArmBatch.of([sim.make_plant(exp.robot)] * size, exp.robot.torque_bounds)
+    bc = batch.BatchSpsdcGa(cs[0], size, cs)  # type: ignore[arg-type]
+    if any(d not in (0, 1) for d in delays):
+        raise SystemExit("the batched loop models a delay of 0 or 1 period")
+    z = np.zeros((exp.robot.n, size))
+    q0 = np.repeat(np.asarray(exp.q0, dtype=float)[:, None], size, axis=1)
+    inputs = batch.Draws(
+        q0=q0,
+        dq0=z.copy(),
+        q_c0=z.copy(),
+        phi_c0=z.copy(),
+        encoder_counts=np.zeros(size, dtype=np.int64),
+        torque_lsb=np.zeros(size),
+        delay=np.array([d == 1 for d in delays for _ in sets]),
+    )
+    steps = round(dur / period_s)
+    res = batch.closed_loop(bc, arm, inputs, steps, math.radians(SETTLE_DEG), record=True)
+    assert res.q is not None
+    tail = res.q[-round(TAIL_S / period_s) :] - np.asarray(exp.q_d)[None, :, None]
+    swing = np.degrees(tail.max(axis=0) - tail.min(axis=0))  # joint × sample
+    final = np.degrees(np.abs(res.final_error))
+    bad = ~res.finite
+    swing[:, bad], final[:, bad] = np.inf, np.inf
+    shape = (exp.robot.n, len(delays), len(sets))
+    return final.reshape(shape).transpose(2, 1, 0), swing.reshape(shape).transpose(2, 1, 0)
+
+
+def _one_scalar(args: tuple[Experiment, object, float, int, float]) -> tuple[float, float]:
+    """One set, period and delay on the scalar closed loop (an arm with no batched form)."""
+    from hil.experiment import closed_loop
+
+    exp, g, period_s, delay, dur = args
+    ctrl = make_controller(make_model(exp.robot), g, period_s, exp.q_d)
+    plant = load_simulator().make_plant(exp.robot)
+    steps = round(dur / period_s)
+    tr = closed_loop(ctrl, plant, exp.q0, steps, exp.robot.torque_bounds, actuation_delay=delay)
+    err = np.degrees(tr.q - np.asarray(exp.q_d))
+    if not np.isfinite(err).all():
+        return math.inf, math.inf
+    tail = err[-round(TAIL_S / period_s) :]
+    return float(np.abs(err[-1]).max()), float((tail.max(axis=0) - tail.min(axis=0)).max())
+
+
+def simulate_scalar(
+    exp: Experiment, sets: Sequence[object], period_s: float, delays: Sequence[int], dur: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`simulate` run by run on every core: final |error| and swing, set × delay."""
+    from multiprocessing import get_context
+
+    jobs = [(exp, g, period_s, d, dur) for g in sets for d in delays]
+    with get_context("spawn").Pool() as pool:
+        got = pool.map(_one_scalar, jobs, chunksize=4)
+    arr = np.array(got).reshape(len(sets), len(delays), 2)
+    return arr[:, :, :1], arr[:, :, 1:]
+
+
+def load_arm(name: str) -> Experiment:
+    """``arm2dof``: the paper's experiment; ``arm3dof``: the shipped 3-DOF URDF rig's
+    robot, gains, start and target (``config/arm3dof.toml``)."""
+    if name == "arm2dof":
+        return load_experiment(EXPERIMENT)
+    from hil.runconfig import load_run_config
+
+    cfg = load_run_config(ROOT / "config" / f"{name}.toml")
+    return Experiment(
+        path=cfg.path,
+        robot=cfg.robot,
+        controllers={"spsdc-ga": cfg.gains},
+        q_d=cfg.q_d,
+        q0=cfg.q0,
+        duration_s=12.0,
+        period_s=cfg.run.period_s,
+        settle_band_deg=1.0,
+    )
+
+
+def campaign(
+    n_sets: int,
+    seed: int,
+    periods_s: Sequence[float],
+    delays: Sequence[int],
+    duration_s: float,
+    arm: str = "arm2dof",
+) -> list[Case]:
+    exp = load_arm(arm)
+    rng = np.random.default_rng(seed)
+    sets = [draw(exp.controllers["spsdc-ga"], rng) for _ in range(n_sets)]
+    run = simulate if arm == "arm2dof" else simulate_scalar
+    out = []
+    for T in periods_s:
+        final, swing = run(exp, sets, T, delays, duration_s)
+        for s, g in enumerate(sets):
+            for k, d in enumerate(delays):
+                ok, v, rho = verdict(exp, g, T, d)
+                fin, sw = float(final[s, k].max()), float(swing[s, k].max())
+                settled = fin <= SETTLE_DEG and sw <= SWING_DEG
+                out.append(Case(T, d, ok, v, rho, settled, fin, sw))
+    return out
+
+
+@dataclass(frozen=True)
+class Tally:
+    considered: int  # accepted by the torque-bound conditions
+    acc_settled: int
+    acc_unsettled: int
+    ref_settled: int
+    ref_unsettled: int
+    warned: int
+    warned_unsettled: int
+
+    @classmethod
+    def of(cls, cases: Sequence[Case]) -> Tally:
+        c = [x for x in cases if x.torque_ok]
+        acc = [x for x in c if x.verdict != "refuse"]
+        ref = [x for x in c if x.verdict == "refuse"]
+        return cls(
+            len(c),
+            sum(x.settled for x in acc),
+            sum(not x.settled for x in acc),
+            sum(x.settled for x in ref),
+            sum(not x.settled for x in ref),
+            sum(x.verdict == "warn" for x in c),
+            sum(x.verdict == "warn" and not x.settled for x in c),
+        )
+
+    @property
+    def unsettled_among_accepted(self) -> float:
+        n = self.acc_settled + self.acc_unsettled
+        return self.acc_unsettled / n if n else 0.0
+
+    @property
+    def unsettled_among_unwarned(self) -> float:
+        n = self.acc_settled + self.acc_unsettled - self.warned
+        return (self.acc_unsettled - self.warned_unsettled) / n if n else 0.0
+
+    @property
+    def refused_among_settled(self) -> float:
+        n = self.acc_settled + self.ref_settled
+        return self.ref_settled / n if n else 0.0
+
+    def row(self, label: str) -> str:
+        return (
+            f"| {label} | {self.considered} | {self.acc_settled} | {self.acc_unsettled} |"
+            f" {self.ref_settled} | {self.ref_unsettled} | {self.warned}"
+            f" ({self.warned_unsettled}) | {100 * self.unsettled_among_accepted:.1f} % |"
+            f" {100 * self.unsettled_among_unwarned:.1f} % |"
+            f" {100 * self.refused_among_settled:.1f} % |"
+        )
+
+
+HEAD = (
+    "| T_s, delay | torque-bound ok | accepted, settled | accepted, not settled |"
+    " refused, settled | refused, not settled | accepted with a warning (not settled) |"
+    " not settled / accepted | not settled / accepted unwarned | refused / settled |"
+    "\n|---|---|---|---|---|---|---|---|---|---|"
+)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sets", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--periods", default="2.5,5,10", help="ms, comma-separated")
+    ap.add_argument("--delays", default="0,1", help="periods, comma-separated")
+    ap.add_argument("--duration", type=float, default=12.0)
+    ap.add_argument("--arm", choices=("arm2dof", "arm3dof"), default="arm2dof")
+    a = ap.parse_args()
+    periods = [float(v) / 1e3 for v in a.periods.split(",")]
+    delays = [int(v) for v in a.delays.split(",")]
+    t0 = time.perf_counter()
+    cases = campaign(a.sets, a.seed, periods, delays, a.duration, a.arm)
+    what = "the paper's 2-DOF arm" if a.arm == "arm2dof" else "the 3-DOF URDF arm"
+    print(f"{a.sets} gain sets, seed {a.seed}, {a.duration:g} s runs, {what}")
+    print(HEAD)
+    for T in periods:
+        for d in delays:
+            sel = [c for c in cases if c.period_s == T and c.delay == d]
+            print(Tally.of(sel).row(f"{T * 1e3:g} ms, {d}"))
+    total = Tally.of(cases)
+    print(total.row("all"))
+    bad = [c for c in cases if c.torque_ok and c.verdict != "refuse" and not c.settled]
+    if bad:
+        w = max(bad, key=lambda c: c.rho)
+        print(
+            f"accepted, not settled: worst rho {w.rho:.5f} at {w.period_s * 1e3:g} ms delay"
+            f" {w.delay} (final {w.final_deg:.3g} deg, swing {w.swing_deg:.3g} deg)"
+        )
+    ok_rhos = sorted(c.rho for c in cases if c.settled and not math.isnan(c.rho))
+    if ok_rhos:
+        print(f"settled runs: largest rho {ok_rhos[-1]:.5f}")
+    print(f"{time.perf_counter() - t0:.0f} s")
+    broken = total.unsettled_among_accepted > 0.05 or total.refused_among_settled > 0.15
+    return 1 if broken else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,657 @@
+"""Regulation at the rig's sampling period and delay: the sampled-data conditions of ``hil check``.
+
+Proposition 1 is a continuous-time result. The loop that runs is sampled: the controller
+steps with explicit Euler at ``T_s`` (``hil/controllers``), its torque is held over the
+period (zero-order hold) and, on most drive profiles, acts one period late (the profile's
+``actuation_delay``), on a position that may be a period old (``measurement_age``). Gains
+that Proposition 1 accepts can make that loop unstable at its equilibrium; the
+saturations then hold the growth to a limit cycle instead of letting it diverge. These are
+**necessary conditions for local convergence**, from the loop linearised at its
+equilibrium; they are not a global proof, and the transient (the saturated terms, Coulomb
+friction) is not covered.
+
+**1. The joint loop, per joint, over the inertia the joint takes.** With gravity
+compensated and the saturations in their linear zone (slopes ``σ'(0)``), joint ``i``
+seen with effective inertia ``h`` and viscous friction ``f`` is::
+
+    h q̈ + f q̇ = u,                       (held over each period, d periods late)
+    u_k = −k_p y_k − k_d ϑ_k,   ϑ_k = q_c,k + b y_k,   q_c,k+1 = q_c,k − T_s a ϑ_k,
+
+``y_k = q̄_(k−m)`` the measured error (``d`` and ``m`` per joint: each drive group's
+:class:`hil.plugins.LoopTiming`). For SP-SDc-ga ``k_p = σ'_P K_P``, ``k_d = σ'_D K_D``,
+``a = σ'_D A`` (``K_D⁻¹ σ_D(K_D ϑ)`` has slope ``σ'_D``), ``b = B``; SK97 the same with
+``a = A`` (its filter is linear), L00 ``k_p = k_P λ + β Σ_j G_d,ij²``, ``k_d = k_D δ``,
+``a = α k``, ``b = k``. The plant is
+discretised exactly (the zero-order hold of ``[q, q̇]``), the controller as it runs, and
+the delay and the age as shift registers: a ``3 + d + m`` state linear map whose spectral
+radius ``ρ`` must be below 1. The effective inertia ranges from ``min_q 1/(H⁻¹)_ii``
+(the other joints free) to ``max_q H_ii`` (the other joints held); ``ρ`` is taken at its
+worst over that range (a geometric grid of :data:`INERTIA_POINTS`), from the model's
+``H(q)`` over the joint ranges where it has one (the URDF's CRBA; the hand-coded arm's
+``[robot.plant]``) and Property 1's ``[μ_m, μ_M]`` where it has not. A joint loop with
+``ρ ≥ 1`` cannot settle alone where its inertia takes that value (the other joints may
+take up its motion: see the verdict).
+
+**2. The whole loop at the target, adaptation included.** Linearised at ``q = q_d``,
+``q̇ = 0``, ``θ̂ = θ`` (the equilibrium of Corollary 1), the plant is ``H_d δq̈ + F δq̇ +
+∂g/∂q δq = δτ``, and the controller's ``G(q) θ̂`` contributes ``∂(Gθ)/∂q δq + G_d δθ̂``: the
+gravity stiffness cancels, leaving ``G_d δθ̂`` with (7)::
+
+    δθ̂_k = S (δφ_k − Γ G_dᵀ y_k),      δφ_k+1 = δφ_k − T_s ε Γ G_dᵀ P y_k,
+
+``S = diag σ'_aj`` at the equilibrium's argument ``σ_aj⁻¹(θ_j)``, ``P = diag σ'_P K_P``.
+Only ``ψ = Wᵀ G_d S δφ`` (``W`` an orthonormal basis of the range of ``G_d S``) acts on the
+arm; the rest of ``δφ`` is invisible and constant (eigenvalue 1, the parameters Corollary 1
+cannot identify), so the map is built on ``ψ``. This is the exact form of the time-scale
+separation that :mod:`hil.discrete` assumes for the adaptation rate: it holds when the
+adaptation is slow against the joint loop and fails, with ``ρ ≥ 1``, when it is not.
+Coriolis terms vanish at rest; Coulomb friction is not linearisable and is left out.
+
+**3. The saturated loop: a describing-function scan.** Gains whose equilibrium is stable
+may still end in a limit cycle once a saturation is reached: with ``K_P`` large against
+``M_P`` the P term is linear within a few hundredths of a degree only, and a saturated
+D term no longer damps. Each saturated term of an error of amplitude ``A`` acts on the
+harmonic of its input with its describing function ``N(X)/σ'(0)`` (``X = K_P A`` for P;
+``X = K_D B A`` for D, ϑ's amplitude at frequencies above the filter's corner), which
+falls from 1 towards 0 as ``X`` grows; part 2 is evaluated with the P and D paths scaled
+so (the D factor scales the filter's ``a`` too: ``q̇_c`` is driven by ``σ_D``; the P
+factor the adaptation's input) for :data:`AMPLITUDES` from 1e-4 to 1 rad. ``ρ ≥ 1`` at
+amplitude ``A`` predicts that an oscillation of about that size is sustained. This is
+the engineering approximation it is (one harmonic, all joints at one amplitude), not a
+proof in either direction.
+
+**Verdict** (:meth:`Regulation.judged`): refused when part 2 has ``ρ ≥ 1`` or part 3 has
+``ρ ≥ 1`` within the settling band (1°: the run cannot leave such a cycle); warned when
+part 3 has ``ρ ≥ 1`` beyond the band, or a joint alone (part 1) has ``ρ ≥ 1``. Part 1
+is not refused where part 2 exists, because it is not necessary: measured, a joint
+whose decoupled loop is unstable at every inertia it takes settles when a stiff,
+damped neighbour takes up its motion through ``H_12``; without a model ``H(q)`` part 1
+(on Property 1's ``[μ_m, μ_M]``) is all there is, and it refuses. ``bench/
+regulation_campaign.py`` measures the verdict against the closed loop over random gain
+sets, periods and delays; its table and command are in ``docs/regulation.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+#: ρ at or above which a loop cannot settle (its equilibrium is unstable): refused.
+RHO_REFUSE = 1.0
+#: Points of the geometric inertia grid per joint.
+INERTIA_POINTS = 17
+#: Error amplitudes [rad] of the describing-function scan (part 3).
+AMPLITUDES = tuple(float(v) for v in np.geomspace(1e-4, 1.0, 25))
+#: Amplitude up to which a predicted limit cycle is refused: the settling band, 1°.
+BAND_RAD = math.radians(1.0)
+#: Joint configurations sampled for the inertia range (:func:`hil.bounds.sample_points`).
+INERTIA_SAMPLES = 500
+
+
+@dataclass(frozen=True)
+class JointLoop:
+    """A joint's controller in its linear zone: ``u = −k_p y − k_d ϑ``, ``ϑ = q_c + b y``,
+    ``q_c(k+1) = q_c − T_s a ϑ`` (module docstring, part 1)."""
+
+    k_p: float
+    k_d: float
+    a: float
+    b: float
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Per joint, whole periods between a sample and its torque acting
+    (``actuation_delay``) and between the position's measurement and its sample
+    (``measurement_age``); ``source`` says where they come from (the drive profiles)."""
+
+    actuation_delay: tuple[int, ...]
+    measurement_age: tuple[int, ...]
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        if len(self.actuation_delay) != len(self.measurement_age):
+            raise ValueError("one actuation delay and one measurement age per joint")
+        if not all(0 <= v <= 8 for v in (*self.actuation_delay, *self.measurement_age)):
+            raise ValueError("actuation delays and measurement ages must be 0..8 periods")
+
+    @classmethod
+    def uniform(cls, n: int, delay: int = 0, age: int = 0, source: str = "") -> Timing:
+        return cls((delay,) * n, (age,) * n, source)
+
+    def joint(self, i: int) -> Timing:
+        return Timing((self.actuation_delay[i],), (self.measurement_age[i],), self.source)
+
+    @property
+    def total(self) -> tuple[int, ...]:
+        """Periods of delay round the loop, per joint (what part 1 depends on)."""
+        return tuple(d + m for d, m in zip(self.actuation_delay, self.measurement_age))
+
+    def text(self) -> str:
+        def one(v: tuple[int, ...]) -> str:
+            return str(v[0]) if len(set(v)) == 1 else "(" + ", ".join(map(str, v)) + ")"
+
+        src = f" ({self.source})" if self.source else ""
+        return (
+            f"actuation delay {one(self.actuation_delay)}, measurement age"
+            f" {one(self.measurement_age)} periods{src}"
+        )
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """What the condition needs of the arm: ``H(q)`` and the joints' viscous friction."""
+
+    inertia: Callable[[Sequence[float]], np.ndarray]
+    viscous: tuple[float, ...]
+    source: str  # where they come from, printed by ``hil check``
+
+
+@dataclass(frozen=True)
+class JointMargin:
+    """Part 1 for one joint: the worst ρ over its inertia range, and where it is."""
+
+    joint: str
+    rho: float
+    inertia_at: float  # the h of the worst ρ
+    inertia_range: tuple[float, float]
+    period_s: float
+
+    @property
+    def rate(self) -> float:
+        """The slowest closed-loop rate, 1/s (``−ln ρ / T_s``; ≤ 0: not converging)."""
+        return -math.log(self.rho) / self.period_s if self.rho > 0 else math.inf
+
+    def line(self) -> str:
+        lo, hi = self.inertia_range
+        return (
+            f"joint {self.joint}: rho = {self.rho:.4f} (worst at h = {self.inertia_at:.4g} of"
+            f" [{lo:.4g}, {hi:.4g}] kg m^2), slowest rate {self.rate:.3g} 1/s"
+        )
+
+
+@dataclass(frozen=True)
+class Regulation:
+    """Both parts of the condition, as ``hil check`` prints and judges them."""
+
+    timing: Timing
+    period_s: float
+    joints: tuple[JointMargin, ...]
+    rho_target: float | None  # part 2 (None: no target, or the model has no H(q))
+    inertia_source: str
+    adaptive: bool = True  # part 2 includes an adaptation loop
+    note: str = ""  # what the controller's linear form leaves out
+    describing: tuple[tuple[float, float], ...] = ()  # part 3: (amplitude rad, ρ)
+
+    @property
+    def target_what(self) -> str:
+        how = "adaptation included" if self.adaptive else "no adaptation in the form"
+        return f"the whole loop at q_d ({how})"
+
+    def limit_cycle(self, within: bool) -> tuple[float, float] | None:
+        """Part 3's worst ``(A, ρ)`` with ``A`` within the band (``within``) or beyond it."""
+        sel = [c for c in self.describing if (c[0] <= BAND_RAD) == within]
+        return max(sel, key=lambda c: c[1]) if sel else None
+
+    @property
+    def rate_target(self) -> float | None:
+        if self.rho_target is None:
+            return None
+        return -math.log(self.rho_target) / self.period_s if self.rho_target > 0 else math.inf
+
+    def lines(self) -> list[str]:
+        out = [
+            f"  regulation at T_s = {self.period_s * 1e3:g} ms, {self.timing.text()} (sampled"
+            f" data, linearised: necessary for local convergence; rho < {RHO_REFUSE:g}):",
+            f"    inertia: {self.inertia_source}",
+        ]
+        out += [f"    {j.line()}" for j in self.joints]
+        if self.rho_target is not None:
+            out.append(
+                f"    {self.target_what}: rho = {self.rho_target:.4f},"
+                f" slowest rate {self.rate_target:.3g} 1/s"
+            )
+        for within in (True, False):
+            c = self.limit_cycle(within)
+            if c is not None:
+                where = "up to" if within else "beyond"
+                out.append(
+                    f"    saturated (describing function, error amplitude {where}"
+                    f" {math.degrees(BAND_RAD):g} deg): worst rho = {c[1]:.4f} at"
+                    f" {math.degrees(c[0]):.3g} deg"
+                )
+        if self.note:
+            out.append(f"    left out: {self.note}")
+        return out
+
+    def judged(self) -> tuple[list[tuple[str, float]], list[tuple[str, float]]]:
+        """``(refused, warned)``: each a list of ``(what, ρ)`` with ``ρ ≥ RHO_REFUSE``.
+
+        Refused: the whole loop at the target (part 2), or a limit cycle predicted within
+        the settling band (part 3); with no part 2 (no ``H(q)`` or no target), a joint
+        (part 1). Warned: a joint over its inertia range when part 2 holds (the joints
+        couple: measured, a joint alone may be unstable where the whole loop is not), and
+        a limit cycle beyond the band (reached only from a large error, if at all).
+        """
+        joints = [(f"joint {j.joint} (h = {j.inertia_at:.4g} kg m^2)", j.rho) for j in self.joints]
+        if self.rho_target is None:
+            return [c for c in joints if c[1] >= RHO_REFUSE], []
+        refused = [(self.target_what, self.rho_target)]
+        warned = list(joints)
+        for within, out in ((True, refused), (False, warned)):
+            c = self.limit_cycle(within)
+            if c is not None:
+                out.append((f"a limit cycle near {math.degrees(c[0]):.3g} deg (saturated)", c[1]))
+        return (
+            [c for c in refused if c[1] >= RHO_REFUSE],
+            [c for c in warned if c[1] >= RHO_REFUSE],
+        )
+
+    def worst(self) -> tuple[str, float]:
+        """The decisive condition with the largest ρ, named (what ``hil check`` judges)."""
+        if self.rho_target is None:
+            return max(((j.joint, j.rho) for j in self.joints), key=lambda c: c[1])
+        cands = [(self.target_what, self.rho_target)]
+        c = self.limit_cycle(True)
+        if c is not None:
+            cands.append(("a limit cycle within the band", c[1]))
+        return max(cands, key=lambda c: c[1])
+
+
+# --------------------------------------------------------------------------- linear algebra
+
+
+def expm(M: np.ndarray) -> np.ndarray:
+    """``exp(M)`` by scaling and squaring a Taylor series (small matrices, 1e-15 relative)."""
+    norm = float(np.abs(M).sum(axis=1).max()) if M.size else 0.0
+    s = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
+    A = M / 2.0**s
+    E = np.eye(len(M))
+    term = np.eye(len(M))
+    for k in range(1, 20):
+        term = term @ A / k
+        E = E + term
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+def zoh(H: np.ndarray, F: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The exact zero-order hold of ``H ẍ + F ẋ = u`` over ``T_s``: ``Φ`` (2n×2n), ``Γ`` (2n×n)."""
+    n = len(H)
+    Hi = np.linalg.inv(H)
+    aug = np.zeros((3 * n, 3 * n))
+    aug[:n, n : 2 * n] = np.eye(n)
+    aug[n : 2 * n, n : 2 * n] = -Hi @ F
+    aug[n : 2 * n, 2 * n :] = Hi
+    E = expm(aug * period_s)
+    return E[: 2 * n, : 2 * n], E[: 2 * n, 2 * n :]
+
+
+def closed_loop_matrix(
+    H: np.ndarray,
+    F: np.ndarray,
+    k_p: np.ndarray,
+    k_d: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    period_s: float,
+    timing: Timing,
+    adapt: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """The sampled loop's one-period map (module docstring). ``adapt = (K_y, W, L)``:
+    the adaptation's ``u += W ψ − K_y y`` and ``ψ(k+1) = ψ − L y`` (part 2).
+
+    State: plant ``[q, q̇]``, ``q_c``, ``ψ``, the last ``D = max d_i`` commands and the
+    last ``M = max m_i`` positions; joint ``i`` takes the command of ``d_i`` periods ago
+    and the position of ``m_i`` periods ago."""
+    n = len(H)
+    d, m = timing.actuation_delay, timing.measurement_age
+    D, Mx = max(d), max(m)
+    r = 0 if adapt is None else adapt[1].shape[1]
+    iq, ic, ip = 0, 2 * n, 3 * n
+    iz = ip + r  # commands u_(k-1) .. u_(k-D)
+    iw = iz + D * n  # positions q_(k-1) .. q_(k-M)
+    N = iw + Mx * n
+    Y = np.zeros((n, N))  # y_k: joint i's position m_i periods old
+    for i in range(n):
+        Y[i, iq + i if m[i] == 0 else iw + (m[i] - 1) * n + i] = 1.0
+    Qc = np.zeros((n, N))
+    Qc[:, ic : ic + n] = np.eye(n)
+    vartheta = Qc + np.diag(b) @ Y
+    U = -np.diag(k_p) @ Y - np.diag(k_d) @ vartheta
+    M = np.zeros((N, N))
+    if adapt is not None:
+        K_y, W, L = adapt
+        Psi = np.zeros((r, N))
+        Psi[:, ip : ip + r] = np.eye(r)
+        U = U + W @ Psi - K_y @ Y
+        M[ip : ip + r] = Psi - L @ Y
+    applied = np.zeros((n, N))  # the torque acting over this period, per joint
+    for i in range(n):
+        applied[i] = U[i] if d[i] == 0 else np.eye(N)[iz + (d[i] - 1) * n + i]
+    Phi, Gam = zoh(H, F, period_s)
+    M[: 2 * n, : 2 * n] = Phi
+    M[: 2 * n] += Gam @ applied
+    M[ic : ic + n] = Qc - period_s * np.diag(a) @ vartheta
+    if D:
+        M[iz : iz + n] = U
+        for k in range(1, D):
+            M[iz + k * n : iz + (k + 1) * n, iz + (k - 1) * n : iz + k * n] = np.eye(n)
+    if Mx:
+        M[iw : iw + n, iq : iq + n] = np.eye(n)
+        for k in range(1, Mx):
+            M[iw + k * n : iw + (k + 1) * n, iw + (k - 1) * n : iw + k * n] = np.eye(n)
+    return M
+
+
+def spectral_radius(M: np.ndarray) -> float:
+    return float(np.abs(np.linalg.eigvals(M)).max())
+
+
+# --------------------------------------------------------------------------- the arm
+
+
+def inertia_range(
+    dyn: Dynamics | None,
+    n: int,
+    ranges: Sequence[tuple[float, float]],
+    property1: Any,
+) -> tuple[list[tuple[float, float]], str]:
+    """Per joint ``(min_q 1/(H⁻¹)_ii, max_q H_ii)`` over the joint ranges (sampled), or
+    Property 1's ``(μ_m, μ_M)`` where the model has no ``H(q)``."""
+    if dyn is None:
+        if property1 is None:
+            raise ValueError("no inertia: the model has no H(q) and Property 1 is missing")
+        return [(property1.mu_m, property1.mu_M)] * n, (
+            f"Property 1's [mu_m, mu_M] = [{property1.mu_m:g}, {property1.mu_M:g}] kg m^2 for"
+            " every joint (the model has no H(q): conservative)"
+        )
+    from .bounds import sample_points
+
+    pts, _ = sample_points(ranges, INERTIA_SAMPLES)
+    lo, hi = np.full(n, math.inf), np.zeros(n)
+    for q in pts:
+        Hq = np.asarray(dyn.inertia(q), dtype=float)
+        lo = np.minimum(lo, 1.0 / np.diag(np.linalg.inv(Hq)))
+        hi = np.maximum(hi, np.diag(Hq))
+    return [(float(a), float(b)) for a, b in zip(lo, hi)], (
+        f"min 1/(H^-1)_ii .. max H_ii over {len(pts)} sampled q in the joint ranges, from"
+        f" {dyn.source}"
+    )
+
+
+def joint_rho(h: float, f: float, loop: JointLoop, period_s: float, timing: Timing) -> float:
+    """Part 1's ρ for one joint seen with inertia ``h`` and viscous friction ``f``."""
+    M = closed_loop_matrix(
+        np.array([[h]]),
+        np.array([[f]]),
+        np.array([loop.k_p]),
+        np.array([loop.k_d]),
+        np.array([loop.a]),
+        np.array([loop.b]),
+        period_s,
+        timing,
+    )
+    return spectral_radius(M)
+
+
+def joint_margins(
+    names: Sequence[str],
+    loops: Sequence[JointLoop],
+    ranges: Sequence[tuple[float, float]],
+    viscous: Sequence[float],
+    period_s: float,
+    timing: Timing,
+) -> tuple[JointMargin, ...]:
+    """Part 1: each joint's worst ρ over a geometric grid of its inertia range."""
+    out = []
+    for i, (name, loop, (lo, hi), f) in enumerate(zip(names, loops, ranges, viscous)):
+        grid = np.geomspace(lo, hi, INERTIA_POINTS) if hi > lo else np.array([lo])
+        rhos = [joint_rho(float(h), f, loop, period_s, timing.joint(i)) for h in grid]
+        k = int(np.argmax(rhos))
+        out.append(JointMargin(name, rhos[k], float(grid[k]), (lo, hi), period_s))
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------- the controllers
+
+
+@dataclass(frozen=True)
+class LinearForm:
+    """A controller linearised at its equilibrium: part 1's joint loops and, for an
+    adaptive one at a given target, part 2's ``(K_y, W, L)`` (module docstring)."""
+
+    loops: tuple[JointLoop, ...]
+    adaptation: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    note: str = ""  # what the form leaves out, printed by ``hil check``
+    #: Error amplitude [rad] -> the P and D paths' describing-function factors per joint
+    #: (part 3); None: the controller has no saturated terms to scan.
+    describing: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None
+
+    def scaled(self, alpha: np.ndarray, beta: np.ndarray) -> LinearForm:
+        """The P paths at ``alpha``, the D paths at ``beta`` of their linear gains (a
+        saturated term's describing function): the D saturation scales the filter too
+        (``q̇_c`` is driven by ``σ_D``), the P one the adaptation's input (``σ_P``)."""
+        loops = tuple(
+            JointLoop(lp.k_p * al, lp.k_d * be, lp.a * be, lp.b)
+            for lp, al, be in zip(self.loops, alpha, beta)
+        )
+        ad = self.adaptation
+        if ad is not None:
+            ad = (ad[0], ad[1], ad[2] @ np.diag(alpha))
+        return LinearForm(loops, ad, self.note)
+
+
+def slope(s: Callable[[float], float], x: float, scale: float) -> float:
+    """``σ'(x)`` by a central difference (the saturations are smooth where it is taken)."""
+    h = 1e-6 * scale
+    return (s(x + h) - s(x - h)) / (2.0 * h)
+
+
+def spsdc_ga_form(model: Any, g: Any, period_s: float, q_d: Sequence[float] | None) -> LinearForm:
+    """SP-SDc-ga (docstring, parts 1 and 2): ``k_p = σ'_P K_P``, ``k_d = σ'_D K_D``,
+    ``a = σ'_D A``, ``b = B``; the adaptation at ``θ̂ = θ`` (the robot's nominal θ)."""
+    from .saturation import make_saturation
+
+    sP = [make_saturation(g.sat_P, m) for m in g.M_P]
+    sD = [make_saturation(g.sat_D, m) for m in g.M_D]
+    loops = tuple(
+        JointLoop(
+            slope(p, 0.0, p.bound) * kp, slope(d, 0.0, d.bound) * kd, slope(d, 0.0, d.bound) * a, b
+        )
+        for p, d, kp, kd, a, b in zip(sP, sD, g.K_P, g.K_D, g.A, g.B)
+    )
+
+    def describing(amp: float) -> tuple[np.ndarray, np.ndarray]:
+        alpha = [describing_gain(p, kp * amp, p.bound) for p, kp in zip(sP, g.K_P)]
+        beta = [describing_gain(d, kd * b * amp, d.bound) for d, kd, b in zip(sD, g.K_D, g.B)]
+        return np.array(alpha), np.array(beta)
+
+    if q_d is None:
+        return LinearForm(loops, describing=describing)
+    sa = [make_saturation(g.sat_a, m, g.L_a_fraction) for m in g.M_a]
+    S = np.diag([slope(s, s.inverse(th), s.bound) for s, th in zip(sa, model.theta)])
+    Gd = np.asarray(model.regressor(list(q_d)), dtype=float)
+    C = Gd @ S
+    Ur, sv, _ = np.linalg.svd(C, full_matrices=False)
+    W = Ur[:, sv > sv.max() * 1e-9] if sv.size and sv.max() > 0 else Ur[:, :0]
+    Gam = np.diag(g.Gamma)
+    P = np.diag([lp.k_p for lp in loops])
+    K_y = C @ Gam @ Gd.T
+    L = period_s * g.epsilon * W.T @ C @ Gam @ Gd.T @ P
+    return LinearForm(loops, (K_y, W, L), describing=describing)
+
+
+def sk97_form(model: Any, g: Any, period_s: float, q_d: Sequence[float] | None) -> LinearForm:
+    """SK97: SP-SDc-ga's joint loop (``sat``: slope 1) with the linear filter
+    ``q̇_c = −A ϑ`` (``a = A``) and a fixed gravity estimate: no part 2 adaptation, and the
+    estimate's bias (a static offset) is left out."""
+    loops = tuple(JointLoop(kp, kd, a, b) for kp, kd, a, b in zip(g.K_P, g.K_D, g.A, g.B))
+    return LinearForm(loops, note="sk97: the gravity estimate's bias is left out")
+
+
+def l00_form(model: Any, g: Any, period_s: float, q_d: Sequence[float] | None) -> LinearForm:
+    """L00: ``k_p = k_P λ + β Σ_j G_d,ij²`` (``θ̂``'s own ``−β G_dᵀ q̄`` term), ``k_d =
+    k_D δ``, ``a = α k``, ``b = k``; its adaptation (driven by ϑ and q̄) is not part 2's
+    form and is left out, as is the gravity its constant ``G(q_d)`` leaves uncompensated."""
+    if q_d is not None:
+        Gd = np.asarray(model.regressor(list(q_d)), dtype=float)
+        extra = (Gd**2).sum(axis=1)
+    else:
+        extra = np.array([sum(b * b for b in row) for row in model.regressor_bounds])
+    loops = tuple(
+        JointLoop(g.k_P * g.lam + g.beta * float(x), g.k_D * g.delta, g.alpha * g.k, g.k)
+        for x in extra
+    )
+    return LinearForm(
+        loops, note="l00: its adaptation loop and the gravity stiffness at q_d are left out"
+    )
+
+
+def target_rho(
+    dyn: Dynamics,
+    form: LinearForm,
+    q_d: Sequence[float],
+    period_s: float,
+    timing: Timing,
+) -> float:
+    """Part 2: ρ of the whole loop at ``q_d`` (``H(q_d)``, all joints, the adaptation)."""
+    H = np.asarray(dyn.inertia(list(q_d)), dtype=float)
+    lp = form.loops
+    M = closed_loop_matrix(
+        H,
+        np.diag(dyn.viscous),
+        np.array([x.k_p for x in lp]),
+        np.array([x.k_d for x in lp]),
+        np.array([x.a for x in lp]),
+        np.array([x.b for x in lp]),
+        period_s,
+        timing,
+        form.adaptation,
+    )
+    return spectral_radius(M)
+
+
+def describing_scan(
+    dyn: Dynamics, form: LinearForm, q_d: Sequence[float], period_s: float, timing: Timing
+) -> tuple[tuple[float, float], ...]:
+    """Part 3: part 2 with every saturated term at its describing-function gain for an
+    error of amplitude ``A`` on every joint, for each of :data:`AMPLITUDES`: ``(A, ρ)``."""
+    if form.describing is None:
+        return ()
+    out = []
+    for amp in AMPLITUDES:
+        alpha, beta = form.describing(amp)
+        out.append((amp, target_rho(dyn, form.scaled(alpha, beta), q_d, period_s, timing)))
+    return tuple(out)
+
+
+def describing_gain(s: Callable[[float], float], x: float, scale: float) -> float:
+    """``N(X) / σ'(0)``: the describing function of the odd saturation ``s`` at amplitude
+    ``X`` (the first Fourier coefficient of ``s(X sin t)`` over ``X``), relative to its
+    slope at 0, by a 128-point rule (exact for the harmonics that matter)."""
+    if x <= 0:
+        return 1.0
+    t = np.sin(np.linspace(0.0, 2.0 * math.pi, 129)[:-1])
+    n = 2.0 * float(np.mean([s(x * v) * v for v in t])) / x
+    return n / slope(s, 0.0, scale)
+
+
+def regulation(
+    model: Any,
+    form: LinearForm,
+    period_s: float,
+    q_d: Sequence[float] | None,
+    timing: Timing,
+) -> Regulation:
+    """Both parts for a model (``model.dynamics()``: its ``H(q)``, or None for Property 1)."""
+    dyn = model.dynamics()
+    ranges, source = inertia_range(dyn, model.n, model.joint_ranges, model.property1)
+    viscous = dyn.viscous if dyn is not None else _viscous_bound(model)
+    joints = joint_margins(model.cfg.joints, form.loops, ranges, viscous, period_s, timing)
+    rho_t: float | None = None
+    scan: tuple[tuple[float, float], ...] = ()
+    if dyn is not None and q_d is not None:
+        rho_t = target_rho(dyn, form, q_d, period_s, timing)
+        scan = describing_scan(dyn, form, q_d, period_s, timing)
+    return Regulation(
+        timing, period_s, joints, rho_t, source, form.adaptation is not None, form.note, scan
+    )
+
+
+def _viscous_bound(model: Any) -> tuple[float, ...]:
+    """Without a model of friction, Property 1's smallest ``f_m``: the least damping."""
+    p1 = model.property1
+    return (p1.f_m,) * model.n
+
+
+# --------------------------------------------------------------------------- Property 1
+
+
+def printed_unit(v: float) -> float:
+    """One unit of the last digit ``v`` is written with (``0.088`` → ``0.001``)."""
+    text = repr(float(v))
+    if "e" in text or "E" in text:
+        mant, exp = text.lower().split("e")
+        decimals = len(mant.split(".")[1]) if "." in mant else 0
+        return 10.0 ** (int(exp) - decimals)
+    return 10.0 ** -len(text.split(".")[1]) if "." in text else 1.0
+
+
+def property1_of(dyn: Dynamics, n: int, ranges: Sequence[tuple[float, float]]) -> dict[str, float]:
+    """``μ_m, μ_M`` (the extreme eigenvalues of ``H(q)`` over the joint ranges: sampled,
+    then refined by a pattern search from the best sample) and ``f_m, f_M`` (the viscous
+    friction's) that the model has."""
+    from .bounds import sample_points
+
+    pts, _ = sample_points(ranges, INERTIA_SAMPLES)
+
+    def eig(q: Sequence[float], k: int) -> float:
+        return float(np.linalg.eigvalsh(np.asarray(dyn.inertia(list(q)), dtype=float))[k])
+
+    lo = np.array([r[0] for r in ranges])
+    hi = np.array([r[1] for r in ranges])
+    out = {}
+    for key, k, sign in (("mu_m", 0, 1.0), ("mu_M", -1, -1.0)):
+        best = min(pts, key=lambda q: sign * eig(q, k))
+        x, fx = np.array(best, dtype=float), sign * eig(best, k)
+        step = (hi - lo) / 20.0
+        for _ in range(40):
+            moved = False
+            for i in range(n):
+                for d in (-1.0, 1.0):
+                    y = x.copy()
+                    y[i] = min(max(y[i] + d * step[i], lo[i]), hi[i])
+                    fy = sign * eig(y, k)
+                    if fy < fx:
+                        x, fx, moved = y, fy, True
+            if not moved:
+                step = step / 2.0
+        out[key] = sign * fx
+    out["f_m"], out["f_M"] = min(dyn.viscous), max(dyn.viscous)
+    return out
+
+
+def property1_findings(stated: Any, model: dict[str, float]) -> tuple[list[str], list[str]]:
+    """``(refused, warned)``: a stated ``μ_m`` or ``f_m`` above the model's, or ``μ_M`` or
+    ``f_M`` below it, is a bound that does not hold. Within half a unit of the figure's
+    last written digit it is the model's value rounded (the paper's ``μ_m = 0.088`` for
+    0.08775): warned; beyond, refused."""
+    refused: list[str] = []
+    warned: list[str] = []
+    for key, lower in (("mu_m", True), ("mu_M", False), ("f_m", True), ("f_M", False)):
+        s, m = float(getattr(stated, key)), model[key]
+        if (s <= m) if lower else (s >= m):
+            continue
+        side = "above" if lower else "below"
+        text = (
+            f"robot.property1.{key} = {s:g} is {side} the model's {m:.6g} (from its H(q) and"
+            " friction)"
+        )
+        (warned if abs(s - m) <= printed_unit(s) / 2 else refused).append(text)
+    return refused, warned
