@@ -77,6 +77,17 @@ def write_config(
         if key in data.get(section, {}):
             data[section][key] = str((base.parent / data[section][key]).resolve())
     data.setdefault("log", {})["dir"] = str(path.parent)
+    sections = dict(sections)
+    gains = sections.pop("controller", None)
+    if gains:  # the controller file's fields replaced, in a copy beside the config
+        ctrl = tomllib.loads(Path(data["run"]["controller"]).read_text())
+        ctrl["controller"].update(gains)
+        copy = path.with_name(f"{path.stem}_controller.toml")
+        copy.write_text(
+            "[controller]\n"
+            + "".join(f"{k} = {_toml_value(v)}\n" for k, v in ctrl["controller"].items())
+        )
+        data["run"]["controller"] = str(copy)
     for name, fields in sections.items():
         data.setdefault(name, {}).update(fields)
     lines = []
@@ -359,8 +370,21 @@ class BusWatch:
 # while a starved guest stalls the loop the drives hold the last set-point; from the paper's
 # start (an 80 N m step) that throws the light link 2 into its soft limit, and the test would
 # see that rather than the timing. Short limits turn a stall into a timing fault first.
+#: At the real-time tests' 10 ms (an emulated guest's pace) the shipped gains limit-cycle
+#: (ε = 3), and behind a period of delay (MIT, moteus, Robstride) K_P does too: hil check
+#: refuses them there. A quarter of K_P and ε = 1.5 regulate at 10 ms with either delay
+#: (measured in the CAN-free loop: within 1.3 deg after 4 s from the target).
+REALTIME_GAINS = {"K_P": 0.25, "epsilon": 1.5}
+
+
 def realtime_sections(base: Path) -> dict[str, dict[str, Any]]:
+    run = tomllib.loads(base.read_text())["run"]
+    ctrl = tomllib.loads((base.parent / run["controller"]).read_text())["controller"]
     return {
+        "controller": {
+            "K_P": [k * REALTIME_GAINS["K_P"] for k in ctrl["K_P"]],
+            "epsilon": REALTIME_GAINS["epsilon"],
+        },
         "run": {
             "period_s": 0.01,
             "rx_deadline_fraction": 0.9,
@@ -427,8 +451,10 @@ def start_holding_torque(
             return sim, run
         if run.returncode is None:
             run.kill(signal.SIGKILL)
-        run.wait()
+        code = run.wait()
         stop_sims(sim)
+        if code not in (-signal.SIGKILL, 4):  # refused or failed: not the guest's slowness
+            pytest.fail(f"the run did not start (exit {code}): {all_described([run, sim])}")
     pytest.skip("in 3 starts the guest's loop latched a fault before it could be killed")
 
 
