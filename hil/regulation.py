@@ -75,7 +75,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -149,6 +149,10 @@ class Dynamics:
     inertia: Callable[[Sequence[float]], np.ndarray]
     viscous: tuple[float, ...]
     source: str  # where they come from, printed by ``hil check``
+    #: What is computed of ``H(q)`` over joint ranges (:func:`inertia_range`,
+    #: :func:`property1_of`), by ranges: a model that keeps its Dynamics (a URDF chain's)
+    #: computes them once, not at every check (``hil tune`` checks many candidates).
+    cache: dict[Any, Any] = field(default_factory=dict, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -371,6 +375,16 @@ def inertia_range(
             f"Property 1's [mu_m, mu_M] = [{property1.mu_m:g}, {property1.mu_M:g}] kg m^2 for"
             " every joint (the model has no H(q): conservative)"
         )
+    key = ("inertia_range", tuple(ranges))
+    if key not in dyn.cache:
+        dyn.cache[key] = _inertia_range(dyn, n, ranges)
+    hit: tuple[list[tuple[float, float]], str] = dyn.cache[key]
+    return list(hit[0]), hit[1]
+
+
+def _inertia_range(
+    dyn: Dynamics, n: int, ranges: Sequence[tuple[float, float]]
+) -> tuple[list[tuple[float, float]], str]:
     from .bounds import sample_points
 
     pts, _ = sample_points(ranges, INERTIA_SAMPLES)
@@ -385,19 +399,22 @@ def inertia_range(
     )
 
 
+def loop_rho(
+    H: np.ndarray,
+    F: np.ndarray,
+    loops: Sequence[JointLoop],
+    period_s: float,
+    timing: Timing,
+    adapt: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> float:
+    """ρ of :func:`closed_loop_matrix` for the joint loops ``loops`` through ``H``, ``F``."""
+    k_p, k_d, a, b = (np.array([getattr(lp, k) for lp in loops]) for k in ("k_p", "k_d", "a", "b"))
+    return spectral_radius(closed_loop_matrix(H, F, k_p, k_d, a, b, period_s, timing, adapt))
+
+
 def joint_rho(h: float, f: float, loop: JointLoop, period_s: float, timing: Timing) -> float:
     """Part 1's ρ for one joint seen with inertia ``h`` and viscous friction ``f``."""
-    M = closed_loop_matrix(
-        np.array([[h]]),
-        np.array([[f]]),
-        np.array([loop.k_p]),
-        np.array([loop.k_d]),
-        np.array([loop.a]),
-        np.array([loop.b]),
-        period_s,
-        timing,
-    )
-    return spectral_radius(M)
+    return loop_rho(np.array([[h]]), np.array([[f]]), [loop], period_s, timing)
 
 
 def joint_margins(
@@ -522,19 +539,7 @@ def target_rho(
 ) -> float:
     """Part 2: ρ of the whole loop at ``q_d`` (``H(q_d)``, all joints, the adaptation)."""
     H = np.asarray(dyn.inertia(list(q_d)), dtype=float)
-    lp = form.loops
-    M = closed_loop_matrix(
-        H,
-        np.diag(dyn.viscous),
-        np.array([x.k_p for x in lp]),
-        np.array([x.k_d for x in lp]),
-        np.array([x.a for x in lp]),
-        np.array([x.b for x in lp]),
-        period_s,
-        timing,
-        form.adaptation,
-    )
-    return spectral_radius(M)
+    return loop_rho(H, np.diag(dyn.viscous), form.loops, period_s, timing, form.adaptation)
 
 
 def describing_scan(
@@ -607,6 +612,13 @@ def property1_of(dyn: Dynamics, n: int, ranges: Sequence[tuple[float, float]]) -
     """``μ_m, μ_M`` (the extreme eigenvalues of ``H(q)`` over the joint ranges: sampled,
     then refined by a pattern search from the best sample) and ``f_m, f_M`` (the viscous
     friction's) that the model has."""
+    key = ("property1", tuple(ranges))
+    if key not in dyn.cache:
+        dyn.cache[key] = _property1_of(dyn, n, ranges)
+    return dict(dyn.cache[key])
+
+
+def _property1_of(dyn: Dynamics, n: int, ranges: Sequence[tuple[float, float]]) -> dict[str, float]:
     from .bounds import sample_points
 
     pts, _ = sample_points(ranges, INERTIA_SAMPLES)

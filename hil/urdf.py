@@ -433,6 +433,20 @@ def chain_of(robot: RobotConfig) -> Chain:
     return _chain(str(path), mtime, tuple(robot.joints))
 
 
+def chain_dynamics(chain: Chain) -> Dynamics:
+    """Pinocchio's CRBA ``H(q)`` and the URDF joints' damping, one per chain (so what is
+    computed of them is kept with the chain, as its other sampled figures are)."""
+    if ("dynamics",) not in chain.cache:
+
+        def inertia(q: Sequence[float]) -> np.ndarray:
+            return chain.inertia(np.asarray(q, dtype=float))
+
+        damping = tuple(float(f) for f in chain.damping)
+        chain.cache[("dynamics",)] = Dynamics(inertia, damping, "the URDF (Pinocchio CRBA)")
+    dyn: Dynamics = chain.cache[("dynamics",)]
+    return dyn
+
+
 def property1(chain: Chain, ranges: Sequence[tuple[float, float]]) -> tuple[Property1, str]:
     """Property 1 over ``P1_SAMPLES`` configurations of the ranges, with ``P1_MARGIN``.
 
@@ -468,10 +482,7 @@ def _property1(chain: Chain, ranges: Sequence[tuple[float, float]]) -> tuple[Pro
         kc = max(kc, math.sqrt(s))
 
     # the eigenvalues' extremes refined from the best samples, as hil check finds them
-    def inertia(q: Sequence[float]) -> np.ndarray:
-        return chain.inertia(np.asarray(q, dtype=float))
-
-    refined = property1_of(Dynamics(inertia, tuple(chain.damping), ""), n, ranges)
+    refined = property1_of(chain_dynamics(chain), n, ranges)
     lo, hi = min(lo, refined["mu_m"]), max(hi, refined["mu_M"])
     f = chain.damping
     if not (f > 0).all():
@@ -614,13 +625,7 @@ class UrdfArm(RobotModel):
         out[:] = (row[self._cols] * self._inv_g - self._pot0).tolist()
 
     def dynamics(self) -> Dynamics:
-        """Pinocchio's CRBA ``H(q)`` and the URDF joints' damping."""
-        c = self.chain
-
-        def inertia(q: Sequence[float]) -> np.ndarray:
-            return c.inertia(np.asarray(q, dtype=float))
-
-        return Dynamics(inertia, tuple(float(f) for f in c.damping), "the URDF (Pinocchio CRBA)")
+        return chain_dynamics(self.chain)
 
     def regressor_sup(self, ranges: Sequence[Range]) -> RegressorSup:
         """Sampled (:func:`hil.bounds.sampled_regressor_sup`), once per process and box."""
