@@ -6,7 +6,6 @@ import argparse
 import contextlib
 import dataclasses
 import json
-import math
 import os
 import sys
 import threading
@@ -115,36 +114,29 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    """Gains for a robot file, or for a run config's robot, period and target."""
+    """Gains for a robot file, or for a run config's robot, period, target, drive
+    profiles' timing, start and speed limit (the config loaded whole, its controller
+    file aside: that is what tune writes)."""
     from .config import load_robot, read_toml
-    from .tune import propose
+    from .regulation import Timing
+    from .runconfig import load_run_config
+    from .tune import RigRun, propose
 
     data = read_toml(args.config)
-    period_s, q_d, robot_path = args.period, None, args.config
-    if "run" in data and isinstance(data["run"], dict):
-        run = data["run"]
-        ref, q_d_deg = run.get("robot"), run.get("q_d_deg")
-        if not isinstance(ref, str):
-            raise ConfigError(f"{args.config}: run.robot: expected a robot file name")
-        robot_path = args.config.parent / ref
-        if isinstance(run.get("period_s"), (int, float)) and args.period is None:
-            period_s = float(run["period_s"])
-        if isinstance(q_d_deg, list) and all(isinstance(v, (int, float)) for v in q_d_deg):
-            q_d = [math.radians(v) for v in q_d_deg]
-    elif set(data) != {"robot"}:
+    if "run" in data:
+        cfg = load_run_config(args.config, gains_for=placeholder_gains)
+        robot, robot_path, q_d = cfg.robot, cfg.files[1], cfg.q_d
+        period_s = args.period or cfg.run.period_s
+        timing = cfg.loop_timing()
+        rig = RigRun(tuple(cfg.q0), cfg.safety.max_speed_deg_s)
+    elif set(data) == {"robot"}:
+        robot, robot_path, q_d = load_robot(args.config), args.config, None
+        period_s, timing, rig = args.period or 0.0025, None, None
+    else:
         raise ConfigError(f"{args.config}: expected a robot file or a run config")
-    robot = load_robot(robot_path)
-    if q_d is not None and len(q_d) != robot.n:
-        raise ConfigError(f"{args.config}: run.q_d_deg must have {robot.n} entries")
-    timing = _tune_timing(args, data, robot)
-    prop = propose(
-        robot,
-        period_s or 0.0025,
-        q_d,
-        strict=args.strict,
-        timing=timing,
-        rig=_tune_rig(data, robot),
-    )
+    if args.delay is not None:
+        timing = Timing.uniform(robot.n, args.delay, 0, "--delay")
+    prop = propose(robot, period_s, q_d, strict=args.strict, timing=timing, rig=rig)
     text = prop.toml(robot_path.name)
     if args.out is None:
         print(text, end="")
@@ -158,51 +150,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
-def _tune_rig(data: dict[str, Any], robot: Any) -> Any:
-    """A run config's start pose (``sim.q0_deg``) and ``safety.max_speed_deg_s`` (or their
-    defaults), for the proposal's simulated run; a robot file alone has neither."""
-    from .safety import SafetyConfig
-    from .tune import RigRun
+def placeholder_gains(robot: Any) -> Any:
+    """SP-SDc-ga gains of the robot's shape, standing in for the file ``hil tune`` writes."""
+    from .controllers.spsdc_ga import SpsdcGaGains
 
-    if "run" not in data:
-        return None
-    sim, safety = data.get("sim", {}), data.get("safety", {})
-    q0 = sim.get("q0_deg", [0.0] * robot.n) if isinstance(sim, dict) else [0.0] * robot.n
-    speed = safety.get("max_speed_deg_s") if isinstance(safety, dict) else None
-    if not isinstance(speed, (int, float)):
-        speed = float(SafetyConfig.max_speed_deg_s)  # the default a run would take
-    if not (isinstance(q0, list) and len(q0) == robot.n):
-        raise ConfigError(f"sim.q0_deg must have {robot.n} entries")
-    return RigRun(tuple(math.radians(float(v)) for v in q0), float(speed))
-
-
-def _tune_timing(args: argparse.Namespace, data: dict[str, Any], robot: Any) -> Any:
-    """``--delay``, else a run config's drive profiles' timing (the config loaded whole
-    where it can be: its controller file may not exist yet, being what tune writes; then
-    each profile's fixed declaration, one period assumed for one that depends on its
-    table), else none."""
-    from .regulation import Timing
-    from .runconfig import load_run_config
-
-    if args.delay is not None:
-        return Timing.uniform(robot.n, args.delay, 0, "--delay")
-    if "run" not in data:
-        return None
-    try:
-        return load_run_config(args.config).loop_timing()
-    except ConfigError:
-        pass
-    from .plugins import LoopTiming, drive_profiles
-
-    run = data["run"]
-    names = [run.get("profile", "hil")] if "drives" not in run else []
-    names += [d.get("profile", "hil") for d in run.get("drives", ()) if isinstance(d, dict)]
-    delays = []
-    for name in names:
-        t = drive_profiles.get(str(name), "run.profile").timing
-        delays.append(t.actuation_delay if isinstance(t, LoopTiming) else 1)
-    d = max(delays, default=1)
-    return Timing.uniform(robot.n, d, 0, f"the drive profiles ({', '.join(map(str, names))})")
+    one, n = (1.0,), robot.n
+    return SpsdcGaGains(
+        kind="spsdc-ga", K_P=one * n, K_D=one * n, A=one * n, B=one * n, Gamma=one * robot.p,
+        epsilon=1.0, M_P=one * n, M_D=one * n, M_a=one * robot.p,
+    )  # fmt: skip
 
 
 def cmd_paper(args: argparse.Namespace) -> int:

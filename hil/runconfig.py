@@ -14,6 +14,7 @@ import dataclasses
 import enum
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -375,7 +376,12 @@ def validate(cfg: RunConfig) -> None:
     check_budget(cfg)
 
 
-def load_run_config(path: Path) -> RunConfig:
+def load_run_config(
+    path: Path, gains_for: Callable[[RobotConfig], Gains] | None = None
+) -> RunConfig:
+    """The run config at ``path``, validated whole. ``gains_for`` gives the controller's
+    gains for the robot instead of reading ``run.controller`` (``hil tune``, which writes
+    that file, reads everything else of the rig from here)."""
     data = read_toml(path)
     installed = {drive_profiles.get(name).section: name for name in drive_profiles.names()}
     run_table = data.get("run")
@@ -407,7 +413,7 @@ def load_run_config(path: Path) -> RunConfig:
         (base / run.controller) if not Path(run.controller).is_absolute() else Path(run.controller)
     )
     robot = load_robot(robot_path)
-    gains = load_controller(ctrl_path)
+    gains = load_controller(ctrl_path) if gains_for is None else gains_for(robot)
     check_dimensions(robot, gains, ctrl_path)
     n = robot.n
     groups = _groups(run, n, path)

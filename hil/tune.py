@@ -4,23 +4,30 @@ The order follows the conditions' dependencies. ``M_a`` first, from (3a): a fact
 the known bound of θ (with a floor for parameters whose bound is 0: a centred link's
 first moment, which (3a) still needs strictly positive). Then (3b): ``B^Ma_gi = Σ_j B_Gij
 M_aj`` must stay below ``T_i``, or no gains exist and the robot is refused. (5) splits the
-rest, ``T_i − B^Ma_gi``, between ``M_Pi`` and ``M_Di`` with a margin. ``K_P`` sets a
-bandwidth on the largest inertia the joint sees (``max_q H_ii``, sampled; ``μ_M`` when the
-model cannot tell), and at least ``M_P`` over a 2° linear zone; ``A`` keeps the filter
-(6a) at a tenth of Euler's edge at the period, ``B = A/4`` (the paper's ratio) and
-``K_D`` damps that bandwidth critically through the dirty derivative (``K_D B/A ≈
-2 sqrt(K_P H_ii)``). ``ε`` is the paper's 3 unless the adaptation loop's discrete-time
-condition needs it lower (kept at a fifth of its edge);
-with ``strict``, ``ε = 0.9 ε_M`` so that (8) holds as well (often very slow adaptation:
-no simulated trial then, below).
+rest, ``T_i − B^Ma_gi``, between ``M_Pi`` and ``M_Di`` with a margin.
 
-Then the rig: the regulation condition of :mod:`hil.regulation` at the period and the
-loop timing the rig's drive profiles declare (``--delay``, or the run config's). Where
-it does not hold, or the proposal does not settle from the rig's start in a simulated
-run within ``safety.max_speed_deg_s``, the P bandwidth is lowered and ``ε`` halved
-(:func:`for_the_rig`); the comments say what bounded each gain, or the proposal is
-refused naming the limit that stops it.
-The proposal is checked by the same check ``hil check`` runs before it is written.
+Then each joint's loop for **the rig**: its period and the loop timing its drive profiles
+declare (``--delay``, or the run config's), over the inertia the joint takes (the range
+:mod:`hil.regulation` judges: ``min 1/(H⁻¹)_ii … max H_ii`` from the model, Property 1
+without one). A bandwidth ``ω`` on the joint's largest inertia gives ``K_P = h ω²``; the
+dirty derivative's corner ``A`` is a multiple of ``ω`` (``B = A/4``, the paper's ratio)
+and ``K_D`` damps the loop through it (``K_D B/A = 2 ζ sqrt(K_P h)``); of a few corners
+and damping ratios, the one whose worst ρ over the inertia range is least, among those
+that stay stable with the gains × and ÷ :data:`GAIN_MARGIN`. The top bandwidth is the
+larger of :data:`BANDWIDTH` and the one that gives ``s_P`` a :data:`P_LINEAR_DEG` linear
+zone (stiffness against what the adaptation has not yet learnt); each joint steps down
+:data:`BANDWIDTHS` to the first that keeps the margin (:func:`joint_ladders`). ``ε`` is,
+of :data:`EPSILONS` below the adaptation loop's discrete-time edge, the one whose whole
+loop at the target converges fastest; with ``strict``, ``ε = 0.9 ε_M`` so that (8) holds
+as well (often very slow adaptation: no simulated trial then).
+
+Each candidate is checked by the check ``hil check`` runs (the regulation condition at
+the rig's timing included) and, where the robot has a simulated plant and a target, run
+for :data:`TRIAL_S` from the rig's start: it must settle within :data:`TRIAL_BAND_DEG`
+below :data:`SPEED_USE` of ``safety.max_speed_deg_s``. Where none does, the joints step
+down their ladders together; where every candidate is too fast, ``M_P`` and ``M_D`` of
+the joints that are are lowered (:func:`search`). The comments say what bounded each
+gain, or the proposal is refused naming the limit that stops it.
 """
 
 from __future__ import annotations
@@ -36,23 +43,44 @@ from .controllers.spsdc_ga import SpsdcGaGains
 from .discrete import EDGE, adaptation_rate
 from .errors import TuningError
 from .model import RobotModel, make_model
-from .regulation import Timing
+from .regulation import INERTIA_POINTS, JointLoop, Timing, inertia_range, joint_rho
 from .tuning import TuningReport, check, check_spsdc_ga
 
 M_A_FACTOR = 1.1  # M_a = 1.1 × the θ bound, (3a)
 M_A_FLOOR = 0.02  # of the largest bound, for parameters bounded by 0
 SHARE_5 = 0.9  # of T − B^Ma_g given to M_P + M_D, (5)
-BANDWIDTH = 10.0  # rad/s of the P loop on the largest inertia, at least
-P_LINEAR_DEG = 2.0  # s_P(K_P q̄) saturates beyond this error, at most
-FILTER_USE = 0.1  # T_s A σ'_D as a fraction of Euler's edge 2
-ADAPT_USE = 0.2  # T_s λ_max of the adaptation loop as a fraction of the edge
+BANDWIDTH = 10.0  # rad/s of the P loop on the joint's largest inertia, at most
 #: The P bandwidth's factors tried, most aggressive first (then: refused).
 BANDWIDTHS = (1.0, 0.8, 0.64, 0.5, 0.4, 0.3, 0.2, 0.14, 0.1, 0.07, 0.05)
-MAX_HALVINGS = 6  # of epsilon, at most (then: refused)
-MAX_TRIALS = 8  # simulated runs of candidates the condition accepts, at most
-#: M_P and M_D as fractions of their share of (5), tried while every candidate is too fast.
-TORQUE_SHARES = (1.0, 0.7, 0.5, 0.35)
+#: The dirty derivative's corner ``A`` as multiples of the bandwidth, and the damping
+#: ratios of the P loop through it, among which each joint's fastest is chosen.
+FILTER_RATIOS = (2.0, 3.0, 5.0, 8.0)
+DAMPINGS = (0.7, 1.0, 1.4)
+FILTER_USE = 0.25  # T_s A σ'_D as a fraction of Euler's edge 2, at most
+GAIN_MARGIN = 1.5  # each joint loop stays stable with K_P, K_D × and ÷ this
+ADAPT_USE = 0.2  # T_s λ_max of the adaptation loop as a fraction of the edge
+#: The adaptation rates tried (the paper's 3 among them), below the discrete-time edge.
+EPSILONS = (24.0, 12.0, 6.0, 3.0, 1.5, 0.75, 0.375, 0.1875, 0.09375, 0.046875)
+P_LINEAR_DEG = 2.0  # s_P's linear zone on the largest inertia at the top bandwidth
+MAX_TRIALS = 8  # simulated runs of candidates the condition accepts, at most, per M_P step
+TRIAL_BUDGET = 24  # simulated runs in all (speed probes aside), at most (then: refused)
+#: M_P and M_D are lowered from their share of (5), per joint, at most this many times:
+#: where a joint moves too fast, by the square of the speed's excess (the saturated torque
+#: accelerates the arm, and the speed it reaches over a distance goes as its square root);
+#: where no candidate settles, every joint by :data:`SHARE_STEP`.
+MAX_SHARE_STEPS = 8
+SHARE_STEP = 0.7
+SHARE_FLOOR = 0.02  # of (5)'s share, at least
+#: A trial's peak speed must stay below this fraction of ``safety.max_speed_deg_s`` (a
+#: start near the rig's, as ``hil certify`` draws it, moves further and faster); lowering
+#: for speed aims at :data:`SPEED_AIM` of it.
+SPEED_USE = 0.8
+SPEED_AIM = 0.7
 TRIAL_S = 10.0  # s, each
+SPEED_PROBE_S = 1.0  # s: a trial's start, run first (the peak speed is reached early)
+#: A trial settles within 0.9° of the rig's 1° band: the run through the CAN stack differs
+#: by the wire's encoder and torque steps (measured: by 0.004° on the paper's arm).
+TRIAL_BAND_DEG = 0.9
 
 
 @dataclass(frozen=True)
@@ -78,17 +106,138 @@ class Proposal:
         return "\n".join(out) + "\n"
 
 
-def _inertia_diag(model: RobotModel) -> tuple[list[float], str]:
-    chain = getattr(model, "chain", None)
-    p1 = model.property1
-    if chain is None:
-        assert p1 is not None
-        return [p1.mu_M] * model.n, "mu_M"
-    from .bounds import sample_points
+def inertia_ranges(model: RobotModel) -> tuple[list[tuple[float, float]], str]:
+    """Per joint the inertia it takes over its range, as :mod:`hil.regulation` judges it."""
+    return inertia_range(model.dynamics(), model.n, model.joint_ranges, model.property1)
 
-    pts, _ = sample_points(model.joint_ranges, 500)
-    diag = np.max([np.diag(chain.inertia(np.array(q))) for q in pts], axis=0)
-    return [float(v) for v in diag], "max_q H_ii (500 sampled q)"
+
+@dataclass(frozen=True)
+class JointDesign:
+    """One joint's loop for a bandwidth: ``K_P``, ``K_D``, ``A`` (``B = A/4``), what
+    chose them, and the worst ρ over the joint's inertia range at the rig's timing."""
+
+    K_P: float
+    K_D: float
+    A: float
+    ratio: float  # A / bandwidth
+    damping: float
+    rho: float
+
+
+def joint_design(
+    omega: float, inertia: tuple[float, float], f: float, period_s: float, timing: Timing
+) -> JointDesign | None:
+    """The joint loop of bandwidth ``omega`` on the joint's largest inertia (``K_P = h
+    ω²``, ``K_D B/A = 2 ζ sqrt(K_P h)``) whose worst ρ over the inertia range is least
+    among :data:`FILTER_RATIOS` × :data:`DAMPINGS`, and that stays stable with its gains
+    × and ÷ :data:`GAIN_MARGIN` there (None: no such loop at this bandwidth)."""
+    lo, hi = inertia
+    grid = np.geomspace(lo, hi, INERTIA_POINTS) if hi > lo else np.array([lo])
+    k_p = hi * omega * omega
+    best: JointDesign | None = None
+    for ratio in FILTER_RATIOS:
+        a = ratio * omega
+        if period_s * a > FILTER_USE * EDGE:
+            continue
+        for zeta in DAMPINGS:
+            k_d = 2.0 * zeta * math.sqrt(k_p * hi) * 4.0
+
+            def worst(s: float, k_d: float = k_d, a: float = a) -> float:
+                loop = JointLoop(k_p * s, k_d * s, a, a / 4.0)
+                return max(joint_rho(float(h), f, loop, period_s, timing) for h in grid)
+
+            if worst(GAIN_MARGIN) >= 1.0 or worst(1.0 / GAIN_MARGIN) >= 1.0:
+                continue
+            rho = worst(1.0)
+            if best is None or rho < best.rho:
+                best = JointDesign(k_p, k_d, a, ratio, zeta, rho)
+    return best
+
+
+@dataclass(frozen=True)
+class RigRun:
+    """What a proposal is simulated against: the rig's start pose [rad] and speed limit."""
+
+    q0: tuple[float, ...]
+    max_speed_deg_s: float
+
+
+@dataclass(frozen=True)
+class TuneTarget:
+    """What the gains are for: the robot, the rig's period, target and loop timing, and
+    (where the robot has a simulated plant) the rig's start and speed limit."""
+
+    robot: RobotConfig
+    period_s: float
+    q_d: Sequence[float] | None
+    timing: Timing
+    rig: RigRun | None = None
+
+    @property
+    def at(self) -> str:
+        return f"T_s = {self.period_s * 1e3:g} ms, {self.timing.text()}"
+
+
+@dataclass(frozen=True)
+class Trial:
+    settled: bool
+    final_deg: float
+    swing_deg: float
+    speeds: tuple[float, ...]  # each joint's peak, deg/s (a period's step over the period)
+
+    @property
+    def peak_speed_deg_s(self) -> float:
+        return max(self.speeds)
+
+
+def simulate(target: TuneTarget, gains: SpsdcGaGains) -> Trial:
+    """The CAN-free closed loop for :data:`TRIAL_S` from the rig's start, with its delay:
+    settled when every joint ends within :data:`TRIAL_BAND_DEG` and swings ≤ 0.2° over the
+    last 2 s. Its first :data:`SPEED_PROBE_S` run alone first: a candidate too fast
+    there is not run on (its final error and swing are then ``inf``)."""
+    probe = _closed_loop(target, gains, SPEED_PROBE_S)
+    if too_fast(target, Trial(False, math.inf, math.inf, _speeds(target, probe))):
+        return Trial(False, math.inf, math.inf, _speeds(target, probe))
+    q = _closed_loop(target, gains, TRIAL_S)
+    err = np.degrees(q - np.asarray(target.q_d))
+    tail = err[-round(2.0 / target.period_s) :]
+    final = float(np.abs(err[-1]).max())
+    swing = float((tail.max(axis=0) - tail.min(axis=0)).max())
+    settled = final <= TRIAL_BAND_DEG and swing <= 0.2
+    return Trial(settled, final, swing, _speeds(target, q))
+
+
+def _closed_loop(target: TuneTarget, gains: SpsdcGaGains, seconds: float) -> np.ndarray:
+    from .controllers import make_controller
+    from .experiment import closed_loop
+    from .plugins import load_simulator
+
+    robot, period_s, rig = target.robot, target.period_s, target.rig
+    assert rig is not None and target.q_d is not None
+    ctrl = make_controller(make_model(robot), gains, period_s, target.q_d)
+    plant = load_simulator().make_plant(robot)
+    steps = round(seconds / period_s)
+    delay = max(target.timing.total)
+    tr = closed_loop(ctrl, plant, rig.q0, steps, robot.torque_bounds, actuation_delay=delay)
+    return np.asarray(tr.q)
+
+
+def _speeds(target: TuneTarget, q: np.ndarray) -> tuple[float, ...]:
+    """Each joint's peak of ``|Δq| / T_s``, deg/s (what the rig's jump check measures)."""
+    v = np.degrees(np.abs(np.diff(q, axis=0)).max(axis=0)) / target.period_s
+    return tuple(float(x) for x in v)
+
+
+@dataclass(frozen=True)
+class Found:
+    """The proposal's search result: gains and what bounded them."""
+
+    gains: SpsdcGaGains
+    bandwidths: tuple[float, ...]  # rad/s, per joint
+    designs: tuple[JointDesign, ...]
+    eps_why: str
+    trial: Trial | None
+    shares: tuple[float, ...] = ()  # per joint, of M_P, M_D's share of (5); () all 1
 
 
 def propose(
@@ -103,6 +252,24 @@ def propose(
     on a rig with ``timing`` (None: no delay, the CAN-free loop's), simulated from
     ``rig``'s start within its speed limit where the robot has a plant."""
     model = make_model(robot)
+    M_a = adaptive_bound(robot, model)
+    head = [t - b for t, b in zip(robot.torque_bounds, model.gravity_bound(M_a))]
+    M_P = tuple(0.5 * SHARE_5 * h for h in head)
+    timing = timing or Timing.uniform(robot.n, 0, 0, "no drive profile: the CAN-free loop")
+    # strict: (8)'s slow adaptation does not settle in a trial's 10 s, so none is run
+    sim = rig if rig is not None and q_d is not None and robot.plant is not None else None
+    target = TuneTarget(robot, period_s, q_d, timing, None if strict else sim)
+    base = SpsdcGaGains(
+        kind="spsdc-ga", K_P=(1.0,) * robot.n, K_D=(1.0,) * robot.n, A=(1.0,) * robot.n,
+        B=(1.0,) * robot.n, Gamma=(1.0,) * robot.p, epsilon=3.0, M_P=M_P, M_D=M_P, M_a=M_a,
+    )  # fmt: skip
+    found = search(target, model, base, strict)
+    report = check(robot, found.gains, period_s, q_d, timing)
+    return Proposal(found.gains, _why(target, model, found), report)
+
+
+def adaptive_bound(robot: RobotConfig, model: RobotModel) -> tuple[float, ...]:
+    """``M_a`` by (3a), refused where (3b) cannot hold: ``T_i`` below the gravity bound."""
     bound = robot.theta_bound
     floor = M_A_FLOOR * max(bound)
     M_a = tuple(max(M_A_FACTOR * b, floor) for b in bound)
@@ -115,217 +282,240 @@ def propose(
                 f" bound, {robot.theta_bound_source}): no SP-SDc-ga gains exist; stronger"
                 " actuators or a tighter bound of theta"
             )
-    head = [t - b for t, b in zip(robot.torque_bounds, bg)]
-    M_P = tuple(0.5 * SHARE_5 * h for h in head)
-    M_D = M_P
-    H, h_src = _inertia_diag(model)
-    lin = math.radians(P_LINEAR_DEG)
-    K_P = tuple(max(h * BANDWIDTH**2, mp / lin) for h, mp in zip(H, M_P))
-    a = FILTER_USE * EDGE / period_s
-    A = tuple(a for _ in H)
-    B = tuple(a / 4.0 for _ in H)
-    K_D = tuple(2.0 * math.sqrt(kp * h) * 4.0 for kp, h in zip(K_P, H))
-    gains = SpsdcGaGains(
-        kind="spsdc-ga", K_P=K_P, K_D=K_D, A=A, B=B, Gamma=(1.0,) * robot.p, epsilon=3.0,
-        M_P=M_P, M_D=M_D, M_a=M_a,
-    )  # fmt: skip
-    lam = adaptation_rate(model, gains, q_d) / gains.epsilon
-    eps_disc = ADAPT_USE * EDGE / (period_s * lam) if lam > 0 else math.inf
-    why_eps = "the paper's 3 (Remark 1); (8) eps < eps_M is only sufficient: see hil check"
-    eps = 3.0
-    if eps_disc < eps:
-        eps = eps_disc
-        why_eps = f"discrete time: adaptation loop T_s lambda_max = {ADAPT_USE:g} x edge {EDGE:g}"
-    gains = replace(gains, epsilon=eps)
-    report = check_spsdc_ga(robot, gains, period_s, q_d)
-    if strict and report.epsilon_max is not None and report.epsilon_max < eps:
-        gains = replace(gains, epsilon=0.9 * report.epsilon_max)
-        why_eps = "(8): 0.9 eps_M, so that Proposition 1's sufficient condition holds"
-        report = check_spsdc_ga(robot, gains, period_s, q_d)
-    timing = timing or Timing.uniform(robot.n, 0, 0, "no drive profile: the CAN-free loop")
-    # strict: (8)'s slow adaptation does not settle in a trial's 10 s, so none is run
-    trial_rig = None if strict else rig
-    gains, factor, halvings, trial, share = for_the_rig(
-        robot, gains, period_s, q_d, timing, trial_rig
+    return M_a
+
+
+def epsilons(
+    target: TuneTarget, model: RobotModel, gains: SpsdcGaGains, strict: bool
+) -> tuple[tuple[float, ...], str]:
+    """The adaptation rates to try, largest first: :data:`EPSILONS` up to the adaptation
+    loop's discrete-time edge (at :data:`ADAPT_USE` of it); with ``strict``, 0.9 ``ε_M``
+    alone, so that (8) holds."""
+    if strict:
+        rep = check_spsdc_ga(target.robot, replace(gains, epsilon=1.0), target.period_s, target.q_d)
+        if rep.epsilon_max is not None:
+            return (0.9 * rep.epsilon_max,), (
+                "(8): 0.9 eps_M, so that Proposition 1's sufficient condition holds"
+            )
+    lam = adaptation_rate(model, replace(gains, epsilon=1.0), target.q_d)
+    edge = ADAPT_USE * EDGE / (target.period_s * lam) if lam > 0 else math.inf
+    out = tuple(e for e in EPSILONS if e <= edge) or (edge,)
+    return out, (
+        f"of {EPSILONS[0]:g}..{EPSILONS[-1]:g} (below the adaptation loop's discrete-time"
+        f" T_s lambda_max = {ADAPT_USE:g} x edge {EDGE:g}), the one whose whole loop at q_d"
+        " converges fastest (hil check's slowest rate); (8) eps < eps_M is only sufficient"
     )
-    report = check(robot, gains, period_s, q_d, timing)
-    rig_note = ""
-    if factor < 1.0:
-        rig_note = (
-            f"; lowered to {factor:.3g} x that bandwidth for regulation at T_s ="
-            f" {period_s * 1e3:g} ms, {timing.text()}"
-        )
-    speed_note = ""
-    if share < 1.0:
-        speed_note = (
-            f"; lowered to {share:g} x that for the rig's max_speed_deg_s ="
-            f" {rig.max_speed_deg_s if rig else 0:g} (the saturated torque accelerates the arm)"
-        )
-    if trial is not None:
-        rig_note += (
-            f"; simulated from the rig's start: within 1 deg in {TRIAL_S:g} s (final"
-            f" {trial.final_deg:.2g} deg), peak speed {trial.peak_speed_deg_s:.0f} deg/s"
-        )
-    if halvings:
-        why_eps = (
-            f"{why_eps}; halved {halvings} x for regulation at T_s = {period_s * 1e3:g} ms"
-            " (the adaptation loop)"
-        )
-    why = {
-        "M_a": f"(3a): {M_A_FACTOR:g} x the theta bound ({robot.theta_bound_source}), at least"
-        f" {M_A_FLOOR:g} x its largest entry",
-        "M_P": f"(5): M_P + M_D = {SHARE_5:g} (T - B^Ma_g), split evenly{speed_note}",
-        "M_D": f"(5): M_P + M_D = {SHARE_5:g} (T - B^Ma_g), split evenly{speed_note}",
-        "K_P": ", ".join(
-            f"joint {i + 1}: {'linear zone' if zone else 'bandwidth'}"
-            for i, zone in enumerate(mp / lin > h * BANDWIDTH**2 for h, mp in zip(H, M_P))
-        )
-        + f" (the larger of M_P over a {P_LINEAR_DEG:g} deg linear zone of s_P and a"
-        f" {BANDWIDTH:g} rad/s bandwidth on {h_src}){rig_note}",
-        "A": f"discrete time (6a): T_s A sigma'_D = {FILTER_USE:g} x Euler's edge {EDGE:g}",
-        "B": "A/4, the paper's ratio (section 5)",
-        "K_D": "critical damping of the P loop through the dirty derivative, K_D B/A ="
-        f" 2 sqrt(K_P H_ii){rig_note}",
-        "Gamma": "1 per parameter (theta in N m); epsilon sets the rate",
-        "epsilon": why_eps,
-    }
-    return Proposal(gains, why, report)
 
 
-@dataclass(frozen=True)
-class RigRun:
-    """What a proposal is simulated against: the rig's start pose [rad] and speed limit."""
-
-    q0: tuple[float, ...]
-    max_speed_deg_s: float
-
-
-@dataclass(frozen=True)
-class Trial:
-    settled: bool
-    final_deg: float
-    swing_deg: float
-    peak_speed_deg_s: float
-
-
-def simulate(
-    robot: RobotConfig,
-    gains: SpsdcGaGains,
-    period_s: float,
-    q_d: Sequence[float],
-    timing: Timing,
-    rig: RigRun,
-) -> Trial:
-    """The CAN-free closed loop for :data:`TRIAL_S` from the rig's start, with its delay:
-    settled when every joint ends within 1° and swings ≤ 0.2° over the last 2 s."""
-    from .controllers import make_controller
-    from .experiment import closed_loop
-    from .plugins import load_simulator
-
-    ctrl = make_controller(make_model(robot), gains, period_s, q_d)
-    plant = load_simulator().make_plant(robot)
-    steps = round(TRIAL_S / period_s)
-    delay = max(timing.total)
-    tr = closed_loop(ctrl, plant, rig.q0, steps, robot.torque_bounds, actuation_delay=delay)
-    err = np.degrees(tr.q - np.asarray(q_d))
-    tail = err[-round(2.0 / period_s) :]
-    final = float(np.abs(err[-1]).max())
-    swing = float((tail.max(axis=0) - tail.min(axis=0)).max())
-    speed = float(np.degrees(np.abs(np.diff(tr.q, axis=0)).max()) / period_s)
-    return Trial(final <= 1.0 and swing <= 0.2, final, swing, speed)
+class NotSettling(TuningError):
+    """No candidate the regulation condition accepts settles in its trial."""
 
 
 class TooFast(TuningError):
-    """Every candidate the regulation condition accepts moves faster than the rig allows."""
+    """Every candidate the regulation condition accepts moves faster than the rig allows;
+    ``speeds``: each joint's peak, deg/s, in the slowest of them."""
+
+    def __init__(self, message: str, speeds: Sequence[float]) -> None:
+        super().__init__(message)
+        self.speeds = tuple(speeds)
 
 
-def for_the_rig(
-    robot: RobotConfig,
-    gains: SpsdcGaGains,
-    period_s: float,
-    q_d: Sequence[float] | None,
-    timing: Timing,
-    rig: RigRun | None,
-) -> tuple[SpsdcGaGains, float, int, Trial | None, float]:
-    """:func:`candidates_for_the_rig`, with ``M_P`` and ``M_D`` lowered by
-    :data:`TORQUE_SHARES` (factor returned) while every candidate is too fast for
-    ``safety.max_speed_deg_s``: the saturated torque is what accelerates a light arm."""
-    for share in TORQUE_SHARES:
+def search(target: TuneTarget, model: RobotModel, base: SpsdcGaGains, strict: bool) -> Found:
+    """:func:`candidates`, with ``M_P`` and ``M_D`` lowered per joint (see
+    :data:`MAX_SHARE_STEPS`) while every candidate is too fast for
+    ``safety.max_speed_deg_s`` or none settles."""
+    shares = [1.0] * target.robot.n
+    budget = [TRIAL_BUDGET]
+    for _ in range(MAX_SHARE_STEPS):
         g = replace(
-            gains, M_P=tuple(m * share for m in gains.M_P), M_D=tuple(m * share for m in gains.M_D)
+            base,
+            M_P=tuple(m * s for m, s in zip(base.M_P, shares)),
+            M_D=tuple(m * s for m, s in zip(base.M_D, shares)),
         )
         try:
-            return (*candidates_for_the_rig(robot, g, period_s, q_d, timing, rig), share)
+            return replace(candidates(target, model, g, strict, budget), shares=tuple(shares))
         except TooFast as exc:
+            last: TuningError = exc
+            assert target.rig is not None
+            aim = SPEED_AIM * target.rig.max_speed_deg_s
+            shares = [
+                s * min(SHARE_STEP, (aim / v) ** 2)
+                if v >= SPEED_USE * target.rig.max_speed_deg_s
+                else s
+                for s, v in zip(shares, exc.speeds)
+            ]
+        except NotSettling as exc:
             last = exc
-    raise TuningError(
-        f"{last} (with M_P and M_D down to {TORQUE_SHARES[-1]:g} of their share of (5)):"
-        " raise safety.max_speed_deg_s if the arm may move that fast"
-    )
+            shares = [s * SHARE_STEP for s in shares]
+        if min(shares) < SHARE_FLOOR or budget[0] <= 0:
+            break
+    low = ", ".join(f"{s:.2g}" for s in shares)
+    if isinstance(last, TooFast):
+        raise TuningError(
+            f"{last} (with M_P and M_D lowered to ({low}) of their share of (5)): raise"
+            " safety.max_speed_deg_s if the arm may move that fast"
+        )
+    raise TuningError(f"{last} (also with M_P and M_D lowered to ({low}) of their share of (5))")
 
 
-def candidates_for_the_rig(
-    robot: RobotConfig,
-    gains: SpsdcGaGains,
-    period_s: float,
-    q_d: Sequence[float] | None,
-    timing: Timing,
-    rig: RigRun | None,
-) -> tuple[SpsdcGaGains, float, int, Trial | None]:
-    """The most aggressive of the candidates — the P bandwidth by :data:`BANDWIDTHS`
-    (``K_P`` by its square, ``K_D`` with it), ``ε`` halved up to :data:`MAX_HALVINGS`
-    times — that the regulation condition accepts at the rig's timing and, where the robot
-    has a simulated plant and a target, that settles from the rig's start within the
-    rig's speed limit (at most :data:`MAX_TRIALS` simulations); refused, naming the limit
-    that stops it, when none does."""
-    sim = rig if rig is not None and q_d is not None and robot.plant is not None else None
-    trials: list[tuple[float, int, Trial]] = []
+def joint_ladders(
+    target: TuneTarget, model: RobotModel, M_P: Sequence[float]
+) -> list[list[tuple[float, JointDesign]]]:
+    """Per joint, ``(factor, design)`` for the factors of :data:`BANDWIDTHS` whose
+    :func:`joint_design` keeps the gain margin, of a top bandwidth that is the larger of
+    :data:`BANDWIDTH` and the one giving ``s_P`` a :data:`P_LINEAR_DEG` linear zone on
+    the largest inertia (stiffness against what the adaptation has not yet learnt)."""
+    ranges, _ = inertia_ranges(model)
+    dyn = model.dynamics()
+    if dyn is not None:
+        viscous = dyn.viscous
+    else:  # the least damping Property 1 allows (regulation judges it so)
+        assert model.property1 is not None
+        viscous = (model.property1.f_m,) * model.n
+    lin = math.radians(P_LINEAR_DEG)
+    out = []
+    for i, ((lo, hi), f, m) in enumerate(zip(ranges, viscous, M_P)):
+        top = max(BANDWIDTH, math.sqrt(m / (lin * hi)))
+        rungs = []
+        for factor in BANDWIDTHS:
+            d = joint_design(factor * top, (lo, hi), f, target.period_s, target.timing.joint(i))
+            if d is not None:
+                rungs.append((factor * top, d))
+        out.append(rungs)
+    return out
+
+
+def candidates(
+    target: TuneTarget, model: RobotModel, base: SpsdcGaGains, strict: bool, budget: list[int]
+) -> Found:
+    """The most aggressive candidate — each joint's loop one rung down its
+    :func:`joint_ladders` at a time, ``ε`` by :func:`epsilons` — that the regulation
+    condition accepts at the rig's timing and, where the target has a rig, settles from its
+    start within its speed limit (at most :data:`MAX_TRIALS` simulations, and no more
+    than are left in ``budget[0]``, which it counts down); refused, naming the limit that
+    stops it, when none does."""
+    ladders = joint_ladders(target, model, base.M_P)
+    if not all(ladders):
+        raise TuningError(
+            f"no SP-SDc-ga gains regulate at {target.at}: joint"
+            f" {next(i for i, r in enumerate(ladders) if not r) + 1}'s loop keeps no gain margin"
+            f" of {GAIN_MARGIN:g} down to {BANDWIDTHS[-1]:g} x its bandwidth: sample faster"
+        )
+    trials: list[Trial] = []
     first_refusal = ""
-    for f in BANDWIDTHS:
-        simulated_here = 0
-        for h in range(MAX_HALVINGS + 1):
-            g = replace(
-                gains,
-                K_P=tuple(k * f * f for k in gains.K_P),
-                K_D=tuple(k * f for k in gains.K_D),
-                epsilon=gains.epsilon / 2**h,
-            )
+    for rung in range(max(len(r) for r in ladders)):
+        picked = [r[min(rung, len(r) - 1)] for r in ladders]
+        joints = tuple(d for _, d in picked)
+        g = replace(
+            base,
+            K_P=tuple(d.K_P for d in joints),
+            K_D=tuple(d.K_D for d in joints),
+            A=tuple(d.A for d in joints),
+            B=tuple(d.A / 4.0 for d in joints),
+        )
+        eps_set, eps_why = epsilons(target, model, g, strict)
+        accepted = []
+        for eps in eps_set:
             try:
-                check(robot, g, period_s, q_d, timing)
+                rep = check(target.robot, replace(g, epsilon=eps), target.period_s, target.q_d,
+                            target.timing)  # fmt: skip
             except TuningError as exc:
                 if not str(exc).startswith("regulation:"):
                     raise
                 first_refusal = first_refusal or str(exc)
                 continue
-            if sim is None:
-                return g, f, h, None
-            assert q_d is not None
-            trial = simulate(robot, g, period_s, q_d, timing, sim)
-            if trial.settled and trial.peak_speed_deg_s < sim.max_speed_deg_s:
-                return g, f, h, trial
-            trials.append((f, h, trial))
-            simulated_here += 1
-            if len(trials) >= MAX_TRIALS or simulated_here == 2:
-                break  # one slower adaptation tried on a run that does not settle: next f
-        if len(trials) >= MAX_TRIALS:
+            rate = rep.regulation.rate_target if rep.regulation is not None else None
+            accepted.append((rate if rate is not None else -math.inf, eps))
+        for _, eps in sorted(accepted, reverse=True)[:2]:
+            cand = replace(g, epsilon=eps)
+            found = Found(cand, tuple(w for w, _ in picked), joints, eps_why, None)
+            if target.rig is None:
+                return found
+            trial = simulate(target, cand)
+            if trial.settled and not too_fast(target, trial):
+                return replace(found, trial=trial)
+            trials.append(trial)
+            budget[0] -= 0 if math.isinf(trial.final_deg) else 1
+        if len(trials) >= MAX_TRIALS or budget[0] <= 0:
             break
-    at = f"T_s = {period_s * 1e3:g} ms, {timing.text()}"
+    return _refused(target, trials, first_refusal or "none accepted")
+
+
+def too_fast(target: TuneTarget, trial: Trial) -> bool:
+    assert target.rig is not None
+    return trial.peak_speed_deg_s >= SPEED_USE * target.rig.max_speed_deg_s
+
+
+def _refused(target: TuneTarget, trials: list[Trial], first_refusal: str) -> Found:
     if not trials:
         raise TuningError(
-            f"hil tune: no SP-SDc-ga gains regulate at {at}, down to {BANDWIDTHS[-1]:g} x the"
-            f" bandwidth and eps / {2**MAX_HALVINGS} ({first_refusal}): sample faster"
+            f"no SP-SDc-ga gains regulate at {target.at}, down to"
+            f" {BANDWIDTHS[-1]:g} x the bandwidth and eps = {EPSILONS[-1]:g} ({first_refusal}):"
+            " sample faster"
         )
-    assert sim is not None
-    fast = [t for _, _, t in trials if t.peak_speed_deg_s >= sim.max_speed_deg_s]
-    best = min(trials, key=lambda c: c[2].final_deg + c[2].swing_deg)[2]
-    if fast and len(fast) == len(trials):
+    assert target.rig is not None
+    limit = target.rig.max_speed_deg_s
+    fast = [t for t in trials if too_fast(target, t)]
+    if len(fast) == len(trials):
+        slowest = min(fast, key=lambda t: t.peak_speed_deg_s)
         raise TooFast(
-            f"hil tune: at {at}, every candidate moves faster than safety.max_speed_deg_s ="
-            f" {sim.max_speed_deg_s:g} (at least {min(t.peak_speed_deg_s for t in fast):.0f}"
-            " deg/s)"
+            f"at {target.at}, every candidate moves faster than {SPEED_USE:g} x"
+            f" safety.max_speed_deg_s = {limit:g} (at least {slowest.peak_speed_deg_s:.0f}"
+            " deg/s)",
+            slowest.speeds,
         )
-    raise TuningError(
-        f"hil tune: at {at}, none settles within 1 deg in {TRIAL_S:g} s from the start"
+    best = min(trials, key=lambda t: t.final_deg + t.swing_deg)  # a probe's inf: not best
+    raise NotSettling(
+        f"at {target.at}, none settles within {TRIAL_BAND_DEG:g} deg in {TRIAL_S:g} s"
+        " from the start"
         f" (best: final {best.final_deg:.3g} deg, swing {best.swing_deg:.3g} deg over the last"
         " 2 s): sample faster or shorten the delay"
     )
+
+
+def _why(target: TuneTarget, model: RobotModel, found: Found) -> dict[str, str]:
+    """Per gain, the condition that bounded it (the proposal's comments)."""
+    at = f"T_s = {target.period_s * 1e3:g} ms, {target.timing.text()}"
+    _, h_src = inertia_ranges(model)
+    speed_note = ""
+    if found.shares and min(found.shares) < 1.0:
+        limit = target.rig.max_speed_deg_s if target.rig else 0.0
+        low = ", ".join(f"{s:.3g}" for s in found.shares)
+        speed_note = (
+            f"; lowered to ({low}) x that for the rig's max_speed_deg_s = {limit:g} and to"
+            " settle in the trial (the saturated torque accelerates the arm)"
+        )
+    trial_note = ""
+    if found.trial is not None:
+        tr = found.trial
+        trial_note = (
+            f"; simulated from the rig's start: within {TRIAL_BAND_DEG:g} deg in {TRIAL_S:g} s"
+            f" (final {tr.final_deg:.2g} deg), peak speed {tr.peak_speed_deg_s:.0f} deg/s"
+        )
+    bws = ", ".join(f"{w:.3g}" for w in found.bandwidths)
+    bw = (
+        f"bandwidths ({bws}) rad/s on each joint's largest inertia ({h_src}): from the larger"
+        f" of {BANDWIDTH:g} rad/s and a {P_LINEAR_DEG:g} deg linear zone of s_P, down by"
+        f" {BANDWIDTHS[1]:g}..{BANDWIDTHS[-1]:g} to the first whose joint loop keeps a gain"
+        f" margin of {GAIN_MARGIN:g} over its inertia range at {at}, and lower while the"
+        f" whole loop is refused or does not settle{trial_note}"
+    )
+    ratios = ", ".join(f"{d.ratio:g}" for d in found.designs)
+    damp = ", ".join(f"{d.damping:g}" for d in found.designs)
+    eps_why = found.eps_why
+    share = f"(5): M_P + M_D = {SHARE_5:g} (T - B^Ma_g), split evenly{speed_note}"
+    return {
+        "M_a": f"(3a): {M_A_FACTOR:g} x the theta bound ({target.robot.theta_bound_source}), at"
+        f" least {M_A_FLOOR:g} x its largest entry",
+        "M_P": share,
+        "M_D": share,
+        "K_P": bw,
+        "A": f"the filter's corner at ({ratios}) x the bandwidth: of {FILTER_RATIOS}, the"
+        f" fastest joint loop over its inertia range (T_s A at most {FILTER_USE:g} x Euler's"
+        f" edge {EDGE:g})",
+        "B": "A/4, the paper's ratio (section 5)",
+        "K_D": f"damping ratio ({damp}) of the P loop through the dirty derivative, K_D B/A ="
+        f" 2 zeta sqrt(K_P h): of {DAMPINGS}, the fastest joint loop over its inertia range",
+        "Gamma": "1 per parameter (theta in N m); epsilon sets the rate",
+        "epsilon": eps_why,
+    }

@@ -91,9 +91,82 @@ def test_tuned_for_a_delayed_rig_the_first_lockstep_run_through_can_settles(tmp_
 
 def test_tune_says_which_limit_stops_it(tmp_path, capsys):
     """At 10 ms behind a period of delay no proposal for the paper's arm settles within
-    10 s (measured: the best ends 12.8 deg off): refused in one line, nothing written."""
+    10 s: refused in one line naming the limit, nothing written."""
     code, out, _ = _tuned_rig(tmp_path, "sim_vcan.toml", ["--period", "0.01", "--delay", "1"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and not out.exists()
-    assert len(err.splitlines()) == 1 and "none settles within 1 deg" in err
+    assert len(err.splitlines()) == 1 and "none settles within 0.9 deg" in err
     assert "actuation delay 1" in err and "T_s = 10 ms" in err
+
+
+def _joint_decays(h, f, k_p, k_d, a, b, period_s, delay, seconds=20.0):
+    """An independent run of one joint loop, linear: ``h q̈ + f q̇ = u`` integrated in 50
+    steps a period (semi-implicit Euler), the controller as it runs (explicit Euler
+    filter), its torque ``delay`` periods late; from a 1e-3 rad error. Whether the error's
+    envelope shrinks (the last second's peak below a tenth of the first's)."""
+    q, dq, qc, sub = 1e-3, 0.0, 0.0, 50
+    queue = [0.0] * delay
+    peaks = []
+    steps = round(seconds / period_s)
+    for _ in range(steps):
+        vt = qc + b * q
+        u = -k_p * q - k_d * vt
+        qc -= period_s * a * vt
+        queue.append(u)
+        act = queue.pop(0)
+        for _ in range(sub):
+            dq += (act - f * dq) / h * (period_s / sub)
+            q += dq * (period_s / sub)
+        peaks.append(abs(q))
+    n1 = round(1.0 / period_s)
+    return max(peaks[-n1:]) < 0.1 * max(peaks[:n1])
+
+
+@pytest.mark.parametrize("period_s, delay, omega", [(0.0025, 1, 10), (0.01, 0, 10), (0.01, 1, 5)])
+def test_a_joint_loop_keeps_its_gain_margin_over_its_inertia_range(period_s, delay, omega):
+    """What ``joint_design`` promises, run independently of :mod:`hil.regulation`: at both
+    ends of the inertia range, the loop with its gains × and ÷ the margin still decays."""
+    from hil.regulation import Timing
+    from hil.tune import GAIN_MARGIN, joint_design
+
+    lo, hi, f = 0.02, 0.1, 0.05
+    d = joint_design(omega, (lo, hi), f, period_s, Timing.uniform(1, delay, 0))
+    assert d is not None
+    for h in (lo, hi):
+        for s in (GAIN_MARGIN * 0.98, 1.0, 1.0 / (GAIN_MARGIN * 0.98)):
+            assert _joint_decays(h, f, d.K_P * s, d.K_D * s, d.A, d.A / 4, period_s, delay)
+    # the margin is not vacuous: far enough beyond it, the lightest end is unstable
+    assert not _joint_decays(lo, f, d.K_P * 6, d.K_D * 6, d.A, d.A / 4, period_s, delay)
+
+
+def test_tune_reads_the_rig_timing_before_its_controller_file_exists(tmp_path, capsys):
+    """A run config whose controller file is what tune writes: its drive profile's timing
+    is read from the whole config (the default protocol on receipt: no delay), not assumed."""
+    code, out, _ = _tuned_rig(tmp_path, "demo.toml", ["--period", "0.005"])
+    assert code == 0, capsys.readouterr().err
+    assert "actuation delay 0" in out.read_text() and "torque on receipt" in out.read_text()
+
+
+def test_a_light_arm_on_mit_motors_tuned_checked_certified_settles_first_time(tmp_path, capsys):
+    """A 2-joint URDF arm of a few hundredths of the paper's inertia on two AK80-9 (MIT, a
+    period of delay, 1000 deg/s allowed): hil tune's proposal passes hil check, hil
+    certify's verdict on the rig (its [certify] starts, the MIT wire's steps, the delay)
+    is PASS, and its first lockstep run through the MIT twin settles within 1 deg in 10 s,
+    no fault, every measured step under the speed limit."""
+    from can_helpers import run_recorded
+
+    code, _, rig = _tuned_rig(tmp_path, "sim_mit_light.toml")
+    assert code == 0, capsys.readouterr().err
+    assert main(["check", str(rig)]) == 0
+    assert "actuation delay 1" in capsys.readouterr().out
+    cert = tmp_path / "cert"
+    code = main(["certify", str(rig), "--runs", "6", "--workers", "0", "--out", str(cert)])
+    printed = capsys.readouterr().out
+    assert code == 0 and "verdict: PASS" in printed, printed[-600:]
+    cfg = load_run_config(rig).with_overrides(run={"lockstep": True})
+    rep, rec = run_recorded(cfg)
+    assert not rep.faulted, rep.stats.fault
+    err = np.degrees(rec["q"] - np.asarray(cfg.q_d))
+    assert np.abs(err[-1]).max() < 1.0
+    speed = np.degrees(np.abs(np.diff(rec["q"], axis=0))).max() / cfg.run.period_s
+    assert speed < cfg.safety.max_speed_deg_s
