@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .batch import ArmBatch, BatchController, BatchL00, BatchResult, BatchSk97, Draws
+from .batch import ArmBatch, BatchController, BatchL00, BatchResult, BatchSk97, Draws, Motion
 from .saturation import LinTanh, Sat, Tanh
 
 SPSDC, L00K, SK97K = 0, 1, 2
@@ -214,12 +214,19 @@ def _law(kind, g, q1, q2, qc, phi, qd, qs, u, qcn, phin):
 
 @njit(cache=True, parallel=True)
 def _run(kind, g, qd, qs, Ts, kk, substeps, band, coul, stat, T, q0, dq0, qc0, phic0, enc, lsb,
-         delay, jitter, missed, steps, band_rad):  # fmt: skip
+         delay, jitter, missed, steps, band_rad, tail):  # fmt: skip
     B = q0.shape[1]
     min_m = np.full((2, B), np.inf)
     min_s = np.zeros((2, B), dtype=np.int64)
     last = np.full(B, -1, dtype=np.int64)
     ferr = np.zeros((2, B))
+    # hil.batch.Motion, sample by sample as its _MotionTracker does: peak |Δq|/T_s, the
+    # range of q, peak |u|; over the last ``tail`` steps the range and the reversals
+    speed, upk = np.zeros((2, B)), np.zeros((2, B))
+    lo, hi = np.full((2, B), np.inf), np.full((2, B), -np.inf)
+    tlo, thi = np.full((2, B), np.inf), np.full((2, B), -np.inf)
+    rev = np.zeros((2, B), dtype=np.int64)
+    tail_from = steps - tail
     for b in prange(B):
         k = kk[:, b]
         fon = band[b] > 0.0
@@ -233,6 +240,8 @@ def _run(kind, g, qd, qs, Ts, kk, substeps, band, coul, stat, T, q0, dq0, qc0, p
         u = np.zeros(2)
         step = 2.0 * math.pi / enc[b] if enc[b] > 0 else 0.0
         m1 = m2 = 0.0
+        p1 = p2 = 0.0  # the previous sample's measured q
+        s1 = s2 = 0.0  # the sign of the last motion in the tail
         for n in range(steps):
             late = jitter[n, b] if jitter.shape[0] else 0.0
             if late > 0.0:
@@ -243,6 +252,27 @@ def _run(kind, g, qd, qs, Ts, kk, substeps, band, coul, stat, T, q0, dq0, qc0, p
             if not (missed.shape[0] and missed[n, b]):
                 qc[0], qc[1], phi[0], phi[1] = qcn[0], qcn[1], phin[0], phin[1]
                 _law(kind, g, m1, m2, qc, phi, qd, qs, u, qcn, phin)
+            if tail > 0:
+                if n:
+                    speed[0, b] = max(speed[0, b], abs(m1 - p1) / Ts)
+                    speed[1, b] = max(speed[1, b], abs(m2 - p2) / Ts)
+                lo[0, b], hi[0, b] = min(lo[0, b], m1), max(hi[0, b], m1)
+                lo[1, b], hi[1, b] = min(lo[1, b], m2), max(hi[1, b], m2)
+                upk[0, b], upk[1, b] = max(upk[0, b], abs(u[0])), max(upk[1, b], abs(u[1]))
+                if n >= tail_from:
+                    tlo[0, b], thi[0, b] = min(tlo[0, b], m1), max(thi[0, b], m1)
+                    tlo[1, b], thi[1, b] = min(tlo[1, b], m2), max(thi[1, b], m2)
+                    if n > tail_from:
+                        r1, r2 = np.sign(m1 - p1), np.sign(m2 - p2)
+                        if r1 != 0.0:
+                            if s1 != 0.0 and r1 != s1:
+                                rev[0, b] += 1
+                            s1 = r1
+                        if r2 != 0.0:
+                            if s2 != 0.0 and r2 != s2:
+                                rev[1, b] += 1
+                            s2 = r2
+                p1, p2 = m1, m2
             a1, a2 = u[0], u[1]
             if lsb[b] > 0.0:
                 a1, a2 = math.trunc(a1 / lsb[b]) * lsb[b], math.trunc(a2 / lsb[b]) * lsb[b]
@@ -259,7 +289,7 @@ def _run(kind, g, qd, qs, Ts, kk, substeps, band, coul, stat, T, q0, dq0, qc0, p
                 last[b] = n
             x = _advance(k, x, t1, t2, Ts - late, substeps, fon, fr)
         ferr[0, b], ferr[1, b] = m1 - qd[0], m2 - qd[1]
-    return min_m, min_s, last, ferr
+    return min_m, min_s, last, ferr, (speed, lo, hi, upk, thi - tlo, rev)
 
 
 def _sat_code(s: object) -> tuple[float, float, float]:
@@ -291,13 +321,14 @@ def _gains(bc: BatchController) -> tuple[int, np.ndarray]:
 
 
 def closed_loop(
-    ctrl: BatchController, arm: ArmBatch, draws: Draws, steps: int, band_rad: float
+    ctrl: BatchController, arm: ArmBatch, draws: Draws, steps: int, band_rad: float, tail: int = 0
 ) -> BatchResult:
-    """:func:`hil.batch.closed_loop` without recording, compiled."""
+    """:func:`hil.batch.closed_loop` without recording, compiled; ``tail`` > 0: the
+    :class:`hil.batch.Motion` figures too, as the numpy engine's."""
     kind, g = _gains(ctrl)
     B = ctrl.size
     none_f = np.zeros((0, B))
-    min_m, min_s, last, ferr = _run(
+    min_m, min_s, last, ferr, mo = _run(
         kind,
         g,
         np.asarray(ctrl.q_d, dtype=float),
@@ -320,6 +351,9 @@ def closed_loop(
         np.zeros((0, B), dtype=np.bool_) if draws.missed is None else draws.missed,
         steps,
         band_rad,
+        tail,
     )
     finite = np.all(np.isfinite(min_m), axis=0) & np.all(np.isfinite(ferr), axis=0)
-    return BatchResult(min_m, min_s, last, ferr, finite)
+    speed, lo, hi, upk, swing, rev = mo
+    motion = Motion(speed, lo, hi, upk, swing, rev, tail) if tail else None
+    return BatchResult(min_m, min_s, last, ferr, finite, motion=motion)

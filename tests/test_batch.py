@@ -126,11 +126,17 @@ def test_the_compiled_loop_equals_the_numpy_one(draws, name):
     def fresh():
         return batch.batch_controller(make_controller(model, gains, exp.period_s, exp.q_d), B)
 
-    ref = batch.closed_loop(fresh(), arm, d, STEPS, math.radians(1.0))
-    got = batch_numba.closed_loop(fresh(), arm, d, STEPS, math.radians(1.0))
+    tail = STEPS // 3
+    ref = batch.closed_loop(fresh(), arm, d, STEPS, math.radians(1.0), tail=tail)
+    got = batch_numba.closed_loop(fresh(), arm, d, STEPS, math.radians(1.0), tail=tail)
     assert np.max(np.abs(got.min_margin - ref.min_margin)) < 1e-9
     assert np.max(np.abs(got.final_error - ref.final_error)) < 1e-9
     assert np.array_equal(got.last_outside, ref.last_outside)
+    # and the motion hil certify judges (limit cycles, the rig's safety), as numpy's
+    assert got.motion is not None and ref.motion is not None
+    for key in ("peak_speed", "q_lo", "q_hi", "u_peak", "tail_swing"):
+        assert np.max(np.abs(getattr(got.motion, key) - getattr(ref.motion, key))) < 1e-9, key
+    assert np.array_equal(got.motion.tail_reversals, ref.motion.tail_reversals)
 
 
 def test_each_sample_s_own_gains_equal_the_scalar_loop_with_them(draws):

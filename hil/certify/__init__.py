@@ -166,8 +166,6 @@ def lines(report: dict[str, Any]) -> list[str]:
             out.append(
                 f"  rig safety: runs that would trip it: {trips}; margin to tau_max ({tm}) N m"
             )
-        if "motion" in r:
-            out.append(f"  limit cycles and rig safety: {r['motion']}")
         verdict = "PASS" if r["verdict"] == "pass" else "FAIL: " + "; ".join(r["failures"])
         out.append(f"  verdict: {verdict}")
     return out

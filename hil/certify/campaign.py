@@ -58,7 +58,7 @@ class ChunkResult:
     final_error: np.ndarray  # 2×b
     finite: np.ndarray  # b
     theta: np.ndarray  # 2×b, the drawn arm's true θ
-    motion: batch.Motion | None = None  # None: the compiled engine, which keeps none
+    motion: batch.Motion | None = None
 
     @staticmethod
     def concat(parts: Sequence[ChunkResult]) -> ChunkResult:
@@ -115,7 +115,7 @@ def simulate(job: Job, draws: Sequence[Draw], record: bool = False) -> batch.Bat
     if not record and compiled():
         from .. import batch_numba
 
-        return batch_numba.closed_loop(bc, arm, inputs, steps, band)
+        return batch_numba.closed_loop(bc, arm, inputs, steps, band, tail_steps(job))
     return batch.closed_loop(bc, arm, inputs, steps, band, record, tail_steps(job))
 
 

@@ -74,50 +74,44 @@ def judged(job: Job, res: ChunkResult, settled: np.ndarray) -> dict[str, Any]:
     failures = []
     out: dict[str, Any] = {}
     mo = res.motion
-    if mo is None:
-        out["motion"] = "not recorded (the compiled engine): HIL_CERTIFY_ENGINE=numpy does"
-    else:
-        tail_s = mo.tail * exp.period_s
-        swing = np.degrees(mo.tail_swing)
-        cycling = ~settled & res.finite & np.any(swing > SWING_DEG, axis=0)
-        runs = np.flatnonzero(cycling)
-        out["limit_cycles"] = int(runs.size)
-        out["limit_cycle_runs"] = [
-            {
-                "run": int(r),
-                "amplitude_deg": [float(v) / 2 for v in swing[:, r]],
-                "frequency_hz": [float(v) / (2 * tail_s) for v in mo.tail_reversals[:, r]],
-            }
-            for r in runs[:20]
+    assert mo is not None  # every engine keeps it (campaign.tail_steps)
+    tail_s = mo.tail * exp.period_s
+    swing = np.degrees(mo.tail_swing)
+    cycling = ~settled & res.finite & np.any(swing > SWING_DEG, axis=0)
+    runs = np.flatnonzero(cycling)
+    out["limit_cycles"] = int(runs.size)
+    out["limit_cycle_runs"] = [
+        {
+            "run": int(r),
+            "amplitude_deg": [float(v) / 2 for v in swing[:, r]],
+            "frequency_hz": [float(v) / (2 * tail_s) for v in mo.tail_reversals[:, r]],
+        }
+        for r in runs[:20]
+    ]
+    if runs.size:
+        failures.append(f"{runs.size} runs end in a limit cycle")
+    lim = exp.limits
+    if lim is not None:
+        speed = np.degrees(mo.peak_speed)
+        lo = np.array([v[0] for v in lim.soft_limits_deg])[:, None]
+        hi = np.array([v[1] for v in lim.soft_limits_deg])[:, None]
+        tau_max = np.asarray(lim.tau_max)[:, None]
+        trips = {
+            "speed": np.any(speed > lim.max_speed_deg_s, axis=0),
+            "soft_limits": np.any((np.degrees(mo.q_lo) < lo) | (np.degrees(mo.q_hi) > hi), axis=0),
+            "tau_max": np.any(mo.u_peak > tau_max, axis=0),
+        }
+        out["safety_trips"] = {k: int(np.count_nonzero(v)) for k, v in trips.items()}
+        out["peak_speed_deg_s"] = [float(v) for v in speed.max(axis=1)]
+        out["q_range_deg"] = [
+            [float(a), float(b)]
+            for a, b in zip(np.degrees(mo.q_lo.min(axis=1)), np.degrees(mo.q_hi.max(axis=1)))
         ]
-        if runs.size:
-            failures.append(f"{runs.size} runs end in a limit cycle")
-        lim = exp.limits
-        if lim is not None:
-            speed = np.degrees(mo.peak_speed)
-            lo = np.array([v[0] for v in lim.soft_limits_deg])[:, None]
-            hi = np.array([v[1] for v in lim.soft_limits_deg])[:, None]
-            tau_max = np.asarray(lim.tau_max)[:, None]
-            trips = {
-                "speed": np.any(speed > lim.max_speed_deg_s, axis=0),
-                "soft_limits": np.any(
-                    (np.degrees(mo.q_lo) < lo) | (np.degrees(mo.q_hi) > hi), axis=0
-                ),
-                "tau_max": np.any(mo.u_peak > tau_max, axis=0),
-            }
-            out["safety_trips"] = {k: int(np.count_nonzero(v)) for k, v in trips.items()}
-            out["peak_speed_deg_s"] = [float(v) for v in speed.max(axis=1)]
-            out["q_range_deg"] = [
-                [float(a), float(b)]
-                for a, b in zip(np.degrees(mo.q_lo.min(axis=1)), np.degrees(mo.q_hi.max(axis=1)))
-            ]
-            out["max_speed_deg_s"] = lim.max_speed_deg_s
-            out["worst_margin_tau_max_Nm"] = [
-                float(v) for v in (tau_max[:, 0] - mo.u_peak.max(axis=1))
-            ]
-            for k, v in out["safety_trips"].items():
-                if v:
-                    failures.append(f"{v} runs would trip the rig's safety ({k})")
+        out["max_speed_deg_s"] = lim.max_speed_deg_s
+        out["worst_margin_tau_max_Nm"] = [float(v) for v in (tau_max[:, 0] - mo.u_peak.max(axis=1))]
+        for k, v in out["safety_trips"].items():
+            if v:
+                failures.append(f"{v} runs would trip the rig's safety ({k})")
     non_converged = int(np.count_nonzero(~settled))
     if non_converged:
         failures.insert(0, f"{non_converged} runs did not converge")
