@@ -2,11 +2,13 @@
 
 Real-time mode integrates the plant over wall-clock time with the torque held
 from each set-point's arrival. Lockstep mode advances the plant by exactly the
-SYNC counter's increment times the period on each SYNC, so a whole CAN-stack
-run is deterministic and as fast as the CPU allows; a counter that goes back or
-jumps beyond :data:`MAX_LOCKSTEP_PERIODS` (a restarted host, another master) is a
-new time base, not time to integrate. A wall-clock silence timeout still trips
-the drives' watchdogs when the host vanishes.
+period on each SYNC that advances the counter, so a whole CAN-stack run is
+deterministic and as fast as the CPU allows. A real drive cannot jump time, nor does
+its twin: a counter more than one ahead (SYNCs lost, an old one replayed before the
+next) still integrates one period; one that goes back or jumps beyond
+:data:`MAX_LOCKSTEP_PERIODS` (a restarted host, another master) is a new time base,
+not time to integrate; each is counted (``time_jumps``). A wall-clock silence timeout
+still trips the drives' watchdogs when the host vanishes.
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ from .drive import COMMAND_EVENTS, Drive, Event, Setpoint
 from .plant import Plant
 
 #: A lockstep host advances its counter by one per cycle; a jump back, or ahead by more
-#: than this many periods, is not its cadence and is not integrated.
+#: than this many periods, is not its cadence and is not integrated (a smaller jump ahead:
+#: one period, as every SYNC of the host's).
 MAX_LOCKSTEP_PERIODS = 100
 
 if TYPE_CHECKING:
@@ -51,7 +54,7 @@ class NodeCounters:
     rejected_setpoints: int = 0
     duplicate_setpoints: int = 0  # copies of a set-point already applied: ignored
     conflicting_setpoints: int = 0  # a different second set-point for a cycle: drive FAULT
-    time_jumps: int = 0  # lockstep: SYNC counters not integrated (back, or far ahead)
+    time_jumps: int = 0  # lockstep: SYNC counters not one ahead (one period at most)
     send_errors: int = 0
 
 
@@ -175,10 +178,10 @@ class SimNode(BusNode):
         if self.mode is TimeMode.LOCKSTEP:
             if self._last_cycle is not None:
                 periods = (cycle - self._last_cycle) & 0xFFFFFFFF
-                if periods > MAX_LOCKSTEP_PERIODS:
+                if periods > 1:
                     self.counters.time_jumps += 1
-                elif periods:
-                    self._advance_lockstep(periods, cycle)
+                if periods and periods <= MAX_LOCKSTEP_PERIODS:
+                    self._advance_lockstep(cycle)
             else:
                 self._first_cycle = cycle
                 if self.late is not None:
@@ -213,16 +216,17 @@ class SimNode(BusNode):
                 counts = altered
             send(arb, encode(counts, c16, d.state, flags), slot=i)
 
-    def _advance_lockstep(self, periods: int, cycle: int) -> None:
+    def _advance_lockstep(self, cycle: int) -> None:
+        """One period, whatever the counter says: a drive's time runs at one speed."""
         Ts = self.period_s
-        if self.late is None or periods != 1:
-            self.plant.advance(periods * Ts, periods * self.plant.substeps)
+        if self.late is None:
+            self.plant.advance(Ts)
         else:  # the rest of the last period, then this sample's lateness (each its substeps)
             self.plant.advance(Ts - self._late_prev)
             self._late_prev = self.late((cycle - self._first_cycle) & 0xFFFFFFFF)
             if self._late_prev > 0.0:
                 self.plant.advance(self._late_prev)
-        self._sim_time += periods * Ts
+        self._sim_time += Ts
 
     def _on_torque(self, node: int, data: bytes | bytearray) -> None:
         raw, cycle16 = self.codec.decode_torque_fast(data)

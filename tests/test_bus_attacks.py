@@ -378,6 +378,35 @@ def test_a_backwards_or_far_sync_does_not_integrate_the_lockstep_plant():
         bus.shutdown()
 
 
+def test_a_replayed_old_sync_then_the_next_integrates_one_period():
+    """A real drive cannot jump time, nor may its twin: an old SYNC replayed (counter 62
+    after 101), then the host's next (102), is one period of the host's, not the 40 from
+    62; a lost SYNC (103) leaves one period too. Each counter not one ahead is counted."""
+    cfg = demo_config()
+    plant = Arm2DofPlant(cfg.robot.plant, cfg.robot.torque_bounds)
+    plant.reset([0.5, 0.2])
+    bus = can.Bus(interface="virtual", channel=f"attack-{next(_CH)}")
+    Ts = 0.0025
+    node = SimNode(bus, CODEC, plant, NodeTiming(Ts, TimeMode.LOCKSTEP, watchdog_s=0.02))
+    try:
+        node.boot()
+
+        def sync(c):
+            node.handle(can.Message(arbitration_id=CODEC.cfg.sync_id, data=CODEC.encode_sync(c),
+                                    is_extended_id=False))  # fmt: skip
+
+        sync(100)
+        sync(101)
+        sync(62)  # replayed: behind, a new time base, nothing integrated
+        sync(102)  # the host's next: one period
+        assert plant.time == pytest.approx(2 * Ts)
+        sync(104)  # 103 lost: still one period
+        assert plant.time == pytest.approx(3 * Ts)
+        assert node.counters.time_jumps == 3
+    finally:
+        bus.shutdown()
+
+
 # --------------------------------------------------------------------------- CiA 402
 
 
