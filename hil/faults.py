@@ -69,7 +69,9 @@ class FaultConfig:
     Frame faults act on the frames the wrapped ``side`` sends ("host": SYNC, TORQUE,
     COMMAND, LIMIT; "sim": STATE, HEARTBEAT, EMCY, LIMIT_ACK) whose kind is in ``frames``,
     with the rates per such frame inside cycles ``[from_cycle, until_cycle]`` (-1: to the
-    end). Every ``*_at_cycle`` trigger is -1 (off) or a cycle >= 1.
+    end). Every ``*_at_cycle`` trigger is -1 (off) or a cycle >= 1. On a drive profile
+    other than the default protocol's the frames have no kinds here: ``frames = ["all"]``,
+    each frame of that side, in the loop's cycle; the rest is the default protocol's.
     """
 
     seed: int = 0
@@ -292,6 +294,8 @@ def _copy(msg: can.Message) -> can.Message:
         is_extended_id=msg.is_extended_id,
         is_remote_frame=msg.is_remote_frame,
         is_error_frame=msg.is_error_frame,
+        is_fd=msg.is_fd,  # moteus' CAN-FD frames stay CAN-FD
+        bitrate_switch=msg.bitrate_switch,
         dlc=len(msg.data),
         data=bytes(msg.data),
         check=False,
@@ -304,8 +308,9 @@ class FaultyBus(can.BusABC):
     ``side`` names the wrapped side ("host" or "sim") in events and seeds its own RNG
     (``random.Random(f"{seed}/{side}")``), so a run is reproducible. ``codec`` (the default
     protocol) tells frame kinds apart and lets the bus follow the cycle from the SYNC
-    frames it sends or receives; without it every frame is "foreign" and the cycle
-    stays -1 (rates then apply from the first frame, cycle triggers never fire).
+    frames it sends or receives; without it every frame is "foreign" and the cycle is
+    ``cycle_of()`` (the loop's, for a profile without SYNC), or stays -1 (rates then apply
+    from the first frame, cycle triggers never fire).
 
     A receiver that installs ``handler`` (the inline lockstep drives on ``hil_inproc``)
     gets it installed on the wrapped bus, behind the cycle tracking and the injected
@@ -321,8 +326,10 @@ class FaultyBus(can.BusABC):
         period_s: float = 0.0,
         side: str = "host",
         on_event: InjectEvent | None = None,
+        cycle_of: Callable[[], int] | None = None,
     ) -> None:
         self.inner = bus
+        self._cycle_of = None if codec is not None else cycle_of
         self.cfg = cfg
         self.codec = codec
         self.side = side
@@ -380,7 +387,13 @@ class FaultyBus(can.BusABC):
         return c >= cfg.from_cycle and (cfg.until_cycle == -1 or c <= cfg.until_cycle)
 
     def _observe(self, msg: can.Message) -> None:
-        """Follow the cycle from SYNC frames; fire the cycle triggers."""
+        """Follow the cycle from SYNC frames (or ``cycle_of``); fire the cycle triggers."""
+        if self._cycle_of is not None:
+            c = self._cycle_of()
+            if c != self.cycle:
+                self.cycle = c
+                self._on_cycle(c)
+            return
         if (
             msg.arbitration_id == self._sync_id
             and not msg.is_error_frame
@@ -692,6 +705,8 @@ class FaultInjector:
         self._pending: list[tuple[int, str, str]] = []
         single_hil = len(cfg.groups) == 1 and cfg.groups[0].profile == "hil"
         self._codec = Codec(cfg.protocol) if f.active and single_hil else None
+        #: Frame faults on a profile without SYNC follow the loop's cycle (FaultyIO).
+        self._loop_cycle = f.frame_faults and not single_hil
         self._fired: set[str] = set()
         self._telemetry: Any = None
         self.slot = 0  # the cycle the loop is in (FaultyIO sets it, FaultyController reads it)
@@ -704,12 +719,12 @@ class FaultInjector:
                 f"{where}: fault injection is for the simulated rig only (hil demo); "
                 "remove [faults] to run against drives"
             )
+        if len(cfg.groups) != 1:
+            raise ConfigError(f"{where}: fault injection needs one drive group (run.profile)")
         if not single_hil:
-            raise ConfigError(f"{where}: fault injection needs run.profile = 'hil' (alone)")
-        if f.drive_joint > len(cfg.protocol.node_ids):
-            raise ConfigError(
-                f"{where}.drive_joint: the rig has {len(cfg.protocol.node_ids)} joints"
-            )
+            _refuse_beyond_frames(f, where, cfg.groups[0].profile)
+        if f.drive_joint > cfg.robot.n:
+            raise ConfigError(f"{where}.drive_joint: the rig has {cfg.robot.n} joints")
         host = f.frame_faults and f.side in ("host", "both")
         if cfg.run.inline_sim and host and (f.delay_s or f.babble_at_cycle != -1):
             raise ConfigError(
@@ -723,10 +738,11 @@ class FaultInjector:
             )
         if f.log_full_at_cycle != -1 and not cfg.log.enabled:
             raise ConfigError(f"{where}.log_full_at_cycle needs a log (log.enabled = true)")
-        n = len(cfg.protocol.node_ids)
+        n = cfg.robot.n
         if f.foreign_torque_nm and len(f.foreign_torque_nm) != n:
             raise ConfigError(f"{where}.foreign_torque_nm needs {n} entries, one per joint")
-        self._attacks = attacks_of(f, cfg.protocol.node_ids, cfg.robot.torque_bounds)
+        if single_hil:
+            self._attacks = attacks_of(f, cfg.protocol.node_ids, cfg.robot.torque_bounds)
 
     # ------------------------------------------------------------------ events
     def _announce(self, cycle: int, code: str, text: str) -> None:
@@ -747,7 +763,8 @@ class FaultInjector:
         f = self.cfg
         if not f.frame_faults or f.side not in (side, "both"):
             return bus
-        fb = FaultyBus(bus, f, self._codec, self.period_s, side, self._announce)
+        cycle_of = (lambda: self.slot) if self._loop_cycle else None
+        fb = FaultyBus(bus, f, self._codec, self.period_s, side, self._announce, cycle_of)
         self.buses.append(fb)
         return fb
 
@@ -790,8 +807,9 @@ class FaultInjector:
         self._telemetry = telemetry
 
     def wrap_io(self, io: JointIO) -> JointIO:
-        """The loop's faults that start with a cycle (a stalled telemetry, a full disk)."""
-        if not self.cfg.loop_faults:
+        """The loop's faults that start with a cycle (a stalled telemetry, a full disk);
+        the cycle that frame faults without SYNC follow."""
+        if not (self.cfg.loop_faults or self._loop_cycle):
             return io
         return typing.cast("JointIO", FaultyIO(io, self))
 
@@ -838,6 +856,22 @@ class FaultInjector:
 
     def summary(self) -> list[str]:
         return [f"{b.side} bus: {b.counters.summary()}" for b in self.buses]
+
+
+def _refuse_beyond_frames(f: FaultConfig, where: str, profile: str) -> None:
+    """On a profile other than the default protocol's, the frame faults act on every frame
+    (no kinds to tell apart), by the loop's cycle; the rest need the default protocol."""
+    need = "needs the default protocol's frames (run.profile = 'hil')"
+    if f.rogue_faults:
+        raise ConfigError(f"{where}: the second node on the bus (impersonate, foreign_*, rtr, "
+                          f"conflict) {need}")  # fmt: skip
+    if f.frame_faults and tuple(f.frames) != ("all",):
+        raise ConfigError(
+            f"{where}.frames: the {profile} profile's frames have no kinds here: "
+            "frames = ['all'] (the frame faults then act on every frame of that side)"
+        )
+    if f.corrupt_rate and f.corrupt != "length":
+        raise ConfigError(f"{where}.corrupt = {f.corrupt!r} acts on STATE frames: it {need}")
 
 
 def _resume(pid: int) -> None:

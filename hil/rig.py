@@ -489,7 +489,8 @@ def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
     if c is not None:
         lines.append(
             f"frames rx {c.rx_frames}: foreign {c.foreign_frames}, bad {c.bad_frames}, "
-            f"stale {c.stale_frames}, error {c.error_frames}; send errors {c.send_errors}"
+            f"stale {c.stale_frames}, duplicate {c.duplicate_frames}, error {c.error_frames}; "
+            f"send errors {c.send_errors}"
         )
         lines.append(
             f"others on the bus: another master's frames {c.master_frames}, conflicting "

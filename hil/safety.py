@@ -38,6 +38,7 @@ class FaultReason(enum.IntEnum):
     FOREIGN_MASTER = 12  # a SYNC, set-point or command this host did not send, or an RTR
     SETPOINT_MISMATCH = 13  # a drive reports applying other than this host's last set-point
     OVER_TEMPERATURE = 14  # a drive reports a temperature above safety.max_temperature_c
+    DUPLICATE_FEEDBACK = 15  # a drive's replies arrive twice, request after request
 
 
 class FaultReaction(enum.Enum):

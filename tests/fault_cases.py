@@ -3,11 +3,11 @@
 Shared by ``tests/test_fault_matrix.py`` (asserts) and ``bench/fault_matrix.py``
 (prints the table of docs/faults.md). A case is a ``[faults]`` table plus the designed
 outcome: the fault reason latched (or none) and within how many cycles of the
-injection's onset. Each run is the whole stack of ``hil demo``: loop, default protocol,
-simulated drives, telemetry process with an MCAP log and Zenoh on loopback. A wire tap
-decodes every torque frame; a Zenoh session of our own (one per matrix, listening on a
-free loopback port that the runs' recorders connect to) queries ``hil/<rig>/status``
-while the run goes on.
+injection's onset. Each run is the whole stack of ``hil demo``: loop, default protocol
+(or the case's drive profile), simulated drives, telemetry process with an MCAP log and
+Zenoh on loopback. A wire tap decodes every torque frame with its protocol's codec; a
+Zenoh session of our own (one per matrix, listening on a free loopback port that the
+runs' recorders connect to) queries ``hil/<rig>/status`` while the run goes on.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import can
-from can_helpers import DROPPY, demo_config
+from can_helpers import DROPPY, rig_config
 
 from hil.faults import FaultyBus
 from hil.inproc import InProcBus
@@ -68,9 +68,15 @@ class Case:
     bug: str = ""  # designed behaviour not met by the current code (xfail, strict)
     drive_code: str = ""  # a simulated drive must end latched with this FaultCode (name)
     duration_s: float = 1.5
+    config: str = "config/demo.toml"  # the rig: the demo, or one of its drive profiles'
 
 
 S, H = {"side": "sim", "frames": ["state"]}, {"side": "host", "frames": ["torque"]}
+#: Every reply of the drives sent twice from cycle 200 on (a CAN bridge looping frames, a
+#: second interface on the wire): on a profile without sequence numbers, ``frames`` is all.
+COPY = {"side": "sim", "frames": ["all"], "duplicate_rate": 1.0, "from_cycle": 200}
+#: The profiles whose replies carry no cycle: MIT, ODrive, moteus, Robstride.
+POLLED = ("mit", "odrive", "moteus", "robstride")
 #: Bus attacks run with tau_max below the actuators' T = 150/15 N m: the drives must keep to it.
 LOW = {"safety": {"tau_max": [60.0, 8.0]}}
 
@@ -168,6 +174,13 @@ CASES: list[Case] = [
     Case("conflicting-setpoints", {"conflict_at_cycle": 200, "drive_joint": 2},
          FaultReason.FOREIGN_MASTER, within=2, also=(FaultReason.DRIVE_FAULT,), overrides=LOW,
          drive_code="SETPOINT_CONFLICT"),
+    # ---- every reply sent twice, on the profiles whose replies carry no cycle: copies of
+    # 3 requests in a row (DUPLICATE_LIMIT), the last read before the 4th, latched in the
+    # 5th cycle; one cycle's copies: counted only
+    *(Case(f"copy-replies-{p}", COPY, FaultReason.DUPLICATE_FEEDBACK, within=5,
+           config=f"config/sim_{p}.toml") for p in POLLED),
+    *(Case(f"copy-1-cycle-{p}", {**COPY, "until_cycle": 200}, None,
+           anomaly="io.duplicate_frames", config=f"config/sim_{p}.toml") for p in POLLED),
 ]  # fmt: skip
 
 
@@ -329,7 +342,7 @@ def case_config(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> R
             ov.setdefault(k, {}).update(v)
     for k, v in case.overrides.items():
         ov.setdefault(k, {}).update(v)
-    cfg = demo_config(**ov)
+    cfg = rig_config(case.config, **ov)
     faults = {k: tuple(v) if isinstance(v, list) else v for k, v in case.faults.items()}
     return cfg.with_overrides(faults=faults)
 
@@ -341,7 +354,8 @@ def _counters(loop: Any, node: Any) -> dict[str, int]:
         out |= {"stats.stale_cycles": s.stale_cycles, "stats.missed": s.missed}
         c = loop.io.counters
         for k in ("stale_frames", "foreign_frames", "bad_frames", "error_frames", "send_errors",
-                  "master_frames", "conflicting_frames", "unacked_setpoints"):  # fmt: skip
+                  "master_frames", "conflicting_frames", "unacked_setpoints",
+                  "duplicate_frames"):  # fmt: skip
             out[f"io.{k}"] = getattr(c, k)
         if isinstance(loop.io.bus, FaultyBus):
             out |= {f"host.{k}": v for k, v in vars(loop.io.bus.counters).items()}
@@ -384,7 +398,7 @@ def _run_once(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> Out
     def sim_hook(node: Any) -> None:
         box["node"] = node
         tap.open_like(node.bus, cfg.bus.channel)
-        watch_arm(node.plant, arm)
+        watch_arm(getattr(node.plant, "plant", node.plant), arm)  # the arm behind a JointView
 
     def on_loop(loop: Any) -> None:
         box["loop"] = loop
@@ -430,34 +444,25 @@ def _run_once(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> Out
         ran = [c for c in executed if c <= s.fault_cycle]
         detect = len(ran) if ran and ran[-1] == s.fault_cycle else s.fault_cycle - onset + 1
     # the wire
-    codec = Codec(cfg.protocol)
-    bounds = dict(zip(cfg.protocol.node_ids, cfg.safety.tau_max))
-    ids = {codec.torque_id(n): n for n in cfg.protocol.node_ids}
-    max_tau = dict.fromkeys(cfg.protocol.node_ids, 0.0)
     rogue = report.faults.rogue if report.faults is not None else None
     theirs = Counter((a, d) for a, d, _ in rogue.sent) if rogue is not None else Counter()
-    over = n_torque = malformed = nonzero_after = nonzero_fault = 0
-    react_from = None  # the stale_limit-th cycle the loop ran from the onset
-    if case.feedback_loss and onset is not None:
-        k = cfg.safety.stale_limit - 1
-        react_from = executed[k] if len(executed) > k else onset + k
+    frames = []
     for m in tap.frames:
-        node = ids.get(m.arbitration_id)
-        if node is None or m.is_error_frame:
-            continue
         key = (m.arbitration_id, bytes(m.data))
         if theirs[key]:  # the rogue's, not the host's
             theirs[key] -= 1
             continue
-        try:
-            raw, c16 = codec.decode_torque_fast(m.data)
-        except Exception:
-            malformed += 1
-            continue
-        n_torque += 1
-        tau = codec.raw_to_torque(raw)
-        max_tau[node] = max(max_tau[node], abs(tau))
-        if not (math.isfinite(tau) and abs(tau) <= bounds[node] + codec.cfg.torque_lsb / 2):
+        frames.append(m)
+    torques, malformed, tol = wire_torques(cfg, frames)
+    max_tau = [0.0] * cfg.robot.n
+    over = nonzero_after = nonzero_fault = 0
+    react_from = None  # the stale_limit-th cycle the loop ran from the onset
+    if case.feedback_loss and onset is not None:
+        k = cfg.safety.stale_limit - 1
+        react_from = executed[k] if len(executed) > k else onset + k
+    for j, c16, tau in torques:
+        max_tau[j] = max(max_tau[j], abs(tau))
+        if not (math.isfinite(tau) and abs(tau) <= cfg.safety.tau_max[j] + tol):
             over += 1
         if react_from is not None and c16 >= react_from and tau != 0.0:
             nonzero_after += 1
@@ -470,9 +475,9 @@ def _run_once(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> Out
         stdout=out.getvalue(),
         onset=onset,
         detect=detect,
-        max_tau=[max_tau[n] for n in cfg.protocol.node_ids],
+        max_tau=max_tau,
         over_bound=over,
-        torque_frames=n_torque,
+        torque_frames=len(torques),
         malformed_torque=malformed,
         nonzero_after_reaction=nonzero_after,
         nonzero_after_fault=nonzero_fault,
@@ -483,13 +488,136 @@ def _run_once(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> Out
         counters=_counters(loop, box.get("node")),
         max_applied=arm.get("tau", []),
         arm_deg=list(zip(arm.get("lo", []), arm.get("hi", []))),
-        drive_codes=[d.fault.name for d in box["node"].drives] if "node" in box else [],
+        drive_codes=_drive_codes(box.get("node")),
         tau_max=cfg.safety.tau_max,
         soft_limits=cfg.safety.soft_limits_deg,
         period_s=cfg.run.period_s,
     )
     o._events = events
     return o
+
+
+def _drive_codes(node: Any) -> list[str]:
+    """Each simulated drive's latched fault code where its twin keeps one (by name)."""
+    drives = getattr(node, "drives", ())
+    return [getattr(d.fault, "name", str(d.fault)) for d in drives if hasattr(d, "fault")]
+
+
+def wire_torques(
+    cfg: RunConfig, frames: list[can.Message]
+) -> tuple[list[tuple[int, int, float]], int, float]:
+    """``(joint, cycle, joint torque N m)`` of every torque frame of the host's among
+    ``frames``, decoded by the protocol's own codec and turned to joint space through the
+    transmission; how many did not decode; the tolerance of the wire's rounding. The
+    default protocol's frames carry their cycle; on the others a drive's k-th torque frame
+    is cycle k's (one per cycle from cycle 0, start-up's mode frames not counted)."""
+    profile = cfg.groups[0].profile
+    if profile == "hil":
+        codec = Codec(cfg.protocol)
+        ids = {codec.torque_id(n): j for j, n in enumerate(cfg.protocol.node_ids)}
+        out, bad = [], 0
+        for m in frames:
+            j = ids.get(m.arbitration_id)
+            if j is None or m.is_error_frame:
+                continue
+            try:
+                raw, c16 = codec.decode_torque_fast(m.data)
+            except Exception:
+                bad += 1
+                continue
+            out.append((j, c16, codec.raw_to_torque(raw)))
+        return out, bad, codec.cfg.torque_lsb / 2
+    decode = _MOTOR_TORQUE[profile](getattr(cfg, profile))
+    tr = cfg.transmissions()
+    out, bad, seen = [], 0, [0] * cfg.robot.n
+    for m in frames:
+        try:
+            got = decode(m)
+        except Exception:
+            bad += 1
+            continue
+        if got is not None:
+            j, tau = got
+            out.append((j, seen[j], tr.joint_torque(j, tau)))
+            seen[j] += 1
+    return out, bad, 1e-6  # float32 fields, or fixed-point ones rounded toward zero
+
+
+def _mit_torque(section: Any) -> Any:
+    from hil.protocols.mit import MODELS, SPECIAL
+    from hil.protocols.mit import Codec as MitCodec
+
+    codecs = {n: (j, MitCodec(MODELS[m])) for j, (n, m) in
+              enumerate(zip(section.node_ids, section.models))}  # fmt: skip
+
+    def decode(m: can.Message) -> tuple[int, float] | None:
+        jc = None if m.is_extended_id else codecs.get(m.arbitration_id)
+        if jc is None or bytes(m.data) in SPECIAL:
+            return None
+        return jc[0], _zeroed(jc[1].field, jc[1].decode_command(m.data).t_ff)
+
+    return decode
+
+
+def _odrive_torque(section: Any) -> Any:
+    from hil.protocols.odrive import Cmd, decode_torque, frame_id
+
+    ids = {frame_id(n, Cmd.SET_INPUT_TORQUE): j for j, n in enumerate(section.node_ids)}
+
+    def decode(m: can.Message) -> tuple[int, float] | None:
+        j = None if m.is_extended_id or m.is_remote_frame else ids.get(m.arbitration_id)
+        return None if j is None else (j, decode_torque(m.data))
+
+    return decode
+
+
+def _moteus_torque(section: Any) -> Any:
+    from hil.protocols.moteus import Mode, Reg, parse, split_id
+
+    joints = {n: j for j, n in enumerate(section.node_ids)}
+    enabled: set[int] = set()
+
+    def decode(m: can.Message) -> tuple[int, float] | None:
+        src, dst, _ = split_id(m.arbitration_id)
+        j = joints.get(dst)
+        if j is None or src != section.source_id:
+            return None
+        writes = {reg: v for kind, reg, _, v in parse(m.data) if kind == "write"}
+        if writes.get(Reg.MODE) != Mode.POSITION:
+            return None  # a stop or a query: no torque
+        if j not in enabled:  # the enable's position-mode frame (0 N m), not a cycle's
+            enabled.add(j)
+            return None
+        return j, writes[Reg.COMMAND_FEEDFORWARD_TORQUE]
+
+    return decode
+
+
+def _robstride_torque(section: Any) -> Any:
+    from hil.protocols.robstride import CONTROL, MODELS, split_id
+    from hil.protocols.robstride import Codec as RsCodec
+
+    codecs = {n: (j, RsCodec(MODELS[m])) for j, (n, m) in
+              enumerate(zip(section.node_ids, section.models))}  # fmt: skip
+
+    def decode(m: can.Message) -> tuple[int, float] | None:
+        kind, _, target = split_id(m.arbitration_id)
+        jc = codecs.get(target) if m.is_extended_id and kind == CONTROL else None
+        if jc is None:
+            return None
+        return jc[0], _zeroed(jc[1].field, jc[1].decode_command(m.arbitration_id, m.data).t)
+
+    return decode
+
+
+def _zeroed(field: Any, tau: float) -> float:
+    """A fixed-point field with no zero code sends 0 N m as its smallest step: 0 here."""
+    return 0.0 if abs(tau) <= field.floor * (1 + 1e-9) else tau
+
+
+#: Each drive profile's decoder of its torque frames (motor side).
+_MOTOR_TORQUE = {"mit": _mit_torque, "odrive": _odrive_torque, "moteus": _moteus_torque,
+                 "robstride": _robstride_torque}  # fmt: skip
 
 
 def watch_arm(plant: Any, arm: dict[str, list[float]]) -> None:

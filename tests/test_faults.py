@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import io
 import itertools
+import re
 import time
 
 import can
 import pytest
-from can_helpers import DROPPY, demo_config
+from can_helpers import DROPPY, demo_config, rig_config
 
 from hil.cli import main
 from hil.errors import ConfigError
@@ -204,6 +205,25 @@ def test_faults_are_refused_against_real_drives_and_where_they_cannot_work():
         run(cfg, with_sim=False, quiet=True, record=False)
     cfg = demo_config(faults={"side": "host", "delay_s": 0.01})
     with pytest.raises(ConfigError, match="inline_sim = false"):
+        run(cfg, with_sim=True, quiet=True, record=False)
+
+
+@pytest.mark.parametrize(
+    ("config", "faults", "expected"),
+    [
+        ("config/sim_mit.toml", {"impersonate_at_cycle": 10}, "needs the default protocol's"),
+        ("config/sim_odrive.toml", {"drop_rate": 0.1}, "frames = ['all']"),
+        ("config/sim_moteus.toml", {"frames": ["all"], "corrupt_rate": 0.1, "corrupt": "jump"},
+         "acts on STATE frames"),
+        ("config/sim_mixed.toml", {"node_dies_at_cycle": 10}, "one drive group"),
+    ],
+)  # fmt: skip
+def test_a_profile_without_the_default_protocol_takes_only_frame_faults(config, faults, expected):
+    """MIT, ODrive, moteus, Robstride, CiA 402 frames have no kinds the fault injection
+    knows: frame faults act on all of them (by the loop's cycle); what needs the default
+    protocol's frames is refused before anything starts."""
+    cfg = rig_config(config, faults=faults)
+    with pytest.raises(ConfigError, match=re.escape(expected)):
         run(cfg, with_sim=True, quiet=True, record=False)
 
 

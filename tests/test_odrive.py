@@ -242,7 +242,7 @@ def test_a_second_different_estimate_for_one_rtr_is_another_nodes(rig):
     assert genuine is not None
     arb = od.frame_id(0, od.Cmd.GET_ENCODER_ESTIMATES)
     other.send(can.Message(arbitration_id=arb, data=genuine, is_extended_id=False))
-    assert io.wait_until(lambda: io.counters.extra["unsolicited_estimates"] == 1, 0.5)
+    assert io.wait_until(lambda: io.counters.duplicate_frames == 1, 0.5)
     assert io.bus_fault is None  # a copy of the answer changes nothing
     forged = od.encode_estimates(12.0, 0.0)  # twelve turns away
     other.send(can.Message(arbitration_id=arb, data=forged, is_extended_id=False))

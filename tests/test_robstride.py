@@ -434,6 +434,24 @@ def test_a_get_id_to_our_motor_is_another_masters(rig):
     assert io.bus_fault.reason is FaultReason.FOREIGN_MASTER and "type 0" in io.bus_fault.text
 
 
+@pytest.mark.parametrize("kind", [22, 23, 24, 25])
+def test_save_baud_active_report_and_protocol_frames_are_another_masters(rig, kind):
+    """Types 22 (save the parameters), 23 (baud rate), 24 (active reporting) and 25
+    (protocol change, to MIT or CANopen) only come from a host, and this one sends none:
+    one to its motors is another master's (a motor told to report on its own, or to speak
+    another protocol, is no longer this host's)."""
+    from hil.protocols.robstride import make_id
+
+    io, _, other = rig
+    io.startup(1.0, enable=False)
+    other.send(can.Message(arbitration_id=make_id(kind, 0xAA, 2), is_extended_id=True,
+                           data=bytes(8)))  # fmt: skip
+    assert until(lambda: (io.receive(0.01), io.bus_fault)[1] is not None)
+    assert io.bus_fault.reason is FaultReason.FOREIGN_MASTER
+    assert f"type {kind} to motor 2" in io.bus_fault.text
+    assert io.counters.master_frames == 1
+
+
 def test_startup_names_a_silent_motor(rig):
     io = rig[0]
     io2 = RobstrideIO(io.bus, RobstrideConfig(node_ids=(1, 9), models=("RS04", "RS01")))

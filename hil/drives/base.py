@@ -63,6 +63,7 @@ class IOCounters:
     master_frames: int = 0  # frames only a host sends (or RTRs on our ids): another master's
     conflicting_frames: int = 0  # a second, different position for a joint and cycle
     unacked_setpoints: int = 0  # set-points a drive reports it never received
+    duplicate_frames: int = 0  # a reply identical to the one taken for its request: a copy
     extra: dict[str, int] = field(default_factory=dict)
 
 

@@ -22,7 +22,8 @@ of ours outstanding is counted stale; a second, different one for the same frame
 another node sending as the motor (SPOOFED_FEEDBACK); a frame on a motor's id that this
 host did not send, or an RTR there, is another master (FOREIGN_MASTER). A motor answers
 its frames in order, so a reply answers the oldest frame of ours it has not answered; a
-command still unanswered when the next goes out is counted lost (``lost_replies``).
+command still unanswered when the next goes out is counted lost (``lost_replies``). A
+copy of a reply is counted and never a position (:mod:`hil.drives.polled`).
 """
 
 from __future__ import annotations
@@ -163,11 +164,13 @@ class MitIO(RequestIO[bytes]):
         pending = self._pending[j]
         if not pending:
             prev = self._answered[j]
-            if prev is not None and (prev.p, prev.v, prev.t) != (r.p, r.v, r.t):
-                self.spoofed(j, f"a second, different MIT reply from motor {r.motor}")
-            else:
+            if prev is None:
                 self.counters.stale_frames += 1
                 self.counters.extra["unsolicited_replies"] += 1
+            elif (prev.p, prev.v, prev.t) != (r.p, r.v, r.t):
+                self.spoofed(j, f"a second, different MIT reply from motor {r.motor}")
+            else:
+                self.duplicate(j)
             return
         kind = pending.popleft()
         self._answered[j] = r

@@ -19,8 +19,9 @@ ENABLED, 0 (stopped) DISABLED, 1 (fault) a drive FAULT with the fault code (0x00
 named), 11 (position timeout: ``servo.default_timeout_s`` without a command) TIMEOUT;
 either latches the loop, and start-up refuses it. ``reset`` sends stop mode, which
 clears a fault on the servo. A reply with no frame of ours outstanding is stale; a
-second, different one is another node sending as the servo (SPOOFED_FEEDBACK); a
-command to one of our servos that this host did not send is another master.
+second, different one is another node sending as the servo (SPOOFED_FEEDBACK), a copy
+is counted and never a position (:mod:`hil.drives.polled`); a command to one of our
+servos that this host did not send is another master.
 """
 
 from __future__ import annotations
@@ -171,11 +172,13 @@ class MoteusIO(RequestIO[bytes]):
     def _on_reply(self, j: int, r: Reply) -> None:
         if not self._pending[j]:
             prev = self._answered[j]
-            if prev is not None and prev != r:
-                self.spoofed(j, f"a second, different moteus reply from servo {self.nodes[j]}")
-            else:
+            if prev is None:
                 self.counters.stale_frames += 1
                 self.counters.extra["unsolicited_replies"] += 1
+            elif prev != r:
+                self.spoofed(j, f"a second, different moteus reply from servo {self.nodes[j]}")
+            else:
+                self.duplicate(j)
             return
         self._pending[j] = 0
         self._answered[j] = r

@@ -12,7 +12,8 @@ POSITION_JUMP in real time here), so set ``encoder_msg_rate_ms = 0``; one that a
 after the RTR counts all the same. The Heartbeat (axis error, axis state) is the drive
 state: CLOSED_LOOP_CONTROL is ENABLED, IDLE DISABLED, a non-zero axis error FAULT
 (the watchdog's WATCHDOG_TIMER_EXPIRED: TIMEOUT). A host command id from another node
-is another master (FOREIGN_MASTER).
+is another master (FOREIGN_MASTER). What is queued before an RTR goes out is read first,
+so a copy of an estimate is counted, never the next RTR's answer (:mod:`hil.drives.polled`).
 """
 
 from __future__ import annotations
@@ -92,7 +93,7 @@ class OdriveIO(PolledIO):
                                   is_extended_id=False))  # fmt: skip
 
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:
-        self.frames_sent()
+        self.frames_sent(False)  # torques, unanswered: the next RTR drains first
         self._poll_unused = False
         for j, m in enumerate(self._torque):
             try:
@@ -159,15 +160,17 @@ class OdriveIO(PolledIO):
         one for the same RTR is another node's (a forged or replayed position, which as the
         last to arrive would once have been the joint's), or cyclic estimates left on."""
         first = self._answer[j]
-        if first is not None and first != data:
+        if first is None:
+            self.counters.stale_frames += 1
+            self.counters.extra["unsolicited_estimates"] += 1
+        elif first != data:
             self.spoofed(
                 j,
                 f"{self.label(j)} (axis {node}): two different Get_Encoder_Estimates for one "
                 "RTR (a forged or replayed position, or encoder_msg_rate_ms is not 0)",
             )
         else:
-            self.counters.stale_frames += 1
-            self.counters.extra["unsolicited_estimates"] += 1
+            self.duplicate(j)
 
     def _on_heartbeat(self, j: int, node: int, data: bytearray) -> None:
         hb = decode_heartbeat(data)

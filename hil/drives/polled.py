@@ -7,6 +7,17 @@ sent at cycle k bring the positions of cycle k + 1: a reading that arrives betwe
 during ``collect`` counts at once. A cycle in which nothing went out (a dry run) asks
 for fresh readings with the profile's :meth:`PolledIO.poll`.
 
+The replies carry no sequence number, so a reply is paired with its request by when it
+is read: before a request goes out, everything queued is read (:meth:`PolledIO.frames_sent`)
+and none of it can be taken for the new request's answer. What is read there answered an
+earlier request: a reply that came after its cycle's deadline (counted stale, its
+position never used) or a copy of a reply already taken. A copy (a CAN bridge looping
+frames, a second interface on the wire, CAN's own double reception after an error in
+a frame's last bit) is counted (``duplicate_frames``); copies of one drive's replies for
+:data:`DUPLICATE_LIMIT` requests in a row latch DUPLICATE_FEEDBACK: another node repeats
+that drive's frames, and a copy that came a little later would be taken for the next
+request's answer, with nothing in it to tell.
+
 Request/response drives (:class:`RequestIO`: MIT, Robstride, moteus) also share their
 start-up: every mode change is one frame to each drive, done once each has answered.
 """
@@ -21,9 +32,20 @@ import can
 
 from ..errors import StartupError
 from ..protocols.state import DriveState
+from ..safety import FaultReason
 from .base import JointIO
 
 _F = TypeVar("_F")
+
+#: Requests in a row whose replies from one drive came twice before DUPLICATE_FEEDBACK
+#: latches. One copy is CAN's double reception (a receiver that took a frame before an
+#: error in its last bit made the sender repeat it) or a glitch; three in a row on the
+#: same drive is a node repeating its frames. Drained before each request, a copy is never
+#: a position, so the few cycles to decide cost nothing.
+DUPLICATE_LIMIT = 3
+#: The most frames one drain before a request reads: a babbling node cannot hold the loop
+#: there (what is left is read by the next collect, as before the drain).
+_DRAIN_MAX = 256
 
 
 class PolledIO(JointIO):
@@ -37,6 +59,10 @@ class PolledIO(JointIO):
         self._next_q = [0.0] * n
         self._collecting = False
         self._sent = False  # frames went out since the last begin_cycle
+        self._draining = False  # reading what came before a request: no position taken
+        self._awaited = False  # a cycle began since the last request: its collect waited
+        self._copied = [False] * n  # a copy of the drive's reply since its last request
+        self._copy_run = [0] * n  # requests in a row whose reply came twice
 
     @abstractmethod
     def poll(self) -> None:
@@ -54,13 +80,65 @@ class PolledIO(JointIO):
             for i, n in enumerate(self.nodes)
         )
 
-    def frames_sent(self) -> None:
-        """This cycle's frames are going out: readings from here on are the next cycle's."""
+    def frames_sent(self, request: bool = True) -> None:
+        """This cycle's frames are going out: readings from here on are the next cycle's.
+
+        Before a ``request`` (frames the drives answer), what is queued is read first and
+        the copies since the last request are counted.
+        """
+        if request:
+            self._drain()
+            self._count_copies()
+            self._awaited = False
         self._collecting = False
         self._sent = True
         self._arrived[:] = self._none_arrived
 
+    def _drain(self) -> None:
+        """Read everything queued: the answers of earlier requests, which none of the next
+        request's may be taken for (the next collect would otherwise start with them)."""
+        recv, dispatch = self.bus.recv, self._dispatch
+        self._draining = True
+        try:
+            for _ in range(_DRAIN_MAX):
+                msg = recv(0.0)
+                if msg is None:
+                    break
+                dispatch(msg)
+        finally:
+            self._draining = False
+
+    def duplicate(self, j: int) -> None:
+        """A reply identical to the one taken for drive ``j``'s request: a copy."""
+        self.counters.duplicate_frames += 1
+        self._copied[j] = True
+
+    def _count_copies(self) -> None:
+        """A drive whose replies came twice for :data:`DUPLICATE_LIMIT` requests in a row
+        latches DUPLICATE_FEEDBACK naming it; a warning for each request while it goes on
+        (latched again after a reset)."""
+        copied, run = self._copied, self._copy_run
+        for j in range(self.n):
+            if not copied[j]:
+                run[j] = 0
+                continue
+            copied[j] = False
+            run[j] += 1
+            if run[j] >= DUPLICATE_LIMIT:
+                self.report_bus_fault(
+                    FaultReason.DUPLICATE_FEEDBACK,
+                    j,
+                    "duplicate_feedback",
+                    f"{self.label(j)} ({self._unit} {self.nodes[j]}): every reply came twice, "
+                    f"{DUPLICATE_LIMIT} requests in a row: another node repeats the drive's "
+                    "frames (a CAN bridge looping them, a second interface on the wire)",
+                )
+
     def take_position(self, j: int, q: float) -> None:
+        if self._draining:  # it answered an earlier request: superseded, or late
+            if self._awaited:  # after the collect that waited for it
+                self.counters.stale_frames += 1
+            return
         if self._collecting:
             self.q[j] = q
             if not self.fresh[j]:
@@ -82,7 +160,7 @@ class PolledIO(JointIO):
                 self.q[j] = self._next_q[j]
                 n_fresh += 1
         self._n_fresh = n_fresh
-        self._collecting = True
+        self._collecting = self._awaited = True
 
 
 class RequestIO(PolledIO, Generic[_F]):

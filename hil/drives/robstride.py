@@ -13,8 +13,10 @@ its fault bits, so the drive state is read from every answer: a fault bit is a d
 FAULT (named), a motor that leaves run mode is seen at once. A type-21 fault frame is a
 FAULT too. Velocity, torque and temperature of each answer fill ``dq``, ``tau_meas``,
 ``temp_c`` (motor side). A frame on a standard id is not ours (counted foreign); a
-host-to-motor frame on one of our motors' ids is another master; a feedback frame with
-no frame of ours outstanding is stale, or, differing from the one taken, spoofed.
+host-to-motor frame on one of our motors' ids is another master (the types of
+``_HOST_KINDS``, saving, baud rate, active reporting and protocol change among them); a
+feedback frame with no frame of ours outstanding is stale, a copy of the one taken
+(counted, never a position: :mod:`hil.drives.polled`), or, differing from it, spoofed.
 """
 
 from __future__ import annotations
@@ -52,8 +54,11 @@ from .base import check_motor_torque
 from .polled import RequestIO
 
 #: Frames only a host sends to a motor; this one never sends GET_ID (type 0), so one to its
-#: motors is another master's, which also keeps the motor's CAN timeout fed.
-_HOST_KINDS = frozenset({GET_ID, CONTROL, ENABLE, STOP, SET_ZERO, 7, 17, 18})
+#: motors is another master's, which also keeps the motor's CAN timeout fed. 7 sets the
+#: motor's id, 17/18 read and write a parameter, 22 saves the parameters, 23 changes the
+#: baud rate, 24 turns active reporting on or off, 25 changes the protocol (to MIT or
+#: CANopen): none of them this host's.
+_HOST_KINDS = frozenset({GET_ID, CONTROL, ENABLE, STOP, SET_ZERO, 7, 17, 18, 22, 23, 24, 25})
 
 
 class RobstrideIO(RequestIO[tuple[int, int]]):
@@ -171,15 +176,12 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
     def _on_feedback(self, j: int, fb: Feedback) -> None:
         if not self._pending[j]:
             prev = self._answered[j]
-            if prev is not None and (prev.p, prev.v, prev.t, prev.mode) != (
-                fb.p,
-                fb.v,
-                fb.t,
-                fb.mode,
-            ):
+            if prev is None:
+                self.counters.stale_frames += 1
+            elif (prev.p, prev.v, prev.t, prev.mode) != (fb.p, fb.v, fb.t, fb.mode):
                 self.spoofed(j, f"a second, different feedback from motor {fb.motor}")
             else:
-                self.counters.stale_frames += 1
+                self.duplicate(j)
             return
         self._pending[j] -= 1
         self._answered[j] = fb

@@ -208,12 +208,13 @@ def cycles_line(run: HilProcess) -> str:
 def summary(run: HilProcess) -> dict[str, int]:
     """The host's frame counters from ``hil run``'s summary."""
     m = re.search(
-        r"^frames rx (\d+): foreign (\d+), bad (\d+), stale (\d+), error (\d+); send errors (\d+)$",
+        r"^frames rx (\d+): foreign (\d+), bad (\d+), stale (\d+), duplicate (\d+), "
+        r"error (\d+); send errors (\d+)$",
         run.stdout(),
         re.M,
     )
     assert m, f"no frame counters in hil run's summary\n{run.describe()}"
-    keys = ("rx", "foreign", "bad", "stale", "error", "send_errors")
+    keys = ("rx", "foreign", "bad", "stale", "duplicate", "error", "send_errors")
     return dict(zip(keys, map(int, m.groups())))
 
 
