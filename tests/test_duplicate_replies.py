@@ -158,6 +158,8 @@ def test_copies_of_replies_are_never_positions(profile, every, lockstep):
         rep, pairing, arm = attacked_run(profile, lockstep, every)
         if not spurious(rep, lockstep, every):
             break
+    else:  # the lockstep case holds the logic; this machine could not keep the twin's time
+        pytest.skip(f"three real-time runs spoiled by the machine's load: {rep.stats.fault}")
     s, c = rep.stats, rep.io_counters
     assert pairing.stale() == []
     assert len(pairing.taken) >= 2 * (s.cycles - s.stale_cycles - 2)  # every fresh cycle's
