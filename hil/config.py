@@ -476,6 +476,8 @@ class RigLimits:
     tau_max: Vec
     soft_limits_deg: tuple[tuple[float, float], ...]
     max_speed_deg_s: float
+    #: Each drive's own torque limit at the joint (None: its profile does not say).
+    drive_limit: tuple[float | None, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -97,6 +97,10 @@ class DriveProfile:
     #: The group's loop timing (:class:`LoopTiming`), fixed or from its context (a mode of
     #: the protocol); None: not declared, and one period of actuation delay is assumed.
     timing: LoopTiming | Callable[[DriveContext], LoopTiming] | None = None
+    #: Each drive's own torque limit in force for the run, in its units (those of
+    #: ``ctx.tau_max``: torque or current); None where the host does not set or know it
+    #: (``hil certify`` reports its runs' margins to it). None: not declared.
+    torque_limit: Callable[[DriveContext], Sequence[float | None]] | None = None
 
     def loop_timing(self, ctx: DriveContext) -> LoopTiming:
         t = self.timing

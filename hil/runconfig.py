@@ -184,6 +184,18 @@ class RunConfig:
             why.append(f"{prof.name}: {t.why}" if t.why else prof.name)
         return Timing(tuple(delay), tuple(age), "; ".join(dict.fromkeys(why)))
 
+    def drive_torque_limits(self) -> tuple[float | None, ...]:
+        """Per joint, its drive's own torque limit at the joint (``DriveProfile.
+        torque_limit`` through the transmission); None where the profile does not say."""
+        out: list[float | None] = [None] * self.robot.n
+        tr = self.transmissions()
+        for prof, ctx in self.contexts():
+            if prof.torque_limit is None:
+                continue
+            for j, lim in zip(ctx.joints, prof.torque_limit(ctx)):
+                out[j] = None if lim is None else abs(tr.joint_torque(j, lim))
+        return tuple(out)
+
     def with_overrides(self, **tables: Any) -> RunConfig:
         """A copy with some tables' fields replaced, e.g. ``run={"lockstep": True}``, each
         value checked and converted as in a TOML file (tuples for lists, enums by value), the

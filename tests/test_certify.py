@@ -470,3 +470,33 @@ def test_a_rig_s_worst_case_replays_through_the_rig_s_own_profile(tmp_path):
     assert not report.faulted and report.stats.cycles == 400
     margin = np.min(np.array(cfg.robot.torque_bounds) - np.abs(rec["u"]), axis=0)
     assert margin == pytest.approx(case["margin_per_joint_Nm"], abs=0.05)
+
+
+#: The motors' own torque ranges (N m at the motor), from T-Motor's AK datasheets as the
+#: MIT profile's models give them: what the firmware applies at most.
+AK_T_MAX = {"AK70-10": 25.0, "AK80-9": 18.0}
+
+
+@pytest.mark.parametrize("rig", ["sim_vcan.toml", "sim_mit.toml"])
+def test_margins_to_the_drives_own_limits(tmp_path, capsys, rig):
+    """The report's margin to each drive's own torque limit: on the default protocol the
+    limit the host gives (DRIVE_LIMIT = tau_max), so the same as to tau_max; on MIT
+    motors the motor's field range times the gear ratio, at the joint."""
+    text = (CONFIG / rig).read_text()
+    p = tmp_path / "rig.toml"
+    for key in ("robot", "controller"):
+        ref = next(ln for ln in text.splitlines() if ln.startswith(f"{key} = "))
+        text = text.replace(ref, f'{key} = "{CONFIG / ref.split(chr(34))[1]}"')
+    p.write_text(text + "\n[certify]\nworst_cases = 0\nq0_deg = [[0.0, 0.0], [0.0, 0.0]]\n")
+    _, rep = _verdict(tmp_path, capsys, p, "--runs", "1", "--duration", "1")
+    s = rep["spsdc-ga"]
+    cfg = load_run_config(p)
+    if rig == "sim_vcan.toml":
+        want = list(cfg.safety.tau_max)
+    else:
+        models, ratio = cfg.sections["mit"].models, cfg.transmission.ratio
+        want = [AK_T_MAX[m] * r for m, r in zip(models, ratio)]
+    assert s["drive_limit_Nm"] == pytest.approx(want, rel=1e-9)
+    u_peak = [t - m for t, m in zip(cfg.safety.tau_max, s["worst_margin_tau_max_Nm"])]
+    got = s["worst_margin_drive_limit_Nm"]
+    assert got == pytest.approx([w - u for w, u in zip(want, u_peak)], abs=1e-9)

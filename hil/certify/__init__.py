@@ -163,8 +163,11 @@ def lines(report: dict[str, Any]) -> list[str]:
         if "safety_trips" in r:
             trips = ", ".join(f"{k} {v}" for k, v in r["safety_trips"].items())
             tm = ", ".join(f"{v:.4g}" for v in r["worst_margin_tau_max_Nm"])
+            dl = r["worst_margin_drive_limit_Nm"]
+            dm = ", ".join("?" if v is None else f"{v:.4g}" for v in dl)
             out.append(
-                f"  rig safety: runs that would trip it: {trips}; margin to tau_max ({tm}) N m"
+                f"  rig safety: runs that would trip it: {trips}; margin to tau_max ({tm}) N m,"
+                f" to the drives' own limits ({dm}) N m"
             )
         verdict = "PASS" if r["verdict"] == "pass" else "FAIL: " + "; ".join(r["failures"])
         out.append(f"  verdict: {verdict}")

@@ -108,7 +108,12 @@ def judged(job: Job, res: ChunkResult, settled: np.ndarray) -> dict[str, Any]:
             for a, b in zip(np.degrees(mo.q_lo.min(axis=1)), np.degrees(mo.q_hi.max(axis=1)))
         ]
         out["max_speed_deg_s"] = lim.max_speed_deg_s
-        out["worst_margin_tau_max_Nm"] = [float(v) for v in (tau_max[:, 0] - mo.u_peak.max(axis=1))]
+        u_peak = mo.u_peak.max(axis=1)
+        out["worst_margin_tau_max_Nm"] = [float(v) for v in (tau_max[:, 0] - u_peak)]
+        out["drive_limit_Nm"] = list(lim.drive_limit)
+        out["worst_margin_drive_limit_Nm"] = [
+            None if d is None else float(d - u) for d, u in zip(lim.drive_limit, u_peak)
+        ]
         for k, v in out["safety_trips"].items():
             if v:
                 failures.append(f"{v} runs would trip the rig's safety ({k})")

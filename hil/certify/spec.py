@@ -158,7 +158,10 @@ def _of_run(p: Path, table: dict[str, object] | None) -> tuple[Experiment, dict[
         settle_band_deg=1.0,
         files=cfg.files,
         limits=RigLimits(
-            cfg.safety.tau_max, cfg.safety.soft_limits_deg, cfg.safety.max_speed_deg_s
+            cfg.safety.tau_max,
+            cfg.safety.soft_limits_deg,
+            cfg.safety.max_speed_deg_s,
+            cfg.drive_torque_limits(),
         ),
     )
     return exp, table

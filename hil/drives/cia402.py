@@ -853,6 +853,17 @@ def timing(ctx: DriveContext) -> LoopTiming:
     return LoopTiming(1, 0, "synchronous RPDO: the torque acts from the next SYNC")
 
 
+def torque_limit(ctx: DriveContext) -> tuple[float | None, ...]:
+    """0x6072 as start-up writes it: ``tau_max`` in whole per mille of the rated torque
+    (``cia402.rated_torque_nm``; None where only the drive's 0x6076 will tell)."""
+    rated = ctx.section.rated_torque_nm
+    if not rated:
+        return (None,) * len(ctx.joints)
+    return tuple(
+        math.floor(t / (r / 1000.0) + 1e-9) * r / 1000.0 for t, r in zip(ctx.tau_max, rated)
+    )
+
+
 PROFILE = DriveProfile(
     "cia402",
     "cia402",
@@ -863,4 +874,5 @@ PROFILE = DriveProfile(
     frames,
     check,
     timing=timing,
+    torque_limit=torque_limit,
 )

@@ -382,6 +382,11 @@ def timing(ctx: DriveContext) -> LoopTiming:
     return LoopTiming(d, 0, why)
 
 
+def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
+    """DRIVE_LIMIT: each drive is given ``tau_max`` before ENABLE and must acknowledge it."""
+    return ctx.tau_max
+
+
 PROFILE = DriveProfile(
     "hil",
     "protocol",
@@ -392,4 +397,5 @@ PROFILE = DriveProfile(
     frames,
     check,
     timing=timing,
+    torque_limit=torque_limit,
 )

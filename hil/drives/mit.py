@@ -232,6 +232,12 @@ def measures(ctx: DriveContext) -> tuple[str, ...]:
 #: from the next command on: one period after its sample (README, the cycle).
 TIMING = LoopTiming(1, 0, "request/response: command k's reply is cycle k+1's position")
 
+
+def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
+    """The motor's own: its model's torque field ``±t_max`` (what its firmware applies)."""
+    return tuple(Codec(MODELS[m]).field.t_max for m in ctx.section.models)
+
+
 PROFILE = DriveProfile(
     "mit",
     "mit",
@@ -243,4 +249,5 @@ PROFILE = DriveProfile(
     check,
     measures=measures,
     timing=TIMING,
+    torque_limit=torque_limit,
 )

@@ -246,6 +246,12 @@ def check(ctx: DriveContext) -> None:
 #: from the next command on: one period after its sample (README, the cycle).
 TIMING = LoopTiming(1, 0, "request/response: command k's reply is cycle k+1's position")
 
+
+def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
+    """Every position command carries ``maximum_torque = tau_max``."""
+    return ctx.tau_max
+
+
 PROFILE = DriveProfile(
     "moteus",
     "moteus",
@@ -256,4 +262,5 @@ PROFILE = DriveProfile(
     frames,
     check,
     timing=TIMING,
+    torque_limit=torque_limit,
 )
