@@ -200,7 +200,6 @@ class TelemetryConfig:
             "tls_root_ca/tls_cert/tls_key/tls_mtls are set but no listen or connect endpoint "
             "is tls/: TLS would not be used",
         )
-        guarded = self.usrpwd_dictionary is not None or self.access_control is not None
         for i, ep in enumerate(self.listen):
             if is_tls(ep):
                 require(
@@ -211,12 +210,10 @@ class TelemetryConfig:
                     not self.tls_mtls or self.tls_root_ca is not None,
                     "tls_mtls needs tls_root_ca to verify the clients' certificates",
                 )
-            require(
-                is_tls(ep) or guarded or is_loopback(ep),
-                f"listen[{i}]: {ep!r} is reachable off this machine with no TLS, authentication "
-                "or access control: use a tls/ endpoint, usrpwd_dictionary or access_control, "
-                "or listen on 127.0.0.1",
-            )
+        exposed = self.exposures(connect=False) if self.access_control is None else []
+        if exposed:  # an ACL's content is checked on resolve(), when its file is read
+            what, fix = exposed[0]
+            raise ConfigError(f"{what} is reachable off this machine with no guard: {fix}")
         for i, ep in enumerate(self.connect):
             if is_tls(ep):
                 require(
@@ -229,8 +226,31 @@ class TelemetryConfig:
                     "tls_mtls needs tls_cert and tls_key to present when connecting",
                 )
 
-    def resolve(self, base: Path, source: Path | str) -> TelemetryConfig:
-        """Paths made relative to ``base`` (the config's folder), each file checked.
+    def exposures(self, connect: bool = True) -> list[tuple[str, str]]:
+        """What reaches beyond loopback and mutual TLS does not guard, with the fix to name.
+
+        Listen endpoints and multicast scouting (UDP on every interface; with it, the
+        session also connects to whatever peer answers) are checked for every session;
+        ``connect`` endpoints for the rig's (a reader connecting to a rig sends nothing
+        the rig's own guard does not cover).
+        """
+        mtls = "a tls/ endpoint with tls_mtls = true (client certificates required)"
+        acl = 'an access_control with default_permission "deny" that grants named subjects'
+        out = []
+        for side in ("listen", "connect") if connect else ("listen",):
+            for i, ep in enumerate(getattr(self, side)):
+                if not is_loopback(ep) and not (is_tls(ep) and self.tls_mtls):
+                    out.append((f"{side}[{i}]: {ep!r}", f"use {mtls} or {acl}, or 127.0.0.1"))
+        if self.multicast_scouting:
+            out.append(
+                ("multicast_scouting (UDP 224.0.0.224:7446 and 0.0.0.0)",
+                 f"use {acl}, or leave it off (fixed endpoints need no scouting)")
+            )  # fmt: skip
+        return out
+
+    def resolve(self, base: Path, source: Path | str, rig: bool = True) -> TelemetryConfig:
+        """Paths made relative to ``base`` (the config's folder), each file checked, and
+        the guard of what reaches off loopback (``rig``: its connect endpoints too).
 
         Errors are one :class:`ConfigError` line naming ``source`` and the key.
         """
@@ -247,7 +267,33 @@ class TelemetryConfig:
                     check(Path(value))
                 except ConfigError as exc:
                     raise ConfigError(f"{source}: telemetry.{name}: {exc}") from None
+        cfg._check_guard(source, rig)
         return cfg
+
+    def _check_guard(self, source: Path | str, rig: bool) -> None:
+        """What reaches off loopback is guarded, an ACL relied on really guards, and Zenoh
+        opens a session with the ACL."""
+        exposed = self.exposures(connect=rig)
+        if self.access_control is None:
+            if exposed:
+                what, fix = exposed[0]
+                raise ConfigError(
+                    f"{source}: telemetry: {what} is reachable off this machine with no "
+                    f"guard: {fix}"
+                )
+            return
+        from .zenoh_io import acl_unguarded, check_session
+
+        weak = acl_unguarded(Path(self.access_control)) if exposed else None
+        if weak is not None:
+            raise ConfigError(
+                f"{source}: telemetry: {exposed[0][0]} is reachable off this machine and "
+                f"access_control does not guard it: {weak}"
+            )
+        try:
+            check_session(self)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: telemetry.access_control: {exc}") from None
 
 
 def read_file(path: Path) -> bytes:
@@ -321,9 +367,12 @@ _FILE_KEYS: dict[str, Callable[[Path], object]] = {
 
 
 def load_telemetry(path: Path) -> TelemetryConfig:
-    """The ``[telemetry]`` table of ``path`` (a run config, or a file of that table only)."""
+    """The ``[telemetry]`` table of ``path`` (a run config, or a file of that table only),
+    as a reader's: its connect endpoints reach a rig, which guards itself."""
     data = read_toml(path)
     table = data.get("telemetry")
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: missing table [telemetry]")
-    return load_section(TelemetryConfig, table, path, "telemetry").resolve(path.parent, path)
+    return load_section(TelemetryConfig, table, path, "telemetry").resolve(
+        path.parent, path, rig=False
+    )

@@ -102,7 +102,7 @@ def serve(
     foxglove = _sdk()
     out = out or sys.stdout
     cfg = dataclasses.replace(
-        tel, rig=rig, mode="peer", listen=(), connect=tuple(connect),
+        tel, rig=rig, mode="peer", listen=(), connect=tuple(connect), multicast_scouting=False,
         usrpwd_dictionary=None, access_control=None,
     )  # fmt: skip
     secret = None if cfg.identity_secret is None else read_secret(Path(cfg.identity_secret))

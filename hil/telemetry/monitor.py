@@ -495,6 +495,7 @@ def run_monitor(
         mode="peer",
         listen=(),
         connect=endpoints,
+        multicast_scouting=False,
         usrpwd_dictionary=None,
         access_control=None,
     )

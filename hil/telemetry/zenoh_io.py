@@ -14,8 +14,8 @@ from .config import TelemetryConfig, read_file, read_password
 _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
 
 
-def access_control(path: Path) -> str:
-    """The ACL file's text once Zenoh accepts it and it is enabled; ConfigError otherwise."""
+def _parse_acl(path: Path) -> tuple[str, dict[str, Any]]:
+    """The ACL file's text and Zenoh's reading of it (defaults filled in)."""
     import zenoh
 
     try:
@@ -27,12 +27,69 @@ def access_control(path: Path) -> str:
         zc.insert_json5("access_control", text)
     except zenoh.ZError as exc:
         raise ConfigError(f"Zenoh refuses it ({path}): {clean_error(exc)}") from None
-    if not json.loads(zc.get_json("access_control")).get("enabled"):
+    return text, json.loads(zc.get_json("access_control"))
+
+
+def access_control(path: Path) -> str:
+    """The ACL file's text once Zenoh's parser accepts it and it is enabled."""
+    text, acl = _parse_acl(path)
+    if not acl.get("enabled"):
         raise ConfigError(
             f"{path} has enabled = false (or no enabled key): Zenoh would not apply it; "
             "set enabled: true"
         )
     return text
+
+
+#: Subject properties Zenoh authenticates (a client certificate, a usrpwd login); an
+#: interface, a link protocol or a self-declared zid says nothing of who the peer is.
+_NAMED = ("cert_common_names", "usernames")
+
+
+def acl_unguarded(path: Path) -> str | None:
+    """Why the ACL does not keep unknown peers out, or None: it must deny by default and
+    grant only subjects named by an authenticated property."""
+    acl = _parse_acl(path)[1]
+    if acl.get("default_permission") != "deny":
+        return f'{path} has default_permission "{acl.get("default_permission")}"; set "deny"'
+    subjects = {s.get("id"): s for s in acl.get("subjects") or ()}
+    allows = {r.get("id") for r in acl.get("rules") or () if r.get("permission") == "allow"}
+    for policy in acl.get("policies") or ():
+        if not allows.intersection(policy.get("rules") or ()):
+            continue
+        for sid in policy.get("subjects") or ():
+            subject = subjects.get(sid)
+            if subject is None:
+                return f"{path}: a policy grants subject {sid!r}, which subjects does not define"
+            if not any(subject.get(k) for k in _NAMED):
+                return (
+                    f"{path}: subject {sid!r} is granted but names no cert_common_names or "
+                    "usernames (anyone reaching the endpoint would match it)"
+                )
+    return None
+
+
+def check_session(cfg: TelemetryConfig) -> None:
+    """Open (and close) a session with ``cfg``'s config, its endpoints and scouting off:
+    Zenoh checks parts of an ACL only then (e.g. its rules, subjects and policies lists),
+    and `hil check` must refuse what the run's session would (about 3 ms)."""
+    import zenoh
+
+    zc = session_config(cfg)
+    for key, value in _SEALED:
+        zc.insert_json5(key, value)
+    try:
+        zenoh.open(zc).close()
+    except zenoh.ZError as exc:
+        raise ConfigError(f"Zenoh refuses it: {clean_error(exc)}") from None
+
+
+_SEALED = (
+    ("listen/endpoints", "[]"),
+    ("connect/endpoints", "[]"),
+    ("scouting/multicast/enabled", "false"),
+    ("scouting/gossip/enabled", "false"),
+)
 
 
 def session_config(cfg: TelemetryConfig) -> Any:

@@ -1,6 +1,7 @@
 """[telemetry] security keys: what is refused on load (one line), and the run identity's tags.
 
-No Zenoh session is opened here; tests/telemetry/test_tel_security.py runs the real thing.
+Sessions opened here have no endpoint and no scouting (what `hil check` opens to let Zenoh
+judge an ACL); tests/telemetry/test_tel_security.py runs the real thing.
 """
 
 from __future__ import annotations
@@ -13,10 +14,11 @@ import pytest
 
 from hil.cli import main
 from hil.config import load_section
-from hil.errors import ConfigError
+from hil.errors import ConfigError, LogError
 from hil.runconfig import load_run_config
 from hil.telemetry import identity
-from hil.telemetry.config import TelemetryConfig
+from hil.telemetry.config import TelemetryConfig, load_telemetry
+from hil.telemetry.zenoh_io import open_session
 
 ROOT = Path(__file__).resolve().parents[2]
 ACL_EXAMPLE = ROOT / "config" / "telemetry_acl.json5"
@@ -36,7 +38,7 @@ def _refused(table: dict, *expected: str) -> str:
     "ep", ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/192.168.1.5:7447", "udp/rig.local:7447"]
 )
 def test_a_listen_endpoint_off_loopback_is_refused_when_nothing_protects_it(ep: str) -> None:
-    _refused({"listen": [ep]}, "listen[0]", ep, "tls/", "usrpwd_dictionary", "access_control")
+    _refused({"listen": [ep]}, "listen[0]", ep, "off this machine", "tls_mtls", "access_control")
 
 
 @pytest.mark.parametrize(
@@ -46,20 +48,41 @@ def test_a_loopback_listen_endpoint_needs_nothing(ep: str) -> None:
     assert load_section(TelemetryConfig, {"listen": [ep]}, "rig.toml", "telemetry").listen == (ep,)
 
 
+_TLS = {"tls_cert": "rig.pem", "tls_key": "rig.key", "tls_root_ca": "ca.pem"}
+
+
 @pytest.mark.parametrize(
     "extra",
     [
-        {"usrpwd_dictionary": "users.txt"},
-        {"access_control": "acl.json5"},
-        {"tls_cert": "rig.pem", "tls_key": "rig.key", "listen": ["tls/0.0.0.0:7447"]},
+        {"usrpwd_dictionary": "users.txt"},  # authenticates peers, but over plain TCP
+        {**_TLS, "listen": ["tls/0.0.0.0:7447"]},  # TLS authenticates the rig, not readers
+        {**_TLS, "listen": ["tls/0.0.0.0:7447", "tcp/0.0.0.0:7448"], "tls_mtls": True},
     ],
-    ids=["usrpwd", "acl", "tls"],
+    ids=["usrpwd", "tls-without-mtls", "mtls-beside-tcp"],
 )
-def test_off_loopback_is_allowed_once_tls_auth_or_acl_is_on(extra: dict) -> None:
-    table = {"listen": ["tcp/0.0.0.0:7447"], **extra}
+def test_passwords_or_tls_without_client_certificates_are_no_guard(extra: dict) -> None:
+    _refused({"listen": ["tcp/0.0.0.0:7447"], **extra}, "off this machine", "tls_mtls")
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [{"access_control": "acl.json5"}, {**_TLS, "listen": ["tls/0.0.0.0:7447"], "tls_mtls": True}],
+    ids=["acl", "mtls"],
+)
+def test_off_loopback_is_allowed_with_mutual_tls_or_an_acl(extra: dict) -> None:
+    table = {"listen": ["tcp/0.0.0.0:7447"], **extra}  # the ACL's content: on load, below
     assert load_section(TelemetryConfig, table, "rig.toml", "telemetry").listen == (
         tuple(table["listen"])
     )
+
+
+@pytest.mark.parametrize(
+    "extra", [{}, {**_TLS, "listen": ["tls/127.0.0.1:7447"], "tls_mtls": True}], ids=["", "mtls"]
+)
+def test_multicast_scouting_is_off_loopback_and_only_an_acl_guards_it(extra: dict) -> None:
+    # it binds UDP on every interface and connects to whoever answers: no TLS endpoint of
+    # this side covers that
+    _refused({"multicast_scouting": True, **extra}, "multicast_scouting", "access_control")
 
 
 @pytest.mark.parametrize(
@@ -165,6 +188,75 @@ def test_hil_check_refuses_an_open_listen_endpoint(
 def test_the_shipped_acl_example_is_accepted_by_zenoh(tmp_path: Path) -> None:
     path = _rig_config(tmp_path, f'access_control = "{ACL_EXAMPLE.as_posix()}"')
     assert load_run_config(path).telemetry.access_control == str(ACL_EXAMPLE)
+
+
+_OPEN_LISTEN = 'listen = ["tcp/0.0.0.0:7447"]'
+_ALLOW = '{ rules: [{ id: "all", permission: "allow", flows: ["ingress", "egress"], '
+_ALLOW += 'messages: ["put", "declare_subscriber", "query", "reply", "declare_queryable"], '
+_ALLOW += 'key_exprs: ["**"] }]'
+_WEAK_ACLS = {
+    # the issue's: enabled, allow by default (Zenoh wants the three lists, even empty)
+    "allow-all": ('{ enabled: true, default_permission: "allow", rules: [], subjects: [], '
+                  'policies: [] }', 'default_permission "allow"'),
+    "granted-by-interface": (f'{{ enabled: true, default_permission: "deny", {_ALLOW[2:]}, '
+                             'subjects: [{ id: "lan", interfaces: ["eth0"] }], '
+                             'policies: [{ rules: ["all"], subjects: ["lan"] }] }',
+                             "subject 'lan' is granted but names no"),
+    "granted-to-nobody-defined": (f'{{ enabled: true, default_permission: "deny", '
+                                  f'{_ALLOW[2:]}, subjects: [], '
+                                  'policies: [{ rules: ["all"], subjects: ["readers"] }] }',
+                                  "subject 'readers', which subjects does not define"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("acl", _WEAK_ACLS, ids=list(_WEAK_ACLS))
+@pytest.mark.parametrize(
+    "exposure",
+    [_OPEN_LISTEN, "multicast_scouting = true", 'connect = ["tcp/10.0.0.5:7447"]'],
+    ids=["listen", "scouting", "connect"],
+)
+def test_hil_check_refuses_an_acl_that_lets_unknown_peers_in(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], acl: str, exposure: str
+) -> None:
+    text, expected = _WEAK_ACLS[acl]
+    (tmp_path / "acl.json5").write_text(text)
+    path = _rig_config(tmp_path, f'{exposure}\naccess_control = "acl.json5"')
+    code = main(["check", str(path)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert "off this machine and access_control does not guard it" in err, err
+    assert expected in err, err
+
+
+def test_the_shipped_acl_guards_an_open_endpoint_and_scouting(tmp_path: Path) -> None:
+    tel = f'{_OPEN_LISTEN}\nmulticast_scouting = true\naccess_control = "{ACL_EXAMPLE.as_posix()}"'
+    assert load_run_config(_rig_config(tmp_path, tel)).telemetry.multicast_scouting
+
+
+def test_a_reader_may_connect_off_loopback_the_rig_guards_itself(tmp_path: Path) -> None:
+    path = tmp_path / "monitor.toml"
+    path.write_text('[telemetry]\nlisten = []\nconnect = ["tcp/10.0.0.5:7447"]\n')
+    assert load_telemetry(path).connect == ("tcp/10.0.0.5:7447",)
+    rig = _rig_config(tmp_path, 'connect = ["tcp/10.0.0.5:7447"]')  # the rig's own: refused
+    with pytest.raises(ConfigError, match=r"connect\[0\]: 'tcp/10.0.0.5:7447' is reachable"):
+        load_run_config(rig)
+
+
+@pytest.mark.zenoh
+def test_hil_check_refuses_an_acl_the_runs_session_refuses(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Zenoh's parser takes it; only a session refuses it (its rules, subjects and policies
+    # lists are missing). Before, hil check passed it and the run's telemetry failed.
+    acl = tmp_path / "acl.json5"
+    acl.write_text('{ enabled: true, default_permission: "deny" }')
+    with pytest.raises(LogError, match="rules/subjects/policies"):
+        open_session(TelemetryConfig(listen=(), access_control=str(acl))).close()
+    path = _rig_config(tmp_path, 'access_control = "acl.json5"')
+    code = main(["check", str(path)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert "telemetry.access_control: Zenoh refuses it" in err and "rules/subjects/policies" in err
 
 
 # ---------------------------------------------------------------------- the run identity
