@@ -247,6 +247,16 @@ def cmd_paper(args: argparse.Namespace) -> int:
 def cmd_certify(args: argparse.Namespace) -> int:
     from .certify import Options, certify, lines
 
+    if args.scheduler is not None and args.scheduler.startswith("tcp://"):
+        if not args.insecure_scheduler:
+            raise ConfigError(
+                f"--scheduler {args.scheduler}: a Dask scheduler runs the pickled code it is "
+                "sent, and over plain TCP anyone who reaches it can send some: use tls:// "
+                "(credentials from Dask's distributed.comm.tls config) or pass "
+                "--insecure-scheduler"
+            )
+    elif args.insecure_scheduler:
+        raise ConfigError("--insecure-scheduler goes with a --scheduler tcp://HOST:PORT")
     opts = Options(
         runs=args.runs,
         duration_s=args.duration,
@@ -258,6 +268,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
         no_check=args.no_check,
         quiet=args.quiet,
         controllers=tuple(args.controller or ()),
+        dashboard=args.dashboard,
     )
     report = certify(args.config, opts)
     print("\n".join(lines(report)))
@@ -280,9 +291,10 @@ def _count(lo: int) -> Callable[[str], int]:
 
 
 def _scheduler(text: str) -> str:
-    host, sep, port = text.removeprefix("tcp://").rpartition(":")
-    if not text.startswith("tcp://") or not sep or not host or not port.isdigit():
-        raise argparse.ArgumentTypeError(f"expected tcp://HOST:PORT, got {text!r}")
+    scheme, _, rest = text.partition("://")
+    host, sep, port = rest.rpartition(":")
+    if scheme not in ("tls", "tcp") or not sep or not host or not port.isdigit():
+        raise argparse.ArgumentTypeError(f"expected tls://HOST:PORT, got {text!r}")
     return text
 
 
@@ -606,8 +618,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--scheduler",
         type=_scheduler,
         default=None,
-        metavar="tcp://HOST:PORT",
-        help="an existing Dask scheduler (default: a local cluster, or in process for one chunk)",
+        metavar="tls://HOST:PORT",
+        help="an existing Dask scheduler, over TLS with the credentials of Dask's config "
+        "(default: a local cluster, or in process for one chunk)",
+    )
+    p.add_argument(
+        "--insecure-scheduler",
+        action="store_true",
+        help="allow --scheduler tcp://: whoever reaches that scheduler can run code on it",
+    )
+    p.add_argument(
+        "--dashboard",
+        action="store_true",
+        help="serve the local cluster's Dask dashboard on 127.0.0.1:8787 (or the next free "
+        "port, printed; readable by any local process)",
     )
     p.add_argument(
         "--chunk",

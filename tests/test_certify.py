@@ -66,7 +66,7 @@ def test_bad_tables_are_one_line_exit_2(tmp_path, capsys, table, needles):
 def test_bad_command_lines_are_one_line_exit_2(tmp_path, capsys):
     p = write(tmp_path, "")
     one_line_error(capsys, ["certify", str(p), "--runs", "0"], 2, "--runs", ">= 1")
-    one_line_error(capsys, ["certify", str(p), "--runs", "5", "--scheduler", "x:1"], 2, "tcp://")
+    one_line_error(capsys, ["certify", str(p), "--runs", "5", "--scheduler", "x:1"], 2, "tls://")
     one_line_error(
         capsys, ["certify", str(CONFIG / "experiment_paper.toml"), "--runs", "5"], 2, "[certify]"
     )
@@ -85,7 +85,12 @@ def test_an_unreachable_scheduler_is_one_line_in_bounded_time(tmp_path, capsys):
     t0 = time.monotonic()
     one_line_error(
         capsys,
-        ["certify", str(p), "--runs", "5", "--duration", "0.1", "--scheduler", addr],
+        [
+            *("certify", str(p), "--runs", "5", "--duration", "0.1"),
+            "--scheduler",
+            addr,
+            "--insecure-scheduler",
+        ],
         5,
         addr,
         "cannot reach",
@@ -192,24 +197,15 @@ def test_a_worst_case_replays_exactly_over_can_in_lockstep(tmp_path, extra):
 def test_results_do_not_depend_on_chunking_or_workers(tmp_path):
     """Each run draws from its own seed: 3 chunks in process, 1 chunk, and a Dask cluster
     of a scheduler and two worker processes on 127.0.0.1 give the same per-run results."""
-    distributed = pytest.importorskip("distributed")
+    pytest.importorskip("distributed")
     exp, spec = load_certify(write(tmp_path, REPLAYABLE + "dq0_max_deg_s = 30.0\n"))
 
-    def campaign(chunk, scheduler=None):
+    def campaign(chunk, workers=0):
         todo = jobs(exp, spec, "spsdc-ga", 30, chunk, 7, 0.25)
-        return ChunkResult.concat(execute(todo, scheduler, 0, lambda r, n: None))
+        return ChunkResult.concat(execute(todo, None, workers, lambda r, n: None))
 
     a, b = campaign(10), campaign(30)
-    with distributed.LocalCluster(
-        n_workers=2,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        scheduler_port=0,
-        dashboard_address=None,
-    ) as cluster:
-        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
-        c = campaign(10, cluster.scheduler_address)
+    c = campaign(10, workers=2)  # certify's own local cluster (TLS, tests/test_certify_security.py)
     for r in (b, c):
         for f in ("min_margin", "min_margin_step", "settle_step", "final_error", "theta"):
             assert np.array_equal(getattr(a, f), getattr(r, f)), f

@@ -40,6 +40,7 @@ class Options:
     workers: int | None = None  # None: in process up to two chunks, else a local cluster
     no_check: bool = False
     quiet: bool = False
+    dashboard: bool = False  # the local cluster's Dask dashboard on 127.0.0.1
     controllers: tuple[str, ...] = ()  # overrides certify.controllers
 
 
@@ -108,6 +109,11 @@ def certify(config: Path, opts: Options) -> dict[str, Any]:
         if opts.workers is not None
         else default_workers(opts.runs, chunk, batched, duration)
     )
+    if opts.dashboard and (opts.scheduler is not None or workers == 0):
+        raise ConfigError(
+            "--dashboard shows the local cluster's: it has none with --scheduler or in "
+            "process (--workers 0, or a campaign this small); give --workers N"
+        )
     out = opts.out
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -121,7 +127,7 @@ def certify(config: Path, opts: Options) -> dict[str, Any]:
         todo = jobs(exp, spec, name, opts.runs, chunk, opts.seed, duration)
         line = ProgressLine(name, opts.runs) if not opts.quiet else (lambda res, n: None)
         t0 = time.perf_counter()
-        res = ChunkResult.concat(execute(todo, opts.scheduler, workers, line))
+        res = ChunkResult.concat(execute(todo, opts.scheduler, workers, line, opts.dashboard))
         wall = time.perf_counter() - t0
         rep = summarize(todo[0], res, opts.runs)
         rep["certificate"] = certs[name]

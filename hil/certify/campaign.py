@@ -22,7 +22,7 @@ from .. import batch
 from ..config import Experiment, RobotConfig
 from ..controllers import make_controller
 from ..controllers.base import PaperController
-from ..errors import HilError
+from ..errors import ConfigError, HilError
 from ..experiment import closed_loop, quantizer
 from ..model import make_model
 from ..plugins import PlantLike, load_simulator
@@ -257,7 +257,11 @@ Progress = Callable[[ChunkResult, int], None]
 
 
 def execute(
-    todo: Sequence[Job], scheduler: str | None, workers: int, progress: Progress
+    todo: Sequence[Job],
+    scheduler: str | None,
+    workers: int,
+    progress: Progress,
+    dashboard: bool = False,
 ) -> list[ChunkResult]:
     """Every job, in this process (``workers`` 0, no scheduler) or on Dask; chunk order."""
     if scheduler is None and workers == 0:
@@ -266,7 +270,7 @@ def execute(
             out.append(run_chunk(j))
             progress(out[-1], j.stop - j.start)
         return out
-    with _client(scheduler, workers) as client:
+    with _client(scheduler, workers, dashboard) as client:
         from distributed import as_completed
 
         futures = client.map(run_chunk, list(todo), pure=False)
@@ -279,33 +283,69 @@ def execute(
         return sorted(done, key=lambda c: c.start)
 
 
-class _client:
-    """A Dask client: of ``scheduler``, or of a local cluster of ``workers`` processes."""
+#: Without ``--dashboard`` the HTTP servers a Dask scheduler and its workers always start
+#: serve nothing (every path 404), the scheduler's on a free port rather than 8787.
+_NO_HTTP = {"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}
 
-    def __init__(self, scheduler: str | None, workers: int) -> None:
-        self.scheduler, self.workers = scheduler, workers
+
+class _client:
+    """A Dask client: of ``scheduler``, or of a local cluster of ``workers`` processes.
+
+    A scheduler runs the pickled code it is sent, and its workers run it: the local cluster
+    speaks TLS on 127.0.0.1 with credentials made for it alone (``Security.temporary()``:
+    a throw-away CA and certificate, in memory, given to its workers only), so another
+    local process can neither submit a task nor read one.
+    """
+
+    def __init__(self, scheduler: str | None, workers: int, dashboard: bool = False) -> None:
+        self.scheduler, self.workers, self.dashboard = scheduler, workers, dashboard
         self.cluster: object | None = None
 
     def __enter__(self) -> Any:
         try:
+            import dask
             from distributed import Client, LocalCluster
+            from distributed.security import Security
         except ImportError:
             raise SchedulerError(
                 "Dask is not installed: pip install 'hil-spsdc[certify]' (or --workers 0)"
             ) from None
         if self.scheduler is None:
-            self.cluster = LocalCluster(
-                n_workers=self.workers,
-                threads_per_worker=1,
-                processes=True,
-                host="127.0.0.1",
-                dashboard_address=None,
-            )
-            self.client = Client(self.cluster)
-        else:
             try:
-                self.client = Client(self.scheduler, timeout=5)
-            except (OSError, TimeoutError, ValueError) as exc:
+                security = Security.temporary()
+            except ImportError:
+                raise SchedulerError(
+                    "the local cluster's TLS needs the cryptography package: "
+                    "pip install 'hil-spsdc[certify]' (or --workers 0)"
+                ) from None
+            with dask.config.set({} if self.dashboard else _NO_HTTP):
+                self.cluster = LocalCluster(
+                    n_workers=self.workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    protocol="tls://",
+                    security=security,
+                    dashboard_address="127.0.0.1:8787" if self.dashboard else "127.0.0.1:0",
+                    scheduler_kwargs={"dashboard": self.dashboard},
+                )
+            self.client = Client(self.cluster, security=security)
+            if self.dashboard:
+                link = self.cluster.dashboard_link  # type: ignore[attr-defined]
+                print(f"certify: Dask dashboard on {link}", file=sys.stderr, flush=True)
+        else:
+            # tls://: the credentials from Dask's config (distributed.comm.tls.*)
+            tls = self.scheduler.startswith("tls://")
+            security = Security(require_encryption=tls)
+            if tls and None in (security.tls_ca_file, security.tls_client_cert):
+                raise ConfigError(
+                    f"--scheduler {self.scheduler}: no TLS credentials in Dask's config: set "
+                    "distributed.comm.tls.ca-file, .client.cert and .client.key (or "
+                    "DASK_DISTRIBUTED__COMM__TLS__CA_FILE, ...__CLIENT__CERT, ...__CLIENT__KEY)"
+                )
+            try:
+                self.client = Client(self.scheduler, timeout=5, security=security)
+            except (OSError, TimeoutError, ValueError, TypeError) as exc:
                 raise SchedulerError(
                     f"--scheduler {self.scheduler}: cannot reach the Dask scheduler ({exc})"
                 ) from None
