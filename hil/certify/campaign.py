@@ -285,7 +285,10 @@ def execute(
 
 #: Without ``--dashboard`` the HTTP servers a Dask scheduler and its workers always start
 #: serve nothing (every path 404), the scheduler's on a free port rather than 8787.
-_NO_HTTP = {"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}
+_NO_HTTP: dict[str, list[str]] = {
+    "distributed.scheduler.http.routes": [],
+    "distributed.worker.http.routes": [],
+}
 
 
 class _client:
@@ -331,13 +334,17 @@ class _client:
                 )
             self.client = Client(self.cluster, security=security)
             if self.dashboard:
-                link = self.cluster.dashboard_link  # type: ignore[attr-defined]
+                link = self.cluster.dashboard_link
                 print(f"certify: Dask dashboard on {link}", file=sys.stderr, flush=True)
         else:
             # tls://: the credentials from Dask's config (distributed.comm.tls.*)
             tls = self.scheduler.startswith("tls://")
             security = Security(require_encryption=tls)
-            if tls and None in (security.tls_ca_file, security.tls_client_cert):
+            creds = (
+                getattr(security, "tls_ca_file", None),
+                getattr(security, "tls_client_cert", None),
+            )
+            if tls and None in creds:
                 raise ConfigError(
                     f"--scheduler {self.scheduler}: no TLS credentials in Dask's config: set "
                     "distributed.comm.tls.ca-file, .client.cert and .client.key (or "
