@@ -1,9 +1,11 @@
 """`hil monitor --foxglove`: the rig's Zenoh telemetry served to Foxglove, live.
 
 A Foxglove WebSocket server (the ``foxglove-sdk`` package; its subprotocol is
-``foxglove.sdk.v1`` from SDK 0.30 on, ``foxglove.websocket.v1`` before) on 127.0.0.1
-carries the log's channels: the contract topics (``/joint_state``, ``/control``,
-``/estimator``, ``/timing``, ``/events``, their JSON payloads as published) and their
+``foxglove.sdk.v1`` from SDK 0.30 on, ``foxglove.websocket.v1`` before) on 127.0.0.1,
+behind a gate that admits only the browser origins the user allows
+(:mod:`hil.telemetry.origin_gate`), carries the log's channels: the contract topics
+(``/joint_state``, ``/control``, ``/estimator``, ``/timing``, ``/events``, their JSON
+payloads as published) and their
 Foxglove views (``/foxglove/joint_states`` as ``foxglove.JointStates`` with the rig's
 joint names, ``/foxglove/log`` as ``foxglove.Log``), so ``config/foxglove_layout.json``
 opens on the live rig as on a log. Samples pass the same identity checks as in
@@ -19,11 +21,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from ..errors import ConfigError, HilError
+from ..errors import ConfigError
 from . import foxglove as fox
 from .config import TelemetryConfig, read_secret
 from .messages import CONTROL, EVENTS, JOINT_STATE, LIVE_KEYS, dumps, schema
 from .monitor import STATUS_EVERY_S, MonitorView, _query
+from .origin_gate import gated_server
 from .zenoh_io import open_session
 
 _TOPIC_OF = {key: topic for topic, key in LIVE_KEYS.items()}
@@ -96,9 +99,11 @@ def serve(
     port: int,
     tel: TelemetryConfig,
     out: IO[str] | None = None,
+    allowed_origins: Sequence[str] = (),
 ) -> int:
     """Serve until Ctrl-C (exit 0); the loop's stop event does not end it (a next run may
-    come on the same keys)."""
+    come on the same keys). Browsers are admitted from ``allowed_origins`` only
+    (:mod:`hil.telemetry.origin_gate`)."""
     foxglove = _sdk()
     out = out or sys.stdout
     cfg = dataclasses.replace(
@@ -108,18 +113,15 @@ def serve(
     secret = None if cfg.identity_secret is None else read_secret(Path(cfg.identity_secret))
     context = foxglove.Context()
     bridge = FoxgloveBridge(rig, secret, context)
-    try:
-        server = foxglove.start_server(
-            name=f"hil {rig}", host="127.0.0.1", port=port, context=context
-        )
-    except Exception as exc:  # the SDK raises its own error types (port taken, ...)
-        raise HilError(f"--foxglove: cannot serve on 127.0.0.1:{port}: {exc}") from None
+    server, gate = gated_server(
+        foxglove.start_server, port, allowed_origins, name=f"hil {rig}", context=context
+    )
     session = None
     try:
         session = open_session(cfg)
         with session.declare_subscriber(f"hil/{rig}/*", bridge.on_sample):
             print(
-                f"hil monitor: Foxglove WebSocket on ws://127.0.0.1:{server.port}, "
+                f"hil monitor: Foxglove WebSocket on ws://127.0.0.1:{gate.port}, "
                 f"bridging hil/{rig}/* from {', '.join(connect)}; "
                 "Ctrl-C ends it",
                 file=out,
@@ -131,6 +133,7 @@ def serve(
     except KeyboardInterrupt:
         return 0
     finally:
-        server.stop()
+        gate.stop()
+        server.stop()  # type: ignore[attr-defined]
         if session is not None:
             session.close()

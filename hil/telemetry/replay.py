@@ -483,6 +483,14 @@ def add_monitor_parser(subparsers: Any) -> None:
         help="--foxglove: the port on 127.0.0.1 (default: 8765; 0: any free one, printed)",
     )
     p.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="--foxglove: a browser origin admitted (repeatable, e.g. https://app.foxglove.dev;"
+        " default: none; a client that sends no Origin, not a web page, is admitted)",
+    )
+    p.add_argument(
         "--timeout",
         type=seconds(MAX_DURATION_S),
         default=5.0,
@@ -505,7 +513,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             raise ConfigError("--once and --foxglove do not go together")
         from .foxglove_live import serve
 
-        return serve(rig, connect, args.port, tel)
-    if args.port != 8765:
-        raise ConfigError("--port applies to --foxglove only")
+        return serve(rig, connect, args.port, tel, allowed_origins=args.allow_origin)
+    if args.port != 8765 or args.allow_origin:
+        raise ConfigError("--port and --allow-origin apply to --foxglove only")
     return run_monitor(rig, connect, once=args.once, timeout=args.timeout, tel=tel)

@@ -121,7 +121,8 @@ def test_a_foxglove_client_receives_the_rigs_channels(tmp_path: Path) -> None:
 def test_foxglove_options_are_checked() -> None:
     for args, text in (
         (["--foxglove", "--once"], "--once and --foxglove do not go together"),
-        (["--port", "9000"], "--port applies to --foxglove only"),
+        (["--port", "9000"], "--port and --allow-origin apply to --foxglove only"),
+        (["--allow-origin", "https://a.example"], "apply to --foxglove only"),
         (["--foxglove", "--port", "70000"], "a port is 0..65535"),
     ):
         r = subprocess.run([sys.executable, "-m", "hil.cli", "monitor", *args],
@@ -145,3 +146,58 @@ def test_without_foxglove_sdk_it_is_one_line(tmp_path: Path) -> None:
     assert r.stderr.strip().splitlines() == [
         "hil monitor: error: --foxglove needs the foxglove-sdk package: pip install foxglove-sdk"
     ]
+
+
+def _handshake(port: int, origin: str | None) -> str:
+    """What a WebSocket handshake on 127.0.0.1:port with this Origin gets: the server's
+    first op, ``refused <status>``, or ``failed``."""
+    from websockets.exceptions import InvalidStatus
+
+    try:
+        with websockets.connect(
+            f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, origin=origin, open_timeout=10
+        ) as ws:
+            return str(json.loads(ws.recv(timeout=10))["op"])
+    except InvalidStatus as exc:
+        return f"refused {exc.response.status_code}"
+    except Exception:  # not a WebSocket server this client can speak to
+        return "failed"
+
+
+@pytest.mark.zenoh
+def test_a_web_page_origin_is_refused_unless_allowed() -> None:
+    """A page in the operator's browser sends its Origin: only those given with
+    --allow-origin get the telemetry; a client that sends none (not a page) does."""
+    psutil = pytest.importorskip("psutil")
+    allowed = "https://app.foxglove.dev"
+    bridge = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "monitor", "--foxglove", "--port", "0",
+         "--connect", endpoint(free_port()), "--allow-origin", allowed],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert bridge.stdout is not None
+        line = bridge.stdout.readline()
+        found = re.search(r"Foxglove WebSocket on ws://127\.0\.0\.1:(\d+)", line)
+        assert found, (line, bridge.stderr.read() if bridge.poll() is not None else "")
+        port = int(found.group(1))
+        assert _handshake(port, "https://evil.example") == "refused 403"
+        assert _handshake(port, "null") == "refused 403"  # a sandboxed page or a file
+        assert _handshake(port, allowed) == "serverInfo"
+        assert _handshake(port, None) == "serverInfo"
+        # The SDK's own server (the bridge's other listening ports): a page that finds it
+        # gets no handshake, it speaks TLS with a certificate only the gate trusts.
+        others = {
+            c.laddr.port
+            for c in psutil.Process(bridge.pid).net_connections("inet")
+            if c.status == psutil.CONN_LISTEN and c.laddr.port != port
+        }
+        assert others
+        assert all(_handshake(p, "https://evil.example") == "failed" for p in others)
+    finally:
+        bridge.send_signal(signal.SIGINT)
+        rc = bridge.wait(30)
+    assert rc == 0
+    assert bridge.stderr is not None
+    err = bridge.stderr.read()
+    assert "refused a WebSocket from Origin https://evil.example" in err, err
