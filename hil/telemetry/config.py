@@ -133,7 +133,8 @@ class TelemetryConfig:
     ``usrpwd_dictionary`` the ones it accepts; ``access_control`` is a Zenoh ACL (JSON5);
     ``identity_secret`` keys the run identity the monitor checks
     (:mod:`hil.telemetry.identity`). Only paths are held, so the resolved config recorded
-    in every log carries no secret.
+    in every log carries no secret. What reaches off loopback needs mutual TLS or an ACL
+    that denies by default and grants named subjects (:meth:`exposures`).
     """
 
     enabled: bool = True
