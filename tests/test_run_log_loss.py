@@ -58,14 +58,15 @@ def test_realtime_drops_are_counted_and_in_the_exit_summary(tmp_path: Path) -> N
 
 
 def _kill_recorder_at(cycle: int, killed: dict[str, float]) -> Any:
-    """An ``on_loop`` hook: SIGKILL to the telemetry process as ``cycle`` begins (its
+    """An ``on_loop`` hook: SIGKILL to the telemetry process as ``cycle`` (or, when a
+    loaded machine made a real-time loop skip that slot, the first one after) begins (its
     loop time in ``killed["t"]``)."""
 
     def on_loop(loop: Any) -> None:
         begin = loop.io.begin_cycle
 
         def hooked(k: int) -> None:
-            if k == cycle:
+            if k >= cycle and not killed:
                 (child,) = [
                     p for p in multiprocessing.active_children() if p.name == "hil-telemetry"
                 ]
