@@ -11,6 +11,7 @@ records go to a shared-memory ring read by another process.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -161,6 +162,7 @@ class ControlLoop:
         self._stop = threading.Event()
         self._reset_requested = threading.Event()
         self._disabled_after_fault = False
+        self._next_slot = 0  # the slot after the last one begun: the shutdown's zero cycle
         self._last_event_t: dict[str, float] = {}
         #: Seconds spent so far in inline simulated drives (:func:`hil.inproc.handler_seconds`);
         #: with ``stats.host_us`` set, each cycle's host path is timed without them.
@@ -319,6 +321,8 @@ class ControlLoop:
                 if slot >= end_slot:
                     break
             safety.check_overrun(missed_now > 0)
+            self._next_slot = slot + 1
+            sent = False  # this cycle's torques (the fault path sends them before DISABLE)
             t = slot * Ts
             if self._reset_requested.is_set():
                 self._handle_reset(t)
@@ -374,6 +378,10 @@ class ControlLoop:
                         vel[i] = (q_last[i] - q_prev[i]) / Ts
                 active = safety.reaction_into(self.velocity if all_fresh else None, tau)
                 if not active and not self._disabled_after_fault:
+                    # This cycle's zero torques go out before DISABLE: a drive that misses
+                    # the DISABLE holds zero until its watchdog, not the reaction's last.
+                    if not tm.dry_run:
+                        io.send_torques(tau, slot)
                     io.disable(0.0)
                     self._disabled_after_fault = True
                     self.event(
@@ -383,9 +391,8 @@ class ControlLoop:
                         f"fault reaction over; drives disabled ({safety.detail})",
                     )
                     if tm.exit_on_fault:
-                        io.send_torques(tau, slot)
-                        # The zero torques sent after DISABLE are this cycle's: timed and
-                        # logged as every cycle is.
+                        # The zero torques before DISABLE are this cycle's: timed and logged
+                        # as every cycle is.
                         h, t_done = stats.cycles % hist, perf()
                         lat[h], latency[h] = late * 1e6, (t_done - t_sync) * 1e6
                         comp[h] = (t_done - t_rx) * 1e6
@@ -397,7 +404,8 @@ class ControlLoop:
                         stats.cycles += 1
                         stats.t = t  # the stop event comes after this cycle's, not before
                         break
-            if not tm.dry_run:
+                    sent = True
+            if not tm.dry_run and not sent:
                 io.send_torques(tau, slot)
             t_done = perf()
             if not tm.lockstep and clock.now() > target + Ts:
@@ -441,11 +449,22 @@ class ControlLoop:
         return stats
 
     def shutdown(self) -> None:
-        """Zero torque, disable the drives; best effort on a dead bus."""
+        """Zero torque, then disable the drives; best effort on a dead bus.
+
+        The zero torques go out in a cycle of their own (a new SYNC: a second, different
+        set-point for the last cycle is a conflict to a drive), so the last set-point each
+        drive holds is zero: a drive that misses the DISABLE holds no torque until its
+        watchdog. Not after a fault reaction's DISABLE (zeros went out before it) or in a
+        dry run (no torque was ever sent).
+        """
         self.stats.state = LoopState.STOPPING
         for i in range(self.n):
             self.tau[i] = 0.0
         try:
+            if not self.timing.dry_run and not self._disabled_after_fault:
+                with contextlib.suppress(Exception):  # the DISABLE goes out whatever happens
+                    self.io.begin_cycle(self._next_slot)
+                    self.io.send_torques(self.tau, self._next_slot)
             self.io.disable(self.timing.shutdown_timeout_s)  # the drives zero their torque
         finally:
             self.stats.state = LoopState.STOPPED

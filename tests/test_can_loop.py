@@ -91,7 +91,8 @@ def test_the_wire_never_carries_more_than_tau_max():
         tap.close()
     assert rep.stats.clamp_events > 0  # the paper's gains ask for 80 N m at the start
     sent = tap.torques()
-    assert len(sent) == 2 * rep.stats.cycles
+    assert len(sent) == 2 * (rep.stats.cycles + 1)  # and the shutdown's zero set-points
+    assert [tau for _, _, tau in sent[-2:]] == [0.0, 0.0]
     by_node = {1: 40.0, 2: 5.0}
     assert all(abs(tau) <= by_node[node] + 1e-12 for node, _, tau in sent)
     assert np.all(np.abs(rec["tau"]) <= np.array([40.0, 5.0]) + 1e-12)

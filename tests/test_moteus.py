@@ -372,7 +372,8 @@ def test_lockstep_run_is_the_closed_loop_one_period_late_and_settles(capsys):
 
 def test_the_torques_on_the_wire_are_the_records():
     """A listener on the in-process bus decodes every command: after the enable's zero,
-    one per cycle, its torque geared back to the joint the recorded one, never more."""
+    one per cycle, its torque geared back to the joint the recorded one, never more, then
+    the shutdown's zero before the stop."""
     cfg = moteus_config(run={"duration_s": 0.5})
     tap = can.Bus(interface="hil_inproc", channel=cfg.bus.channel)
     try:
@@ -388,8 +389,8 @@ def test_the_torques_on_the_wire_are_the_records():
         wire = [t for m in frames if m.arbitration_id == 0x8000 | servo
                 and (t := mp.command_torque(m.data)) is not None]  # fmt: skip
         assert all(m.is_fd and m.bitrate_switch for m in frames)
-        assert wire[0] == 0.0 and len(wire) == 1 + 200
-        joint = np.array(wire[1:]) * ratio[j] * sign[j]
+        assert wire[0] == 0.0 and wire[-1] == 0.0 and len(wire) == 1 + 200 + 1
+        joint = np.array(wire[1:-1]) * ratio[j] * sign[j]
         tol = np.abs(np.spacing(F(rec["tau"][:, j] / ratio[j]))) * ratio[j]
         assert np.all(np.abs(joint - rec["tau"][:, j]) <= tol)
         assert np.all(np.abs(joint) <= np.abs(rec["tau"][:, j]) * (1 + 1e-12))

@@ -723,9 +723,10 @@ class Cia402IO(JointIO):
     def disable(self, timeout_s: float) -> None:
         """Disable voltage (torque off, Switch On Disabled) by RPDO1 with a SYNC after it.
 
-        Inside a cycle whose RPDO1s are still to come (the loop's fault reaction, no
-        timeout) only their controlword changes. Otherwise a period of its own for the
-        disabling RPDO1, ended by a SYNC at which the drives actuate it; with a timeout (the
+        Inside a cycle whose RPDO1s are still to come (no timeout: a dry run's fault, where
+        none goes out) only their controlword changes. Otherwise the period's RPDO1s (the
+        loop's zero torques before it disables) get their SYNC, then a period of its own for
+        the disabling RPDO1, ended by a SYNC at which the drives actuate it; with a timeout (the
         loop's shutdown) the statusword confirms it by SDO (an SDO write for a drive that
         missed the frames), then the drives go to NMT Pre-operational: the cyclic exchange
         is over, so their RPDO and SYNC deadlines stop (CiA 301 NMT states).
