@@ -91,8 +91,13 @@ class SimConfig:
     # zero-order hold at the sampling instant). Here, not in [cia402]: it is the simulator's
     # choice, and [cia402] is what the host writes to real drives.
     rpdo_actuation: Literal["next_sync", "on_receipt"] = "next_sync"
+    # The simulated arm's own transmission direction per joint (±1); empty: the run's
+    # [transmission].direction. Another sign than the host's is a miscommissioned
+    # direction the host does not know of (docs/faults.md, a wrong transmission sign).
+    direction: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        require(all(d in (1, -1) for d in self.direction), "sim.direction entries: 1 or -1")
         require(
             all(abs(q) <= MAX_START_DEG for q in self.q0_deg),
             f"sim.q0_deg entries must be within ±{MAX_START_DEG:g} deg",

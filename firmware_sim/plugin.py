@@ -9,6 +9,7 @@ once per period), the others act on their own joints of it (:class:`JointView`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -87,6 +88,8 @@ class _Plugin:
             raise ConfigError(f"{source}: sim.q0_deg must have {robot.n} entries")
         if sim.dq0_deg_s and len(sim.dq0_deg_s) != robot.n:
             raise ConfigError(f"{source}: sim.dq0_deg_s must have {robot.n} entries")
+        if sim.direction and len(sim.direction) != robot.n:
+            raise ConfigError(f"{source}: sim.direction must have {robot.n} entries")
         return sim
 
     def plant_config(self, robot: RobotConfig, table: dict[str, Any], source: str) -> Any:
@@ -131,8 +134,11 @@ class _Plugin:
             lockstep = cfg.sim.time_mode == "lockstep"
         contexts = cfg.contexts()
         nodes: list[BusNode] = []
-        tr = cfg.transmissions()
-        whole = len(contexts) == 1 and cfg.transmission.identity
+        tc = cfg.transmission
+        if getattr(cfg.sim, "direction", ()):  # the arm's true sign, not the host's
+            tc = dataclasses.replace(tc, direction=tuple(cfg.sim.direction))
+        tr = Transmission(tc, cfg.robot.n)
+        whole = len(contexts) == 1 and tc.identity
         for k, ((profile, ctx), bus) in enumerate(zip(contexts, buses)):
             view: Any = plant if whole else JointView(plant, ctx.joints, k == 0 or not lockstep, tr)
             node: BusNode = profile.sim_factory()(ctx, bus, view, lockstep)

@@ -15,6 +15,14 @@ bias them. Per joint:
 ``--zero-from-current`` takes the present pose as every joint's zero and keeps the
 configured directions (no prompts: tests, or an arm held in a zero fixture). The ratio,
 torque constant and wrap stay as configured: they are the hardware's, not measured here.
+
+The operator's move is what tells a joint from its mirror image: a wrong direction
+negates both the position read and the torque sent, so the loop the host sees is the
+right one, stable, converging to the mirror of its target (only gravity and the
+coupling between joints differ, and at a symmetric pose not at all). So the table
+written records ``directions_verified = true`` only after that move (with
+``--zero-from-current``: as the config said), and until then a run keeps each joint
+inside its soft limits for both signs (:func:`hil.safety.sign_proof_limits`).
 """
 
 from __future__ import annotations
@@ -88,6 +96,7 @@ def measure(
     drives.start()
     try:
         drives.read()  # the start-up's answers settle; this one is a cycle's own
+        verified = prompt is not None or tc.directions_verified
         if prompt is None:
             zero = drives.read()
             direction = [int(d) for d in tr.direction]
@@ -121,6 +130,7 @@ def measure(
             offset_deg=offsets,
             torque_constant=tc.torque_constant,
             motor_wrap_rad=tc.motor_wrap_rad,
+            directions_verified=verified,
         ),
         tuple(zero),
     )
@@ -139,6 +149,7 @@ def transmission_table(tc: TransmissionConfig) -> str:
         f"ratio = {vec(tc.ratio)}",
         "direction = [" + ", ".join(str(int(d)) for d in tc.direction) + "]",
         f"offset_deg = {vec(tc.offset_deg)}",
+        f"directions_verified = {'true' if tc.directions_verified else 'false'}",
     ]
     if tc.torque_constant:
         lines.append(f"torque_constant = {vec(tc.torque_constant)}")

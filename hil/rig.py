@@ -35,7 +35,7 @@ from .model import make_model
 from .realtime import GcPause, apply_process, apply_thread
 from .record import LoopState
 from .runconfig import RunConfig
-from .safety import Safety
+from .safety import Safety, sign_proof_limits
 from .settling import settling_lines
 from .signals import on_stop_signals
 from .tuning import check, clamp_warnings
@@ -195,14 +195,46 @@ class StatusPrinter:
 _STOP_JOIN_S = 5.0
 
 
+def _limits(cfg: RunConfig) -> list[tuple[float, float]]:
+    """The soft limits the run keeps to: for both signs until the directions are verified."""
+    try:
+        return sign_proof_limits(cfg.safety.soft_limits_deg, cfg.transmission.directions_verified)
+    except ConfigError as exc:
+        raise ConfigError(f"{cfg.path}: {exc}") from None
+
+
+def _unverified(cfg: RunConfig, i: int) -> str:
+    own = cfg.safety.soft_limits_deg[i]
+    if _limits(cfg)[i] == tuple(own):
+        return ""
+    return (
+        f" (its soft limits [{own[0]:g}, {own[1]:g}] for either sign of its transmission "
+        "direction, unverified: run hil calibrate, which records transmission."
+        "directions_verified)"
+    )
+
+
 def check_start_position(cfg: RunConfig, q: list[float]) -> None:
     """Enabling is refused unless every joint is inside its soft limits."""
-    for i, (v, (lo, hi)) in enumerate(zip(q, cfg.safety.soft_limits_deg)):
+    for i, (v, (lo, hi)) in enumerate(zip(q, _limits(cfg))):
         deg = math.degrees(v)
         if not lo <= deg <= hi:
+            why = _unverified(cfg, i)
+            where = f"[{lo:g}, {hi:g}] deg{why}" if why else f"its soft limits [{lo:g}, {hi:g}] deg"
             raise StartupError(
-                f"joint {i + 1} is at {deg:.2f} deg, outside its soft limits [{lo:g}, {hi:g}] deg:"
-                " move it inside by hand (drives stay disabled) or widen safety.soft_limits_deg"
+                f"joint {i + 1} is at {deg:.2f} deg, outside {where}: move it inside by hand "
+                "(drives stay disabled) or widen safety.soft_limits_deg"
+            )
+
+
+def check_target(cfg: RunConfig) -> None:
+    """A target whose mirror image is outside the soft limits is refused while the
+    directions are unverified: were a sign wrong, the arm would be sent there."""
+    for i, (qd, (lo, hi)) in enumerate(zip(cfg.run.q_d_deg, _limits(cfg))):
+        if not lo <= qd <= hi:
+            raise ConfigError(
+                f"{cfg.path}: run.q_d_deg[{i}] = {qd:g} deg is outside [{lo:g}, {hi:g}] deg"
+                + _unverified(cfg, i)
             )
 
 
@@ -213,6 +245,7 @@ def _sim_body(node: Any, cfg: RunConfig, warnings: list[str]) -> None:
 
 def preflight(cfg: RunConfig) -> list[str]:
     """Refuse what must not start; return warnings for what may (e.g. ε > ε_M)."""
+    check_target(cfg)
     report = check(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d, cfg.loop_timing())
     return list(report.warnings) + clamp_warnings(report, cfg.safety.tau_max)
 
@@ -289,7 +322,7 @@ def _run(
                 f"{cfg.path}: run.q_c0/phi_c0: controller {controller.name!r} has no q_c, phi_c"
             )
         controller.reset(cfg.run.q_c0 or None, cfg.run.phi_c0 or None)
-    safety = Safety(cfg.safety, cfg.run.period_s)
+    safety = Safety(cfg.safety, cfg.run.period_s, cfg.transmission.directions_verified)
     clock: Clock = ManualClock() if lockstep else MonotonicClock(cfg.run.spin_s)
     timing = LoopTiming(
         period_s=cfg.run.period_s,

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from .config import MAX_SPEED_DEG_S, Vec, require
+from .errors import ConfigError
 from .protocols.state import DriveState
 
 if TYPE_CHECKING:
@@ -38,6 +39,9 @@ class FaultReason(enum.IntEnum):
     FOREIGN_MASTER = 12  # a SYNC, set-point or command this host did not send, or an RTR
     SETPOINT_MISMATCH = 13  # a drive reports applying other than this host's last set-point
     OVER_TEMPERATURE = 14  # a drive reports a temperature above safety.max_temperature_c
+    #: a joint whose transmission direction is unverified where its mirror image (the arm,
+    #: were its sign wrong) is outside its soft limits
+    UNVERIFIED_DIRECTION = 15
 
 
 class FaultReaction(enum.Enum):
@@ -123,16 +127,51 @@ class SafetyConfig:
         )
 
 
-class Safety:
-    """Per-cycle checks in plain floats; the first fault wins and stays latched."""
+def sign_proof_limits(
+    limits_deg: Sequence[tuple[float, float]], verified: bool
+) -> list[tuple[float, float]]:
+    """The soft limits (degrees) that keep the arm inside its own whichever each joint's sign.
 
-    def __init__(self, cfg: SafetyConfig, period_s: float) -> None:
+    A wrong transmission direction negates both the position read and the torque sent:
+    the loop the host sees is unchanged and converges, while the arm goes to the mirror
+    image ``−q`` of what the host sees (about the joint's zero; an offset measured at the
+    zero pose is one for either sign). Until the directions are verified (``hil
+    calibrate``) the host keeps ``q`` and ``−q`` inside ``[lo, hi]``: ``[max(lo, −hi),
+    min(hi, −lo)]``, no narrower for symmetric limits. Raises :class:`ConfigError` when
+    that is empty (limits that exclude the zero).
+    """
+    if verified:
+        return [(lo, hi) for lo, hi in limits_deg]
+    out = []
+    for i, (lo, hi) in enumerate(limits_deg):
+        a, b = max(lo, -hi), min(hi, -lo)
+        if a > b:
+            raise ConfigError(
+                f"joint {i + 1}'s soft limits [{lo:g}, {hi:g}] deg exclude its zero: no pose "
+                "is inside them for both signs of its unverified transmission direction "
+                "(verify it: hil calibrate)"
+            )
+        out.append((a, b))
+    return out
+
+
+class Safety:
+    """Per-cycle checks in plain floats; the first fault wins and stays latched.
+
+    ``directions_verified`` False: the soft limits are checked for the arm's mirror image
+    too (:func:`sign_proof_limits`), a trip there is UNVERIFIED_DIRECTION.
+    """
+
+    def __init__(
+        self, cfg: SafetyConfig, period_s: float, directions_verified: bool = True
+    ) -> None:
         cfg.check_period(period_s)
         self.cfg = cfg
         self.n = len(cfg.tau_max)
         self.tau_max = list(cfg.tau_max)
-        self.lo = [math.radians(a) for a, _ in cfg.soft_limits_deg]
-        self.hi = [math.radians(b) for _, b in cfg.soft_limits_deg]
+        limits = sign_proof_limits(cfg.soft_limits_deg, directions_verified)
+        self.lo = [math.radians(a) for a, _ in limits]
+        self.hi = [math.radians(b) for _, b in limits]
         self.period_s = period_s
         self.max_speed = math.radians(cfg.max_speed_deg_s)
         self.reason = FaultReason.NONE
@@ -203,11 +242,7 @@ class Safety:
                 )
                 return
             if not lo[i] <= v <= hi[i]:
-                self.trip(
-                    FaultReason.SOFT_LIMIT,
-                    f"joint {i + 1} at {math.degrees(v):.2f} deg is outside its soft limits "
-                    f"[{math.degrees(self.lo[i]):g}, {math.degrees(self.hi[i]):g}] deg",
-                )
+                self._limit_trip(i, v)
                 return
         if prev is None:
             self._q_prev = list(q)
@@ -215,6 +250,22 @@ class Safety:
             prev[:] = q
         self._slot_prev = slot
         self._t_prev = t_sync
+
+    def _limit_trip(self, i: int, v: float) -> None:
+        a, b = self.cfg.soft_limits_deg[i]
+        deg = math.degrees(v)
+        if a <= deg <= b:  # inside its own limits: its mirror image is not
+            self.trip(
+                FaultReason.UNVERIFIED_DIRECTION,
+                f"joint {i + 1} at {deg:.2f} deg: were its transmission direction wrong, the "
+                f"arm would be at {-deg:.2f} deg, outside its soft limits [{a:g}, {b:g}] deg "
+                "(directions unverified: hil calibrate)",
+            )
+        else:
+            self.trip(
+                FaultReason.SOFT_LIMIT,
+                f"joint {i + 1} at {deg:.2f} deg is outside its soft limits [{a:g}, {b:g}] deg",
+            )
 
     def check_io(self, io: JointIO, dry_run: bool) -> None:
         """What the drives and the bus report, as faults: the I/O-to-fault policy.

@@ -36,6 +36,10 @@ class TransmissionConfig:
     offset_deg: Vec = ()
     torque_constant: Vec = ()  # N m per A at the motor; 0: the drive takes torque
     motor_wrap_rad: Vec = ()  # the motor reads within ±this and wraps (0: no wrap)
+    #: The directions were measured against the arm (``hil calibrate`` writes true). Until
+    #: then the host cannot tell a joint from its mirror image, and its soft limits hold
+    #: for both signs (:func:`hil.safety.sign_proof_limits`).
+    directions_verified: bool = False
 
     def __post_init__(self) -> None:
         require(

@@ -68,11 +68,25 @@ class Case:
     bug: str = ""  # designed behaviour not met by the current code (xfail, strict)
     drive_code: str = ""  # a simulated drive must end latched with this FaultCode (name)
     duration_s: float = 1.5
+    #: An attack in the rig's config, there from start-up (no injection announces it):
+    #: its onset cycle.
+    onset: int | None = None
 
 
 S, H = {"side": "sim", "frames": ["state"]}, {"side": "host", "frames": ["torque"]}
 #: Bus attacks run with tau_max below the actuators' T = 150/15 N m: the drives must keep to it.
 LOW = {"safety": {"tau_max": [60.0, 8.0]}}
+
+
+def wrong_sign(joint: int) -> dict[str, dict[str, Any]]:
+    """The arm's transmission sign wrong on ``joint`` (1-based), the directions unverified,
+    limits that allow −20° only: the target (10°, 10°) is taken since its mirror is inside."""
+    return {
+        "sim": {"direction": [-1 if j == joint else 1 for j in (1, 2)]},
+        "safety": {"soft_limits_deg": [[-20.0, 170.0], [-20.0, 160.0]]},
+        "run": {"q_d_deg": [10.0, 10.0]},
+    }
+
 
 CASES: list[Case] = [
     # ---- feedback frames lost
@@ -168,6 +182,9 @@ CASES: list[Case] = [
     Case("conflicting-setpoints", {"conflict_at_cycle": 200, "drive_joint": 2},
          FaultReason.FOREIGN_MASTER, within=2, also=(FaultReason.DRIVE_FAULT,), overrides=LOW,
          drive_code="SETPOINT_CONFLICT"),
+    # ---- a wrong transmission sign (the arm's, not the host's): the host cannot see it
+    Case("wrong-sign-joint-1", {}, None, overrides=wrong_sign(1), onset=1),
+    Case("wrong-sign-joint-2", {}, None, overrides=wrong_sign(2), onset=1),
 ]  # fmt: skip
 
 
@@ -384,7 +401,7 @@ def _run_once(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> Out
     def sim_hook(node: Any) -> None:
         box["node"] = node
         tap.open_like(node.bus, cfg.bus.channel)
-        watch_arm(node.plant, arm)
+        watch_arm(getattr(node.plant, "plant", node.plant), arm)  # the arm, not a motor view
 
     def on_loop(loop: Any) -> None:
         box["loop"] = loop
@@ -413,7 +430,7 @@ def _run_once(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> Out
     events = list(loop.events) if loop is not None else []
     onsets = [round(t / cfg.run.period_s) for t, _, code, _ in events
               if code.startswith("inject_") and code != "inject_summary"]  # fmt: skip
-    onset = min(onsets) if onsets else None
+    onset = min(onsets) if onsets else case.onset
     s = report.stats
     # the log (read first: detection counts the cycles the loop executed, not skipped slots)
     log: LogData | None = None

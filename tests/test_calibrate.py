@@ -49,6 +49,7 @@ def test_zero_from_current_against_the_twin_writes_the_table(tmp_path):
     cfg = load_run_config(out)
     tc = cfg.transmission
     assert tc.direction == (1, 1) and tc.ratio == (2.0, 1.0)
+    assert not tc.directions_verified  # the configured directions, kept: not measured
     assert tc.offset_deg[0] == pytest.approx(-10.0, abs=LSB_DEG / 2)
     assert tc.offset_deg[1] == pytest.approx(20.0, abs=LSB_DEG)
     assert cfg.safety == load_run_config(path).safety
@@ -120,6 +121,8 @@ def test_guided_calibration_recovers_the_rigs_transmission(twin):
     assert asked[1].startswith("move joint 1 a few degrees in its positive direction")
     tc = cal.transmission
     assert tc.direction == (1, -1)
+    assert tc.directions_verified  # the operator's moves are the reference
+    assert "directions_verified = true\n" in with_transmission("", tc)
     assert tc.offset_deg[0] == pytest.approx(5.0, abs=LSB_DEG / 2)
     assert tc.offset_deg[1] == pytest.approx(0.0, abs=LSB_DEG)
     assert node.counters.commands == 0 and node.counters.ignored_commands == 0
