@@ -95,9 +95,14 @@ class SimConfig:
     # [transmission].direction. Another sign than the host's is a miscommissioned
     # direction the host does not know of (docs/faults.md, a wrong transmission sign).
     direction: tuple[int, ...] = ()
+    # Each simulated drive's torque sign against its own encoder (±1; empty: all 1): -1 is
+    # a drive whose torque is reversed (say its motor phases swapped), which no
+    # [transmission] fixes: the loop pushes that joint away (docs/faults.md).
+    torque_direction: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
-        require(all(d in (1, -1) for d in self.direction), "sim.direction entries: 1 or -1")
+        for key in ("direction", "torque_direction"):
+            require(all(d in (1, -1) for d in getattr(self, key)), f"sim.{key} entries: 1 or -1")
         require(
             all(abs(q) <= MAX_START_DEG for q in self.q0_deg),
             f"sim.q0_deg entries must be within ±{MAX_START_DEG:g} deg",

@@ -39,13 +39,20 @@ class JointView:
     """
 
     def __init__(
-        self, plant: Plant, joints: Sequence[int], integrates: bool, tr: Transmission
+        self,
+        plant: Plant,
+        joints: Sequence[int],
+        integrates: bool,
+        tr: Transmission,
+        torque_sign: Sequence[int] = (),
     ) -> None:
         self.plant = plant  # the whole arm
         self.joints = tuple(joints)
         self.n = len(self.joints)
         self.integrates = integrates
         self.tr = tr
+        #: each joint's torque sign against its encoder (sim.torque_direction), rig order
+        self.torque_sign = [float(s) for s in torque_sign] or [1.0] * len(plant.q)
         self.torque_bounds = [tr.motor_limit(j, plant.torque_bounds[j]) for j in self.joints]
         self.substeps = plant.substeps
 
@@ -74,7 +81,7 @@ class JointView:
 
     def apply_joint(self, i: int, u: float) -> None:
         j = self.joints[i]
-        self.plant.apply_joint(j, self.tr.joint_torque(j, u))
+        self.plant.apply_joint(j, self.torque_sign[j] * self.tr.joint_torque(j, u))
 
     def advance(self, dt: float, steps: int = 0) -> None:
         if self.integrates:
@@ -88,8 +95,9 @@ class _Plugin:
             raise ConfigError(f"{source}: sim.q0_deg must have {robot.n} entries")
         if sim.dq0_deg_s and len(sim.dq0_deg_s) != robot.n:
             raise ConfigError(f"{source}: sim.dq0_deg_s must have {robot.n} entries")
-        if sim.direction and len(sim.direction) != robot.n:
-            raise ConfigError(f"{source}: sim.direction must have {robot.n} entries")
+        for key in ("direction", "torque_direction"):
+            if getattr(sim, key) and len(getattr(sim, key)) != robot.n:
+                raise ConfigError(f"{source}: sim.{key} must have {robot.n} entries")
         return sim
 
     def plant_config(self, robot: RobotConfig, table: dict[str, Any], source: str) -> Any:
@@ -138,9 +146,11 @@ class _Plugin:
         if getattr(cfg.sim, "direction", ()):  # the arm's true sign, not the host's
             tc = dataclasses.replace(tc, direction=tuple(cfg.sim.direction))
         tr = Transmission(tc, cfg.robot.n)
-        whole = len(contexts) == 1 and tc.identity
+        signs = tuple(getattr(cfg.sim, "torque_direction", ()))
+        whole = len(contexts) == 1 and tc.identity and not signs
         for k, ((profile, ctx), bus) in enumerate(zip(contexts, buses)):
-            view: Any = plant if whole else JointView(plant, ctx.joints, k == 0 or not lockstep, tr)
+            integrates = k == 0 or not lockstep
+            view: Any = plant if whole else JointView(plant, ctx.joints, integrates, tr, signs)
             node: BusNode = profile.sim_factory()(ctx, bus, view, lockstep)
             if nodes:
                 node.share_time(nodes[0])

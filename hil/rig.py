@@ -31,11 +31,11 @@ from .drives.composite import CompositeIO
 from .errors import ConfigError, FaultError, LogError, StartupError
 from .faults import FaultInjector
 from .loop import ControlLoop, LoopStats, LoopTiming, percentiles
-from .model import make_model
+from .model import RobotModel, make_model
 from .realtime import GcPause, apply_process, apply_thread
 from .record import LoopState
 from .runconfig import RunConfig
-from .safety import Safety, sign_proof_limits
+from .safety import EnergyCheck, Safety, sign_proof_limits
 from .settling import settling_lines
 from .signals import on_stop_signals
 from .tuning import check, clamp_warnings
@@ -96,6 +96,7 @@ class RunReport:
     io_counters: Any = None  # the joint I/O's frame counters (IOCounters)
     interrupted: str = ""  # the signal (SIGINT, SIGTERM, SIGHUP) that ended the run, if one did
     faults: Any = None  # the run's FaultInjector (what was injected, for tests)
+    energy_peak: float | None = None  # the energy balance's largest gain (J), where checked
 
     @property
     def faulted(self) -> bool:
@@ -243,6 +244,17 @@ def _sim_body(node: Any, cfg: RunConfig, warnings: list[str]) -> None:
     node.run()
 
 
+def energy_check(cfg: RunConfig, model: RobotModel) -> EnergyCheck | None:
+    """The energy balance of the arm, where the model has its inertia ``H(q)`` (not in a
+    dry run, where a hand may move the arm)."""
+    sc, dyn = cfg.safety, model.dynamics()
+    if not sc.energy_margin_j or dyn is None or cfg.run.dry_run:
+        return None
+    window = max(2, round(sc.energy_window_s / cfg.run.period_s))
+    delay = cfg.loop_timing().actuation_delay
+    return EnergyCheck(model, dyn.inertia, delay, window, sc.energy_margin_j)
+
+
 def preflight(cfg: RunConfig) -> list[str]:
     """Refuse what must not start; return warnings for what may (e.g. ε > ε_M)."""
     check_target(cfg)
@@ -323,6 +335,7 @@ def _run(
             )
         controller.reset(cfg.run.q_c0 or None, cfg.run.phi_c0 or None)
     safety = Safety(cfg.safety, cfg.run.period_s, cfg.transmission.directions_verified)
+    safety.energy = energy_check(cfg, model)
     clock: Clock = ManualClock() if lockstep else MonotonicClock(cfg.run.spin_s)
     timing = LoopTiming(
         period_s=cfg.run.period_s,
@@ -471,6 +484,8 @@ def _run(
         printer.tick(final=True)
         report.stats = loop.stats
         report.io_counters = io.counters
+        if safety.energy is not None and math.isfinite(safety.energy.peak):
+            report.energy_peak = safety.energy.peak
         if "error" in result:
             raise result["error"]
     finally:
@@ -527,6 +542,11 @@ def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
         lines.append(
             f"others on the bus: another master's frames {c.master_frames}, conflicting "
             f"positions {c.conflicting_frames}; set-points unacknowledged {c.unacked_setpoints}"
+        )
+    if report.energy_peak is not None:
+        lines.append(
+            f"energy balance: the arm gained at most {report.energy_peak:.3f} J beyond the "
+            f"slack (safety.energy_margin_j = {cfg.safety.energy_margin_j:g} J)"
         )
     if s.fault:
         lines.append(f"FAULT latched ({s.fault_reason.name}) at cycle {s.fault_cycle}: {s.fault}")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -20,7 +20,10 @@ from .errors import ConfigError
 from .protocols.state import DriveState
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from .drives.base import JointIO
+    from .model import RobotModel
 
 
 class FaultReason(enum.IntEnum):
@@ -42,6 +45,9 @@ class FaultReason(enum.IntEnum):
     #: a joint whose transmission direction is unverified where its mirror image (the arm,
     #: were its sign wrong) is outside its soft limits
     UNVERIFIED_DIRECTION = 15
+    #: the arm gained more energy than the torques sent could give it: a torque acting
+    #: with the wrong sign (:class:`EnergyCheck`)
+    TORQUE_SIGN = 16
 
 
 class FaultReaction(enum.Enum):
@@ -76,6 +82,12 @@ class SafetyConfig:
     #: A drive reporting a higher temperature (°C, where its profile measures one) trips
     #: OVER_TEMPERATURE; 0: no host-side limit (the drive's own protection only).
     max_temperature_c: float = 0.0
+    #: The energy balance (:class:`EnergyCheck`): its window, and how many joules the arm
+    #: may gain beyond it before TORQUE_SIGN latches. 0 (the default): no check. In real
+    #: time the host does not know when the drives sampled, and a loaded machine was seen
+    #: to break the balance by 10 J: set it above the peak a run of the rig reports.
+    energy_window_s: float = 0.1
+    energy_margin_j: float = 0.0
 
     def __post_init__(self) -> None:
         n = len(self.tau_max)
@@ -98,6 +110,8 @@ class SafetyConfig:
             " stay enabled with no controller",
         )
         require(self.overrun_limit >= 0, "safety.overrun_limit must be >= 0 (0 = count only)")
+        require(0 < self.energy_window_s <= 1.0, "safety.energy_window_s must be in (0, 1] s")
+        require(self.energy_margin_j >= 0, "safety.energy_margin_j must be >= 0 (0: no check)")
         require(
             0 <= self.max_temperature_c < 1000,
             "safety.max_temperature_c must be in [0, 1000) °C (0 = no host-side limit)",
@@ -155,6 +169,129 @@ def sign_proof_limits(
     return out
 
 
+#: A sample this late (fraction of the period) restarts the energy balance's window: its
+#: velocities, from the sample times, would be off by as much.
+LATE_SAMPLE = 0.2
+
+
+class EnergyCheck:
+    """The arm cannot gain more energy than the torques sent give it (passivity).
+
+    Over the last ``window`` periods ``s..e``: ``ΔU + ΔKE ≤ W``, with ``W = Σ τ·Δq`` the
+    work of the torques sent (each held over its period, acting ``delay`` periods after
+    it went out), ``U = ϒ(q)θ`` the model's potential and ``KE = ½ q̇ᵀH(q)q̇`` from the
+    model's inertia and the central difference of the positions (so ``e`` is one sample
+    old); friction only takes energy. A torque that acts with the wrong sign (a drive's
+    torque reversed against its encoder: the loop then pushes the arm away, into its
+    soft limits) breaks the balance at twice the rate it pumps energy in. The slack: the
+    potential's uncertainty ``Σ (θ_M − |θ|)·|Δϒ|``, a quarter of the kinetic energies
+    (the difference's error), ``Σ |τ_k − τ_{k−1}|·|Δq|`` (a set-point takes over when it
+    arrives, within the period), and ``margin_j`` J. A wrong transmission sign (position
+    and torque both reversed) keeps the host's balance, but where gravity tells the
+    mirror image apart.
+    """
+
+    #: The kinetic energies' relative slack (a central difference of sampled positions).
+    KE_SLACK = 0.25
+
+    def __init__(
+        self,
+        model: RobotModel,
+        inertia: Callable[[Sequence[float]], np.ndarray],
+        delay: Sequence[int],
+        window: int,
+        margin_j: float,
+    ) -> None:
+        self.model, self.inertia = model, inertia
+        self.n, self.p = model.n, model.p
+        self.theta = list(model.theta)
+        self.slack = [b - abs(t) for b, t in zip(model.cfg.theta_bound, model.theta)]
+        self.delay = list(delay)
+        self.window = window
+        self.margin = margin_j
+        self._tau = [[0.0] * self.n for _ in range(max(self.delay) + 2)]  # newest first
+        size = window + 3  # s − 1 .. e + 1: the central differences at both ends
+        self._q = [[0.0] * self.n for _ in range(size)]
+        self._ups = [[0.0] * self.p for _ in range(size)]  # ϒ(q) of each sample
+        self._w = [0.0] * size  # cumulative work at each sample
+        self._dw = [0.0] * size  # cumulative bound of its error (when a torque took over)
+        self._ke = [0.0] * size  # kinetic energy at each sample (once its next is in)
+        self._t = [0.0] * size  # when each was sampled (a late cycle samples late)
+        self._v = [0.0] * self.n
+        self._len = 0  # samples since the last restart (at most size)
+        self._k = 0  # the newest sample's slot in the rings
+        self.peak = -math.inf  # the largest gain seen beyond the slack (J): the margin used
+
+    def restart(self) -> None:
+        """No fresh sample (or a fault): the next one starts a new window."""
+        self._len = 0
+
+    def sent(self, tau: Sequence[float]) -> None:
+        ring = self._tau
+        last = ring.pop()
+        last[:] = tau
+        ring.insert(0, last)
+
+    def sample(self, q: Sequence[float], t: float) -> str:
+        """Take this cycle's positions, sampled at ``t`` (s); what is wrong, or ''."""
+        size, k = len(self._w), self._k
+        nk = (k + 1) % size
+        qn, qk = self._q[nk], self._q[k]
+        qn[:] = q
+        self._t[nk] = t
+        self.model.potential_into(q, self._ups[nk])
+        w = dw = 0.0
+        if self._len:
+            tau, d = self._tau, self.delay
+            for i in range(self.n):
+                # The torque sent d periods before this one acted, but for the time its
+                # successor took to arrive: the one before it, then.
+                step = q[i] - qk[i]
+                held = tau[d[i]][i]
+                w += held * step
+                dw += abs((held - tau[d[i] + 1][i]) * step)
+        self._w[nk] = self._w[k] + w if self._len else 0.0
+        self._dw[nk] = self._dw[k] + dw if self._len else 0.0
+        if self._len >= 2:  # the previous sample's velocity, from its two neighbours
+            kp = (k - 1) % size
+            qp, v = self._q[kp], self._v
+            dt = t - self._t[kp]
+            for i in range(self.n):
+                v[i] = q[i] - qp[i]
+            H = self.inertia(qk).tolist()  # plain floats: a numpy element costs ~0.1 us
+            ke = 0.0
+            for i in range(self.n):
+                row, vi = H[i], v[i]
+                for j in range(self.n):
+                    ke += vi * row[j] * v[j]
+            self._ke[k] = 0.5 * ke / (dt * dt) if dt > 0.0 else math.inf
+        self._k = nk
+        self._len = min(self._len + 1, size)
+        if self._len < 3:  # no kinetic energy yet
+            return ""
+        # From the restart's second sample (the first with a velocity) until the window is
+        # full, then the last ``window`` periods.
+        e, s = k, (nk + 2 if self._len == size else nk - self._len + 2) % size
+        us, ue = self._ups[s], self._ups[e]
+        du = slack = 0.0
+        for j in range(self.p):
+            dy = ue[j] - us[j]
+            du += dy * self.theta[j]
+            slack += self.slack[j] * abs(dy)
+        ke_s, ke_e = self._ke[s], self._ke[e]
+        slack += self.KE_SLACK * (ke_s + ke_e) + self._dw[e] - self._dw[s]
+        gained = du + ke_e - ke_s - (self._w[e] - self._w[s]) - slack
+        if gained > self.peak:
+            self.peak = gained
+        if gained <= self.margin:
+            return ""
+        return (
+            f"the arm gained {gained:.2f} J more than the torques sent gave it in "
+            f"{(e - s) % size} cycles (margin {self.margin:g} J): a torque acting with the wrong "
+            "sign (a drive's torque reversed against its encoder?), or a push from outside"
+        )
+
+
 class Safety:
     """Per-cycle checks in plain floats; the first fault wins and stays latched.
 
@@ -185,6 +322,7 @@ class Safety:
         self._slot_prev = 0
         self._t_prev = 0.0
         self._fault_cycles = 0
+        self.energy: EnergyCheck | None = None  # set by the rig (not in a dry run)
         #: Cycles of the reaction, the trip's first: its torques act for reaction_time_s.
         self._reaction_cycles = math.ceil(cfg.reaction_time_s / period_s - 1e-9)
 
@@ -205,6 +343,8 @@ class Safety:
         self.stale_run = 0
         self.overrun_run = 0
         self._q_prev = None
+        if self.energy is not None:
+            self.energy.restart()
 
     def check_feedback(
         self, q: Sequence[float], all_fresh: bool, missing: str, slot: int, t_sync: float
@@ -218,6 +358,8 @@ class Safety:
         on meanwhile.
         """
         if not all_fresh:
+            if self.energy is not None:
+                self.energy.restart()
             self.stale_run += 1
             if self.stale_run >= self.cfg.stale_limit:
                 self.trip(
@@ -244,6 +386,14 @@ class Safety:
             if not lo[i] <= v <= hi[i]:
                 self._limit_trip(i, v)
                 return
+        e = self.energy
+        if e is not None and not self.faulted:
+            late = t_sync - slot * self.period_s
+            if prev is None or slot != self._slot_prev + 1 or late > LATE_SAMPLE * self.period_s:
+                e.restart()  # a skipped slot, or a late sample: spans the balance cannot time
+            why = e.sample(q, t_sync)
+            if why:
+                self.trip(FaultReason.TORQUE_SIGN, why)
         if prev is None:
             self._q_prev = list(q)
         else:
@@ -341,6 +491,8 @@ class Safety:
                 clamped[i] = False
         if any_clamped:
             self.clamp_events += 1
+        if self.energy is not None:
+            self.energy.sent(tau)
 
     def reaction_into(self, velocity: Sequence[float] | None, tau: list[float]) -> bool:
         """The latched fault's torque; False once the reaction is over (then disable), with

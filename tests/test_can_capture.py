@@ -86,10 +86,11 @@ def test_capture_bus_records_what_is_sent_and_received() -> None:
         ring.close()
 
 
-def test_the_zero_torques_sent_after_disable_are_in_the_log(tmp_path: Path) -> None:
-    """A node that dies latches FEEDBACK_LOST; the loop disables the drives and sends one last
-    cycle of zero torques. That cycle is in /control, and its frames are in /can after the
-    DISABLE command (failed before: the last /control row was the cycle before it)."""
+def test_the_zero_torques_sent_before_disable_are_in_the_log(tmp_path: Path) -> None:
+    """A node that dies latches FEEDBACK_LOST; the loop's last cycle sends zero torques, then
+    disables the drives. That cycle is in /control (failed once: the last /control row was
+    the cycle before it), and its zero set-points are in /can just before the DISABLE
+    command: the last each drive got."""
     cfg = demo_config(tmp_path)
     out = tmp_path / "run.mcap"
     r = run_demo(cfg, out, "--duration", "3", "--inject", "node_dies=1.5s")
@@ -107,8 +108,8 @@ def test_the_zero_torques_sent_after_disable_are_in_the_log(tmp_path: Path) -> N
         k for k, m in enumerate(tx)
         if m["id"] == disable_id and bytes.fromhex(m["data"]) == disable_data
     )  # fmt: skip
-    after = [codec.decode(m["id"], bytes.fromhex(m["data"])) for m in tx[first_disable + 1 :]]
-    torques = [m for m in after if isinstance(m, TorqueCommand)]
+    before = [codec.decode(m["id"], bytes.fromhex(m["data"])) for m in tx[:first_disable]]
+    torques = [m for m in before if isinstance(m, TorqueCommand)][-2:]
     assert sorted(m.node for m in torques) == [1, 2]
     assert all(m.raw == 0 and m.cycle == last["cycle"] & 0xFFFF for m in torques)
 

@@ -21,7 +21,7 @@ import pytest
 from can_helpers import ROOT, rig_config
 
 from hil.errors import ConfigError, StartupError
-from hil.rig import run
+from hil.rig import run, summary_lines
 from hil.runconfig import load_run_config
 from hil.safety import FaultReason, Safety, SafetyConfig, sign_proof_limits
 
@@ -147,3 +147,48 @@ def test_a_start_pose_whose_mirror_is_beyond_is_refused():
     )
     with pytest.raises(StartupError, match=r"joint 1 is at 25.00 deg, outside \[-20, 20\] deg"):
         run(cfg, with_sim=True, quiet=True, record=False)
+
+
+# ---------------------------------------------------------------- a torque reversed
+
+ENERGY = {"energy_margin_j": 5.0}  # the balance on (off by default): lockstep times exactly
+
+
+@pytest.mark.parametrize("joint", [0, 1])
+@pytest.mark.parametrize("profile", PROFILES)
+def test_a_drive_whose_torque_is_reversed_latches_before_the_limits(profile: str, joint: int):
+    """A drive's torque reversed against its encoder (``sim.torque_direction``): the loop
+    pushes that joint away and it ran into its soft limit (measured before: SOFT_LIMIT at
+    cycle 200 with the arm at −229° beyond −170°; joint 2: POSITION_JUMP, the arm at
+    −226° beyond −160°). The energy balance latches TORQUE_SIGN within 0.1 s, the arm
+    inside its limits all along (the fault reaction's fall included)."""
+    cfg = rig_config(PROFILES[profile], sim={"torque_direction": _flipped(joint)}, safety=ENERGY)
+    box: dict[str, Any] = {}
+    rep = run(cfg, with_sim=True, quiet=True, record=False, sim_hook=_arm(box))
+    s = rep.stats
+    assert s.fault_reason is FaultReason.TORQUE_SIGN, s.fault
+    assert s.fault_cycle * cfg.run.period_s <= 0.1
+    for lo, (limit, _) in zip(box["lo"], cfg.safety.soft_limits_deg):
+        assert lo > limit
+
+
+@pytest.mark.parametrize(
+    "path",
+    ["config/demo.toml", "config/sim_mit.toml", "config/sim_moteus.toml",
+     "config/sim_odrive.toml", "config/sim_robstride.toml", "config/sim_cia402.toml",
+     "config/sim_mixed.toml", "config/sim_two_buses.toml", "config/arm2dof_urdf.toml",
+     "config/arm3dof.toml", "config/ur5e.toml"],
+)  # fmt: skip
+def test_the_energy_balance_holds_on_every_shipped_rig(path: str):
+    """Every shipped simulated rig, 2 s from rest to its target: the arm never gains more
+    than a tenth of the margin beyond the slack (measured: at most 0.007 J), as the
+    summary says."""
+    cfg = rig_config(path, run={"duration_s": 2.0}, safety=ENERGY)
+    box: dict[str, Any] = {}
+    rep = run(cfg, with_sim=True, quiet=True, record=False, on_loop=lambda lp: box.update(lp=lp))
+    assert not rep.stats.fault
+    energy = box["lp"].safety.energy
+    assert energy is not None
+    assert energy.peak < 0.1 * cfg.safety.energy_margin_j
+    (line,) = [x for x in summary_lines(cfg, rep) if x.startswith("energy balance")]
+    assert f"at most {energy.peak:.3f} J beyond the slack" in line
