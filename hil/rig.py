@@ -31,11 +31,11 @@ from .drives.composite import CompositeIO
 from .errors import ConfigError, FaultError, LogError, StartupError
 from .faults import FaultInjector
 from .loop import ControlLoop, LoopStats, LoopTiming, percentiles
-from .model import make_model
+from .model import RobotModel, make_model
 from .realtime import GcPause, apply_process, apply_thread
 from .record import LoopState
 from .runconfig import RunConfig
-from .safety import Safety
+from .safety import EnergyCheck, Safety, sign_proof_limits
 from .settling import settling_lines
 from .signals import on_stop_signals
 from .tuning import check, clamp_warnings
@@ -96,6 +96,7 @@ class RunReport:
     io_counters: Any = None  # the joint I/O's frame counters (IOCounters)
     interrupted: str = ""  # the signal (SIGINT, SIGTERM, SIGHUP) that ended the run, if one did
     faults: Any = None  # the run's FaultInjector (what was injected, for tests)
+    energy_peak: float | None = None  # the energy balance's largest gain (J), where checked
 
     @property
     def faulted(self) -> bool:
@@ -195,14 +196,46 @@ class StatusPrinter:
 _STOP_JOIN_S = 5.0
 
 
+def _limits(cfg: RunConfig) -> list[tuple[float, float]]:
+    """The soft limits the run keeps to: for both signs until the directions are verified."""
+    try:
+        return sign_proof_limits(cfg.safety.soft_limits_deg, cfg.transmission.directions_verified)
+    except ConfigError as exc:
+        raise ConfigError(f"{cfg.path}: {exc}") from None
+
+
+def _unverified(cfg: RunConfig, i: int) -> str:
+    own = cfg.safety.soft_limits_deg[i]
+    if _limits(cfg)[i] == tuple(own):
+        return ""
+    return (
+        f" (its soft limits [{own[0]:g}, {own[1]:g}] for either sign of its transmission "
+        "direction, unverified: run hil calibrate, which records transmission."
+        "directions_verified)"
+    )
+
+
 def check_start_position(cfg: RunConfig, q: list[float]) -> None:
     """Enabling is refused unless every joint is inside its soft limits."""
-    for i, (v, (lo, hi)) in enumerate(zip(q, cfg.safety.soft_limits_deg)):
+    for i, (v, (lo, hi)) in enumerate(zip(q, _limits(cfg))):
         deg = math.degrees(v)
         if not lo <= deg <= hi:
+            why = _unverified(cfg, i)
+            where = f"[{lo:g}, {hi:g}] deg{why}" if why else f"its soft limits [{lo:g}, {hi:g}] deg"
             raise StartupError(
-                f"joint {i + 1} is at {deg:.2f} deg, outside its soft limits [{lo:g}, {hi:g}] deg:"
-                " move it inside by hand (drives stay disabled) or widen safety.soft_limits_deg"
+                f"joint {i + 1} is at {deg:.2f} deg, outside {where}: move it inside by hand "
+                "(drives stay disabled) or widen safety.soft_limits_deg"
+            )
+
+
+def check_target(cfg: RunConfig) -> None:
+    """A target whose mirror image is outside the soft limits is refused while the
+    directions are unverified: were a sign wrong, the arm would be sent there."""
+    for i, (qd, (lo, hi)) in enumerate(zip(cfg.run.q_d_deg, _limits(cfg))):
+        if not lo <= qd <= hi:
+            raise ConfigError(
+                f"{cfg.path}: run.q_d_deg[{i}] = {qd:g} deg is outside [{lo:g}, {hi:g}] deg"
+                + _unverified(cfg, i)
             )
 
 
@@ -211,8 +244,20 @@ def _sim_body(node: Any, cfg: RunConfig, warnings: list[str]) -> None:
     node.run()
 
 
+def energy_check(cfg: RunConfig, model: RobotModel) -> EnergyCheck | None:
+    """The energy balance of the arm, where the model has its inertia ``H(q)`` (not in a
+    dry run, where a hand may move the arm)."""
+    sc, dyn = cfg.safety, model.dynamics()
+    if not sc.energy_margin_j or dyn is None or cfg.run.dry_run:
+        return None
+    window = max(2, round(sc.energy_window_s / cfg.run.period_s))
+    delay = cfg.loop_timing().actuation_delay
+    return EnergyCheck(model, dyn.inertia, delay, window, sc.energy_margin_j)
+
+
 def preflight(cfg: RunConfig) -> list[str]:
     """Refuse what must not start; return warnings for what may (e.g. ε > ε_M)."""
+    check_target(cfg)
     report = check(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d, cfg.loop_timing())
     return list(report.warnings) + clamp_warnings(report, cfg.safety.tau_max)
 
@@ -289,7 +334,8 @@ def _run(
                 f"{cfg.path}: run.q_c0/phi_c0: controller {controller.name!r} has no q_c, phi_c"
             )
         controller.reset(cfg.run.q_c0 or None, cfg.run.phi_c0 or None)
-    safety = Safety(cfg.safety, cfg.run.period_s)
+    safety = Safety(cfg.safety, cfg.run.period_s, cfg.transmission.directions_verified)
+    safety.energy = energy_check(cfg, model)
     clock: Clock = ManualClock() if lockstep else MonotonicClock(cfg.run.spin_s)
     timing = LoopTiming(
         period_s=cfg.run.period_s,
@@ -438,6 +484,8 @@ def _run(
         printer.tick(final=True)
         report.stats = loop.stats
         report.io_counters = io.counters
+        if safety.energy is not None and math.isfinite(safety.energy.peak):
+            report.energy_peak = safety.energy.peak
         if "error" in result:
             raise result["error"]
     finally:
@@ -495,6 +543,11 @@ def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
         lines.append(
             f"others on the bus: another master's frames {c.master_frames}, conflicting "
             f"positions {c.conflicting_frames}; set-points unacknowledged {c.unacked_setpoints}"
+        )
+    if report.energy_peak is not None:
+        lines.append(
+            f"energy balance: the arm gained at most {report.energy_peak:.3f} J beyond the "
+            f"slack (safety.energy_margin_j = {cfg.safety.energy_margin_j:g} J)"
         )
     if s.fault:
         lines.append(f"FAULT latched ({s.fault_reason.name}) at cycle {s.fault_cycle}: {s.fault}")

@@ -69,6 +69,9 @@ class Case:
     drive_code: str = ""  # a simulated drive must end latched with this FaultCode (name)
     duration_s: float = 1.5
     config: str = "config/demo.toml"  # the rig: the demo, or one of its drive profiles'
+    #: An attack in the rig's config, there from start-up (no injection announces it):
+    #: its onset cycle.
+    onset: int | None = None
 
 
 S, H = {"side": "sim", "frames": ["state"]}, {"side": "host", "frames": ["torque"]}
@@ -79,6 +82,19 @@ COPY = {"side": "sim", "frames": ["all"], "duplicate_rate": 1.0, "from_cycle": 2
 POLLED = ("mit", "odrive", "moteus", "robstride")
 #: Bus attacks run with tau_max below the actuators' T = 150/15 N m: the drives must keep to it.
 LOW = {"safety": {"tau_max": [60.0, 8.0]}}
+#: The energy balance on (safety.energy_margin_j is 0 by default).
+ENERGY = {"safety": {"energy_margin_j": 5.0}}
+
+
+def wrong_sign(joint: int) -> dict[str, dict[str, Any]]:
+    """The arm's transmission sign wrong on ``joint`` (1-based), the directions unverified,
+    limits that allow −20° only: the target (10°, 10°) is taken since its mirror is inside."""
+    return {
+        "sim": {"direction": [-1 if j == joint else 1 for j in (1, 2)]},
+        "safety": {"soft_limits_deg": [[-20.0, 170.0], [-20.0, 160.0]]},
+        "run": {"q_d_deg": [10.0, 10.0]},
+    }
+
 
 CASES: list[Case] = [
     # ---- feedback frames lost
@@ -181,6 +197,14 @@ CASES: list[Case] = [
            config=f"config/sim_{p}.toml") for p in POLLED),
     *(Case(f"copy-1-cycle-{p}", {**COPY, "until_cycle": 200}, None,
            anomaly="io.duplicate_frames", config=f"config/sim_{p}.toml") for p in POLLED),
+    # ---- a wrong transmission sign (the arm's, not the host's): the host cannot see it
+    Case("wrong-sign-joint-1", {}, None, overrides=wrong_sign(1), onset=1),
+    Case("wrong-sign-joint-2", {}, None, overrides=wrong_sign(2), onset=1),
+    # ---- a drive whose torque is reversed against its encoder: the loop pushes the arm away
+    Case("reversed-torque-joint-1", {}, FaultReason.TORQUE_SIGN, within=25,
+         overrides={"sim": {"torque_direction": [-1, 1]}, **ENERGY}, onset=1),
+    Case("reversed-torque-joint-2", {}, FaultReason.TORQUE_SIGN, within=50,
+         overrides={"sim": {"torque_direction": [1, -1]}, **ENERGY}, onset=1),
 ]  # fmt: skip
 
 
@@ -427,7 +451,7 @@ def _run_once(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> Out
     events = list(loop.events) if loop is not None else []
     onsets = [round(t / cfg.run.period_s) for t, _, code, _ in events
               if code.startswith("inject_") and code != "inject_summary"]  # fmt: skip
-    onset = min(onsets) if onsets else None
+    onset = min(onsets) if onsets else case.onset
     s = report.stats
     # the log (read first: detection counts the cycles the loop executed, not skipped slots)
     log: LogData | None = None
