@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import threading
 from pathlib import Path
+from typing import Any
 
 import can
 import pytest
@@ -116,3 +118,74 @@ def test_export_refuses_an_unknown_format_and_an_existing_file(
     r = hil("replay", str(can_log), "--export", str(existing))
     assert r.returncode == 6 and "exists; --export never overwrites" in r.stderr
     assert existing.read_text() == "keep"
+
+
+def _with_can_message(src: Path, dst: Path, change: dict[str, Any], at: int = 5) -> Path:
+    """A copy of the log ``src`` (header, schemas, channels, metadata, attachments, every
+    message) with /can message ``at`` changed by ``change``."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with src.open("rb") as fh, dst.open("wb") as out:
+        reader = make_reader(fh)
+        w = Writer(out)
+        w.start(profile="", library=reader.get_header().library)
+        ids: dict[int, int] = {}
+        k = 0
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if channel.id not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            data = msg.data
+            if channel.topic == "/can":
+                if k == at:
+                    data = json.dumps({**json.loads(data), **change}).encode()
+                k += 1
+            w.add_message(ids[channel.id], msg.log_time, data, msg.publish_time, msg.sequence)
+        fh.seek(0)
+        for m in make_reader(fh).iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        fh.seek(0)
+        for a in make_reader(fh).iter_attachments():
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        w.finish()
+    return dst
+
+
+HOSTILE_FRAMES = {
+    "data not hex": {"data": "zz11"},
+    "data with spaces": {"data": "01 02"},
+    "id 2**40": {"id": 2**40},
+    "standard id 0x800": {"id": 0x800, "extended": False},
+    "negative id": {"id": -1},
+    "dlc 100": {"dlc": 100},
+    "classic data of 9 bytes": {"data": "00" * 9, "fd": False},
+    "dir sideways": {"dir": "up"},
+}
+
+
+@pytest.mark.parametrize("case", list(HOSTILE_FRAMES))
+def test_a_hostile_can_frame_is_one_line_and_exit_6_neither_exported_nor_sent(
+    can_log: Path, tmp_path: Path, case: str
+) -> None:
+    """One forged /can message among real ones: refused before anything is written or sent.
+    (python-can itself takes ``id`` 2**40 and ``dlc`` 100 with check=False, as a log is read.)"""
+    bad = _with_can_message(can_log, tmp_path / "x.mcap", HOSTILE_FRAMES[case])
+    out = tmp_path / "x.asc"
+    for extra in (["--export", str(out)], ["--to-bus", "vcan0"]):
+        r = hil("replay", str(bad), *extra)
+        assert r.returncode == 6, (r.returncode, r.stderr[-2000:])
+        assert "Traceback" not in r.stderr
+        (line,) = r.stderr.strip().splitlines()
+        assert line.startswith(f"hil replay: error: {bad}: /can message 5:"), line
+        assert r.stdout == ""
+    assert not out.exists()
+
+
+def test_the_copy_helper_keeps_a_replayable_log(can_log: Path, tmp_path: Path) -> None:
+    same = _with_can_message(can_log, tmp_path / "same.mcap", {})
+    r = hil("replay", str(same), "--export", str(tmp_path / "x.log"))
+    assert r.returncode == 0, r.stderr
+    assert read_log(same, can=True).messages("/can") == read_log(can_log, can=True).messages(
+        "/can"
+    )

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Any
 
 from ..record import SCALAR_FIELDS, LoopState, RecordLayout
@@ -171,9 +172,37 @@ def check_message(topic: str, msg: Any) -> str | None:
         for key, v in msg.items():
             if key not in ("t", "cycle") and not array(v):
                 return f"{key!r} is not {what}"
+    if topic == CAN:
+        problem = can_frame_problem(msg)
+        if problem is not None:
+            return problem
     t = msg["t"]
     if t is None or not math.isfinite(t):
         return "'t' is not a finite number"
+    return None
+
+
+_HEX = re.compile(r"(?:[0-9a-fA-F]{2})*")
+
+
+def can_frame_problem(msg: dict[str, Any]) -> str | None:
+    """What makes a typed ``/can`` message no frame a CAN bus carries, or None: an id
+    beyond its 11 or 29 bits, a DLC or data beyond 8 (classic) or 64 (FD) bytes, data
+    that is not hex, a direction other than tx/rx. Such a frame is neither exported nor
+    sent (python-can sends what it is given)."""
+    bits = 29 if msg["extended"] else 11
+    most = 64 if msg["fd"] else 8
+    arb, dlc, data, bus = msg["id"], msg["dlc"], msg["data"], msg["bus"]
+    if msg["dir"] not in ("tx", "rx"):
+        return f"'dir' {msg['dir'][:20]!r} is neither 'tx' nor 'rx'"
+    if not 0 <= arb < 1 << bits:
+        return f"'id' {arb} is beyond a {bits}-bit id"
+    if not 0 <= dlc <= most:
+        return f"'dlc' {dlc} is outside 0..{most}"
+    if len(data) > 2 * most or _HEX.fullmatch(data) is None:
+        return f"'data' is not up to {most} bytes of hex"
+    if bus < 0:
+        return f"'bus' {bus} is negative"
     return None
 
 
