@@ -6,12 +6,21 @@ import json
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import can
 import pytest
+from can_helpers import demo_config as demo_config_of
 
+from firmware_sim.bus_node import NodeTiming, TimeMode
+from firmware_sim.node import SimNode
+from firmware_sim.plant import Arm2DofPlant
+from hil.errors import BusError
+from hil.protocols.default import Codec, WireConfig
+from hil.protocols.drive_states import DriveState
 from hil.telemetry.canreplay import to_bus
 from hil.telemetry.mcap_io import read_log
 from tests.test_can_capture import ROOT, demo_config, run_demo
@@ -57,6 +66,7 @@ def test_an_export_reads_back_frame_for_frame(can_log: Path, tmp_path: Path, suf
 
 
 def test_to_bus_plays_the_frames_in_order_with_their_gaps(can_log: Path) -> None:
+    """Both directions onto a bus where nothing answers (the listener only listens)."""
     logged = sorted(read_log(can_log, can=True).messages("/can"), key=lambda m: m["t"])
     got: list[tuple[float, can.Message]] = []
     rx = can.Bus(interface="virtual", channel="replay-to-bus")
@@ -73,7 +83,8 @@ def test_to_bus_plays_the_frames_in_order_with_their_gaps(can_log: Path) -> None
     t = threading.Thread(target=listen)
     t.start()
     try:
-        sent = to_bus(read_log(can_log, can=True), "replay-to-bus", "virtual")
+        log = read_log(can_log, can=True)
+        sent = to_bus(log, "replay-to-bus", "virtual", host_frames=True, listen_s=0.5)
     finally:
         done.set()
         t.join(10)
@@ -91,6 +102,121 @@ def test_to_bus_plays_the_frames_in_order_with_their_gaps(can_log: Path) -> None
     assert sorted(late)[len(late) // 2] < 0.05
     span_logged = logged[-1]["t"] - logged[0]["t"]
     assert span_logged > 0.3  # a 0.4 s run: the check above is about real gaps
+
+
+#: Not a frame of the default protocol (an extended id): the twin counts it foreign.
+SENTINEL = 0x1FFFFFFF
+
+
+class _Gate:
+    """Lets every frame through to the twin and notes the sentinel's arrival."""
+
+    def __init__(self) -> None:
+        self.sentinel = threading.Event()
+
+    def admit(self, msg: can.Message) -> bool:
+        if msg.arbitration_id == SENTINEL:
+            self.sentinel.set()
+        return True
+
+
+def handled_all(node: SimNode, channel: str) -> None:
+    """Wait until the twin has handled every frame sent before now (a virtual bus keeps
+    their order: the sentinel sent last is handled last)."""
+    node.gate.sentinel.clear()
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        bus.send(can.Message(arbitration_id=SENTINEL, is_extended_id=True))
+    assert node.gate.sentinel.wait(30)
+
+
+@contextmanager
+def twin_drives(channel: str) -> Iterator[tuple[SimNode, set[DriveState]]]:
+    """The demo's simulated drives (real time, their own thread) on ``channel``, the arm at
+    rest, and every drive state they pass through (watched from another thread)."""
+    cfg = demo_config_of()
+    plant = Arm2DofPlant(cfg.robot.plant, cfg.robot.torque_bounds)
+    bus = can.Bus(interface="virtual", channel=channel)
+    timing = NodeTiming(cfg.run.period_s, TimeMode.REALTIME, 30.0, 0.02, heartbeat_period_s=0.05)
+    node = SimNode(bus, Codec(WireConfig()), plant, timing)
+    node.gate = _Gate()
+    seen: set[DriveState] = set()
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.wait(0.001):
+            seen.update(d.state for d in node.drives)
+
+    threads = [node.start_thread(), threading.Thread(target=watch)]
+    threads[1].start()
+    try:
+        yield node, seen
+    finally:
+        done.set()
+        node.stop()
+        for t in threads:
+            t.join(5)
+        bus.shutdown()
+
+
+def test_to_bus_plays_only_what_the_drives_sent(can_log: Path) -> None:
+    """By default the host's frames (SYNC, ENABLE, limits, torques) stay in the log: drives
+    on the bus played onto receive none of them, never enable, and the arm gets no torque."""
+    logged = read_log(can_log, can=True).messages("/can")
+    drives_sent = [m for m in logged if m["dir"] == "rx" and not m["error"]]
+    assert drives_sent and len(drives_sent) < len(logged)
+    with twin_drives("replay-drives-only") as (node, seen):
+        sent = to_bus(read_log(can_log, can=True), "replay-drives-only", "virtual")
+        handled_all(node, "replay-drives-only")
+    assert sent == len(drives_sent)
+    assert node.counters.syncs == 0
+    assert seen == {DriveState.DISABLED} and node.plant.tau == [0.0, 0.0]
+
+
+def test_host_frames_are_refused_where_a_drive_is_heard(can_log: Path) -> None:
+    refused = pytest.raises(BusError, match=r"heard within 0\.5 s: drives answer on this bus")
+    with twin_drives("replay-heard") as (node, seen), refused:
+        to_bus(read_log(can_log, can=True), "replay-heard", "virtual", host_frames=True,
+               listen_s=0.5)  # fmt: skip
+    assert node.counters.syncs == 0 and seen == {DriveState.DISABLED}
+
+
+def test_drives_may_move_plays_the_host_frames_and_the_drives_obey(can_log: Path) -> None:
+    """What the danger flag's name says: the log's ENABLE and torques reach the drives."""
+    log = read_log(can_log, can=True)
+    with twin_drives("replay-may-move") as (node, seen):
+        sent = to_bus(log, "replay-may-move", "virtual", host_frames=True, drives_may_move=True)
+        handled_all(node, "replay-may-move")
+    assert sent == sum(not m["error"] for m in log.messages("/can"))
+    assert node.counters.syncs > 0 and DriveState.ENABLED in seen
+
+
+def test_the_cli_refuses_host_frames_onto_answering_drives_in_one_line(
+    can_log: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hil.cli import main
+
+    with twin_drives("replay-cli") as (node, seen):
+        rc = main(["replay", str(can_log), "--to-bus", "replay-cli", "--interface", "virtual",
+                   "--include-host-frames"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    (line,) = err.strip().splitlines()
+    assert "drives answer on this bus" in line and "--drives-may-move" in line
+    assert node.counters.syncs == 0 and seen == {DriveState.DISABLED}
+
+
+@pytest.mark.parametrize(
+    ("extra", "says"),
+    [
+        (["--include-host-frames"], "--include-host-frames apply to --to-bus only"),
+        (["--to-bus", "x", "--drives-may-move"], "--drives-may-move applies to"),
+    ],
+)
+def test_host_frame_options_out_of_place_are_one_line(
+    can_log: Path, extra: list[str], says: str
+) -> None:
+    r = hil("replay", str(can_log), *extra)
+    assert r.returncode == 2 and says in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_a_log_without_can_is_refused_in_one_line(tmp_path: Path) -> None:
@@ -186,6 +312,4 @@ def test_the_copy_helper_keeps_a_replayable_log(can_log: Path, tmp_path: Path) -
     same = _with_can_message(can_log, tmp_path / "same.mcap", {})
     r = hil("replay", str(same), "--export", str(tmp_path / "x.log"))
     assert r.returncode == 0, r.stderr
-    assert read_log(same, can=True).messages("/can") == read_log(can_log, can=True).messages(
-        "/can"
-    )
+    assert read_log(same, can=True).messages("/can") == read_log(can_log, can=True).messages("/can")

@@ -4,12 +4,15 @@ The frames go through python-can's own writers (``.asc`` Vector ASCII, ``.blf`` 
 binary, ``.log`` candump/canutils), so any tool that reads those reads them; `--to-bus`
 plays them onto a bus as ``python -m can.player`` does, through ``can.MessageSync``
 (each frame at its recorded offset from the first; a silence beyond ``skip`` shortened).
+A log from elsewhere is hostile input: by default only the drives' frames are played,
+never the host's commands (:func:`to_bus`).
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable, Sequence
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +23,12 @@ from ..canlog import frame_message
 from ..errors import BusError, LogError
 from .mcap_io import LogData
 from .messages import CAN
+
+#: ``--include-host-frames`` listens this long first: longer than a heartbeat period
+#: (CANopen's and ODrive's are commonly 0.1 to 1 s).
+LISTEN_S = 2.0
+#: The option that plays the host's frames onto a bus where drives answer.
+DANGER_FLAG = "--drives-may-move"
 
 #: What ``--export`` writes, by the file's suffix.
 WRITERS: dict[str, Callable[[Path], Any]] = {
@@ -71,20 +80,60 @@ def to_bus(
     channel: str,
     interface: str = "socketcan",
     skip: float = 60.0,
-    only: Sequence[str] = ("rx", "tx"),
+    host_frames: bool = False,
+    drives_may_move: bool = False,
+    listen_s: float = LISTEN_S,
 ) -> int:
-    """Play the frames (of the directions in ``only``) onto ``interface``/``channel``;
-    error frames are not sent (as can.player). Returns the number sent."""
-    msgs = [m for m in frames(log) if not m.is_error_frame and ("rx" if m.is_rx else "tx") in only]
+    """Play the drives' frames (``dir`` rx) onto ``interface``/``channel``; error frames
+    are not sent (as can.player). Returns the number sent.
+
+    ``host_frames`` adds what the host sent (ENABLE, limits, torques: played onto drives
+    they move the arm open loop, with no feedback, soft limits or ``tau_max``). Unless
+    ``drives_may_move``, the bus is first listened to for ``listen_s`` and refused if
+    anything speaks on it (a drive's heartbeat), and the playing stops at the first frame
+    heard from another device (a drive that answers only when spoken to).
+    """
+    msgs = [m for m in frames(log) if not m.is_error_frame and (host_frames or m.is_rx)]
+    where = f"{interface} {channel}"
+    guard = host_frames and not drives_may_move
     bus = open_bus(BusConfig(interface=interface, channel=channel))
     sent = 0
     try:
+        heard = _listen(bus, listen_s) if guard else None
+        if heard is not None:
+            raise BusError(
+                f"{where}: {_who(heard)} heard within {listen_s:g} s: drives answer on this "
+                "bus, and the log's host frames (ENABLE, limits, torques) would move them "
+                f"open loop; {DANGER_FLAG} plays them anyway"
+            )
         for m in can.MessageSync(msgs, timestamps=True, skip=skip):
             m.channel = None  # the log's bus index is no channel of the bus played onto
             bus.send(m)
             sent += 1
+            heard = bus.recv(0) if guard else None
+            if heard is not None:
+                raise BusError(
+                    f"{where}: stopped after {sent} frames: {_who(heard)} answered; "
+                    f"{DANGER_FLAG} plays the host's frames onto answering drives"
+                )
     except can.CanError as exc:
-        raise BusError(f"{interface} {channel}: sending frame {sent + 1} failed: {exc}") from None
+        raise BusError(f"{where}: sending frame {sent + 1} failed: {exc}") from None
     finally:
         bus.shutdown()
     return sent
+
+
+def _listen(bus: can.BusABC, seconds: float) -> can.Message | None:
+    """The first frame another device sends within ``seconds``, or None."""
+    end = time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        msg = bus.recv(left)
+        if msg is not None:
+            return msg
+    return None
+
+
+def _who(msg: can.Message) -> str:
+    return f"a frame of id {msg.arbitration_id:#x}" + (
+        " (an error frame)" if msg.is_error_frame else ""
+    )

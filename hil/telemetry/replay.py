@@ -299,8 +299,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     ``<stem>.recovered.mcap``, or ``-2``, ``-3``... when that exists."""
     if not args.publish and (args.rate != 1.0 or args.start is not None or args.end is not None):
         raise ConfigError("--rate, --start and --end apply to --publish only")
-    if args.to_bus is None and args.interface is not None:
-        raise ConfigError("--interface applies to --to-bus only")
+    if args.to_bus is None and (args.interface is not None or args.include_host_frames):
+        raise ConfigError("--interface and --include-host-frames apply to --to-bus only")
+    if args.drives_may_move and not args.include_host_frames:
+        raise ConfigError("--drives-may-move applies to --include-host-frames only")
     if args.start is not None and args.end is not None and args.start > args.end:
         raise ConfigError(f"--start {args.start:g} is after --end {args.end:g}: nothing to publish")
     paths: list[Path] = args.file
@@ -337,8 +339,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
         count = canreplay.export(log, args.export)
         print(f"wrote {count} CAN frames to {args.export}")
     if args.to_bus is not None:
-        count = canreplay.to_bus(log, args.to_bus, args.interface or "socketcan")
-        print(f"sent {count} CAN frames to {args.to_bus}")
+        count = canreplay.to_bus(
+            log,
+            args.to_bus,
+            args.interface or "socketcan",
+            host_frames=args.include_host_frames,
+            drives_may_move=args.drives_may_move,
+        )
+        which = "" if args.include_host_frames else " (the drives' only, not the host's)"
+        print(f"sent {count} CAN frames{which} to {args.to_bus}")
     if args.publish:
         tel = TelemetryConfig(
             listen=tuple(args.listen or (() if args.connect else (DEFAULT_ENDPOINT,))),
@@ -413,12 +422,24 @@ def add_replay_parser(subparsers: Any) -> None:
     p.add_argument(
         "--to-bus",
         metavar="CHANNEL",
-        help="play the log's /can frames onto a CAN bus with their timing (as can.player)",
+        help="play the drives' /can frames onto a CAN bus with their timing (as can.player)",
     )
     p.add_argument(
         "--interface",
         default=None,
         help="python-can interface of --to-bus (default: socketcan)",
+    )
+    p.add_argument(
+        "--include-host-frames",
+        action="store_true",
+        help="--to-bus also plays what the host sent (ENABLE, limits, torques: drives that "
+        "take them move open loop); refused where anything is heard on the bus first",
+    )
+    p.add_argument(
+        "--drives-may-move",
+        action="store_true",
+        help="--include-host-frames onto a bus where drives answer: they obey the log's "
+        "commands with no feedback, soft limits or tau_max",
     )
 
     p.add_argument(
