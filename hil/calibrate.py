@@ -29,6 +29,7 @@ from typing import Any
 
 from .errors import CalibrationError, ConfigError
 from .runconfig import RunConfig
+from .telemetry.naming import numbered
 from .transmission import Transmission, TransmissionConfig
 
 #: The least joint motion (degrees) a direction is read from.
@@ -165,9 +166,13 @@ def with_transmission(text: str, tc: TransmissionConfig) -> str:
     return "".join(lines[:start]) + table + ("\n" if tail else "") + "".join(tail)
 
 
-def write(cfg_path: Path, out: Path | None, tc: TransmissionConfig) -> tuple[Path, Path | None]:
-    """Write the new table: to ``out`` (a new file), or in place with ``FILE.bak`` beside
-    it (the previous backup replaced). Returns (written, backup)."""
+def write(
+    cfg_path: Path, out: Path | None, tc: TransmissionConfig, force: bool = False
+) -> tuple[Path, Path | None]:
+    """Write the new table: in place, or to ``out`` (which must not exist unless
+    ``force``). A file written over is first copied to a backup of its own, never one
+    already there: ``FILE.bak``, then ``FILE-2.bak``, ``FILE-3.bak``... (two in-place runs
+    keep the original in ``FILE.bak``). Returns (written, backup or None)."""
     from .templates import config_dir
 
     try:
@@ -175,19 +180,38 @@ def write(cfg_path: Path, out: Path | None, tc: TransmissionConfig) -> tuple[Pat
     except OSError as exc:
         raise ConfigError(f"{cfg_path}: cannot read: {exc.strerror}") from None
     new = with_transmission(text, tc)
-    backup = None
-    target = out
-    if target is None:
-        if cfg_path.resolve().parent == config_dir().resolve():
-            raise ConfigError(
-                f"{cfg_path} is a shipped config: give --out FILE (or copy it with hil init)"
-            )
-        target = cfg_path
-        backup = cfg_path.with_name(cfg_path.name + ".bak")
+    if out is None and cfg_path.resolve().parent == config_dir().resolve():
+        raise ConfigError(
+            f"{cfg_path} is a shipped config: give --out FILE (or copy it with hil init)"
+        )
+    target = cfg_path if out is None else out
+    refuse_existing_out(out, force)
     try:
-        if backup is not None:
-            shutil.copyfile(cfg_path, backup)
+        backup = _backup(target) if target.exists() else None
         target.write_text(new)
     except OSError as exc:
         raise ConfigError(f"{target}: cannot write: {exc.strerror}") from None
     return target, backup
+
+
+def refuse_existing_out(out: Path | None, force: bool) -> None:
+    """``--out`` names a file that exists: ConfigError unless ``force``."""
+    if out is not None and out.exists() and not force:
+        raise ConfigError(
+            f"--out {out}: exists; --force writes over it (the old one kept as a backup, "
+            f"{out.name}.bak or the next free {out.stem}-N{out.suffix}.bak)"
+        )
+
+
+def _backup(path: Path) -> Path:
+    """A copy of ``path`` under the first free backup name, created exclusively."""
+    data = path.read_bytes()
+    for candidate in numbered(path.with_name(path.name + ".bak")):
+        try:
+            with candidate.open("xb") as fh:
+                fh.write(data)
+        except FileExistsError:
+            continue
+        shutil.copymode(path, candidate)
+        return candidate
+    raise ConfigError(f"{path}: every backup name up to {candidate.name} is taken")

@@ -426,7 +426,7 @@ def cmd_reset(args: argparse.Namespace) -> int:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from .bus import open_bus
-    from .calibrate import measure, write
+    from .calibrate import measure, refuse_existing_out, write
     from .runconfig import load_run_config
 
     cfg = _run_config(args)
@@ -437,6 +437,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             f"--out {args.out}: write it beside {cfg.path} (the config's own references, "
             "robot and controller files, resolve from its folder)"
         )
+    refuse_existing_out(args.out, args.force)
 
     def ask(text: str) -> None:
         try:
@@ -463,7 +464,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             node.stop()
         for b in buses:
             b.shutdown()
-    target, backup = write(cfg.path, args.out, cal.transmission)
+    target, backup = write(cfg.path, args.out, cal.transmission, args.force)
     load_run_config(target)  # what was written loads as a run config
     tc = cal.transmission
     for j, (d, o, m) in enumerate(zip(tc.direction, tc.offset_deg, cal.zero_motor)):
@@ -686,8 +687,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--out",
         type=Path,
         default=None,
-        help="write the config with the new [transmission] here (default: in place, FILE.bak)",
+        help="write the config with the new [transmission] here (default: in place); a file "
+        "written over is kept as FILE.bak, FILE-2.bak...",
     )
+    p.add_argument("--force", action="store_true", help="--out may name a file that exists")
     p.add_argument(
         "--zero-from-current",
         action="store_true",

@@ -175,3 +175,39 @@ def test_out_elsewhere_is_refused_before_anything_starts(tmp_path, capsys):
                "--out", str(tmp_path / "sub" / "x.toml")])  # fmt: skip
     err = capsys.readouterr().err
     assert rc == 2 and "beside" in err and len(err.strip().splitlines()) == 1
+
+
+def _calibrate(path, *extra):
+    return subprocess.run(
+        [sys.executable, "-m", "hil.cli", "calibrate", "--config", str(path), "--sim",
+         "--zero-from-current", *extra],
+        capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+
+
+def test_out_onto_an_existing_file_is_refused_without_force_and_backed_up_with_it(tmp_path):
+    path = _copy(tmp_path)
+    out = tmp_path / "cal.toml"
+    out.write_text("# the operator's own file\n")
+    r = _calibrate(path, "--out", str(out))
+    assert r.returncode == 2, r.stderr
+    (line,) = r.stderr.strip().splitlines()
+    assert "exists; --force writes over it" in line
+    assert out.read_text() == "# the operator's own file\n" and "wrote" not in r.stdout
+    r = _calibrate(path, "--out", str(out), "--force")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "cal.toml.bak").read_text() == "# the operator's own file\n"
+    assert load_run_config(out).transmission.offset_deg[0] == pytest.approx(-10, abs=0.02)
+    assert f"(backup {tmp_path / 'cal.toml.bak'})" in r.stdout
+
+
+def test_in_place_runs_keep_every_version_the_original_first(tmp_path):
+    """Two in-place runs: FILE.bak still holds the original, FILE-2.bak the first result."""
+    path = _copy(tmp_path)
+    original = path.read_text()
+    assert _calibrate(path).returncode == 0
+    first = path.read_text()
+    assert first != original
+    assert _calibrate(path).returncode == 0
+    assert (tmp_path / "rig.toml.bak").read_text() == original
+    assert (tmp_path / "rig.toml-2.bak").read_text() == first
