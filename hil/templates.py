@@ -8,6 +8,7 @@ resolve against the config's own folder, so they keep working wherever the copy 
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -53,8 +54,19 @@ def templates() -> list[Path]:
 
 
 def init(dest: Path, force: bool = False) -> list[Path]:
-    """Copy the templates into ``dest`` for editing; existing files are kept unless ``force``."""
+    """Copy the templates into ``dest`` for editing; existing files are kept unless ``force``.
+    A symbolic link where a copy goes (the file, or a folder of it inside ``dest``) is
+    refused, ``force`` or not: writing through it would overwrite wherever it points."""
     root, files = config_dir(), templates()
+    for f in files:
+        link = next(
+            (dest / p for p in (*reversed(f.parents[:-1]), f) if (dest / p).is_symlink()), None
+        )
+        if link is not None:
+            raise ConfigError(
+                f"{link}: a symbolic link (to {os.readlink(link)}); hil init writes through "
+                "none (it would overwrite what it points to): remove it, or init another folder"
+            )
     clash = [f for f in files if (dest / f).exists()]
     if clash and not force:
         more = f" and {len(clash) - 1} more" if len(clash) > 1 else ""

@@ -93,6 +93,13 @@ def _pin() -> Any:
     return pinocchio
 
 
+#: The largest URDF read: 19 times the largest real robot's found (example-robot-data:
+#: TIAGo dual 211 kB, PR2 133 kB, TALOS 109 kB; the shipped UR5e 4.5 kB). Beyond it the
+#: time grows without bound: 4 MB of 16 000 small links takes `hil check` 6.3 s (1.8 s
+#: for the shipped arm), 50 MB of 197 000 was still being read after 10 minutes.
+URDF_MAX_BYTES = 4_000_000
+
+
 def _refuse(path: Path, what: str, fix: str) -> ConfigError:
     return ConfigError(f"robot.params.urdf: {path}: {what}: {fix}")
 
@@ -204,6 +211,17 @@ def validate_urdf(path: Path, joints: Sequence[str]) -> dict[str, float]:
     URDF XML specification (wiki.ros.org/urdf/XML/link, /joint): see :func:`_inertial`
     and :func:`_joint`.
     """
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise _refuse(path, f"cannot read it ({exc.strerror})", "make it readable") from None
+    if size > URDF_MAX_BYTES:
+        raise _refuse(
+            path,
+            f"{size / 1e6:.1f} MB, beyond the {URDF_MAX_BYTES / 1e6:g} MB a robot's URDF "
+            "needs (the largest known are a few hundred kB)",
+            "give the robot's own URDF (meshes stay in their files)",
+        )
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as exc:

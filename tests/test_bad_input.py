@@ -101,6 +101,11 @@ WRONG_UNITS = {
         {"counts_per_rev = 1048576": "counts_per_rev = 99999999999999999999999"},
         "protocol.counts_per_rev = 99999999999999999999999: joint 1 at its soft limit -170 deg",
     ),
+    "one-count-beyond-the-jump-limit": (  # 90 deg a count, 2.5 deg a cycle: settled, latched
+        {"counts_per_rev = 1048576": "counts_per_rev = 4"},
+        "protocol.counts_per_rev = 4: one count is 90 deg of joint 1, not under the jump limit "
+        "of 2.5 deg a cycle",
+    ),
     "soft-limits-in-rad": (
         {SOFT_LIMITS: "soft_limits_deg = [[-2.9, 2.9], [-2.8, 2.8]]"},
         "run.q_d_deg[0] = 45 deg is outside the soft limits",

@@ -108,11 +108,14 @@ def test_the_eds_loads_with_canopen_and_has_the_cst_objects():
         ("", "the EDS lacks 0x6040"),
         ("DataType=0x0009", r"object 0x6071 \(Target torque\) has DataType 0x0009 "
          r"\(VISIBLE_STRING\); CiA 301/402 give it 0x0003 \(INTEGER16\)"),
+        ("LowLimit=5", r"object 0x6007 \(Abort connection option code\) has LowLimit 5 "
+         r"above its HighLimit 3"),
     ],
 )  # fmt: skip
 def test_a_bad_eds_is_refused_on_load_by_check_and_demo_alike(tmp_path, capsys, eds, message):
     """Once: a missing EDS passed `hil check` and ended `hil demo` in a FileNotFoundError
-    traceback; a string-typed 0x6071 started the rig and died encoding the first torque."""
+    traceback; a string-typed 0x6071 started the rig and died encoding the first torque;
+    a LowLimit above the HighLimit passed `hil check` and failed the start-up."""
     from hil.cli import main
 
     rig = tmp_path / "rig.toml"
@@ -124,6 +127,10 @@ def test_a_bad_eds_is_refused_on_load_by_check_and_demo_alike(tmp_path, capsys, 
         at = text.index("[6071]")
         end = text.index("DataType=0x0003", at)
         (tmp_path / "cia402_drive.eds").write_text(text[:end] + eds + text[end + 15 :])
+    elif eds == "LowLimit=5":  # 0x6007's range upside down (0..3 in the shipped EDS)
+        text = EDS.read_text()
+        at = text.index("LowLimit=0", text.index("[6007]"))
+        (tmp_path / "cia402_drive.eds").write_text(text[:at] + eds + text[at + 10 :])
     elif eds is not None:
         (tmp_path / "cia402_drive.eds").write_text(eds)
     for cmd in (["check", str(rig)], ["demo", "--config", str(rig), "--lockstep", "--no-log"]):

@@ -121,3 +121,27 @@ def test_a_non_editable_install_runs_the_main_job_from_any_folder(tmp_path: Path
     assert "spsdc-ga" in run("replay", str(log))
     for name in SHIPPED:
         assert run("check", name).rstrip().endswith(": ok")
+
+
+@pytest.mark.parametrize("where", ["demo.toml", "robots", "dangling demo.toml"])
+def test_init_force_never_writes_through_a_symlink(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
+) -> None:
+    """A link in the folder (to a file of the user's, a folder elsewhere, or nowhere yet):
+    one line, exit 2, the target untouched and nothing created."""
+    dest, elsewhere = tmp_path / "rig", tmp_path / "elsewhere"
+    assert main(["init", str(dest)]) == 0
+    elsewhere.mkdir()
+    precious = elsewhere / "precious.txt"
+    precious.write_text("keep me\n")
+    name = where.split()[-1]
+    link = dest / name
+    shutil.rmtree(link) if link.is_dir() else link.unlink()
+    target = {"demo.toml": precious, "robots": elsewhere}.get(where, elsewhere / "new.toml")
+    link.symlink_to(target)
+    capsys.readouterr()
+    assert main(["init", str(dest), "--force"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert f"{link}: a symbolic link" in line
+    assert precious.read_text() == "keep me\n"
+    assert sorted(p.name for p in elsewhere.iterdir()) == ["precious.txt"]

@@ -11,6 +11,7 @@ from test_bad_input import taps
 pytest.importorskip("pinocchio", reason="robots from a URDF need pin (pip install pin)")
 
 from hil.cli import main
+from hil.urdf import URDF_MAX_BYTES
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 
@@ -115,6 +116,13 @@ CASES["not a robot"] = (
     r"malformed URDF, root <robt>: a URDF is one <robot>",
 )
 CASES["duplicate joint"] = (URDF, ('"elbow"]', '"shoulder"]'), r"'shoulder' is named twice")
+# Well-formed, and just past the cap: refused by its size before it is parsed
+PAD = "<!-- " + "x" * (URDF_MAX_BYTES - len(URDF)) + " -->\n"
+CASES["beyond the size cap"] = (
+    URDF.replace("<robot ", PAD + "<robot ", 1),
+    ("", ""),
+    r"arm3dof\.urdf: 4\.0 MB, beyond the 4 MB a robot's URDF needs",
+)
 
 
 @pytest.mark.parametrize("case", list(CASES), ids=list(CASES))

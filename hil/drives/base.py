@@ -289,9 +289,21 @@ INT32_MAX = 2**31 - 1
 def check_position_range(ctx: DriveContext, counts_per_rev: int, key: str) -> None:
     """Every joint angle within the soft limits, as its motor's encoder reads it, must fit
     the int32 position field: beyond it the count wraps, and a position the host cannot
-    trust starts no run (a 99999999999999 counts_per_rev once enabled the drives)."""
+    trust starts no run (a 99999999999999 counts_per_rev once enabled the drives). And one
+    count must be a smaller joint step than the jump check lets through in a cycle
+    (``safety.max_speed_deg_s`` times the period): a reading that moves by one count would
+    latch POSITION_JUMP (``counts_per_rev = 4`` settled, then latched)."""
     cfg, tr = ctx.cfg, ctx.cfg.transmissions()
+    jump_deg = cfg.safety.max_speed_deg_s * cfg.run.period_s
     for j in ctx.joints:
+        step_deg = 360.0 / (counts_per_rev * abs(tr.ratio[j]))
+        if step_deg >= jump_deg:
+            raise ConfigError(
+                f"{cfg.path}: {key} = {counts_per_rev}: one count is {step_deg:.3g} deg of "
+                f"joint {j + 1}, not under the jump limit of {jump_deg:.3g} deg a cycle "
+                "(safety.max_speed_deg_s times run.period_s): a reading that moves by one "
+                f"count would latch POSITION_JUMP; raise {key}"
+            )
         for deg in cfg.safety.soft_limits_deg[j]:
             counts = abs(tr.motor_position(j, math.radians(deg))) * counts_per_rev / (2 * math.pi)
             if counts > INT32_MAX:

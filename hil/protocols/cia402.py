@@ -132,7 +132,22 @@ def load_eds(path: Path, node_id: int) -> ObjectDictionary:
                 f"{path}: object {index:#06x} ({var.name}) has DataType {got:#06x} "
                 f"({names.get(got, '?')}); CiA 301/402 give it {want:#06x} ({names[want]})"
             )
+    for var in _variables(od):
+        if var.min is not None and var.max is not None and var.min > var.max:
+            where = f"{var.index:#06x}" + (f" sub {var.subindex}" if var.subindex else "")
+            raise ConfigError(
+                f"{path}: object {where} ({var.name}) has LowLimit {var.min} above its "
+                f"HighLimit {var.max}: no value could be written to it"
+            )
     return od
+
+
+def _variables(od: ObjectDictionary) -> list[ODVariable]:
+    """Every variable of ``od``, those of its records and arrays too."""
+    out: list[ODVariable] = []
+    for obj in od.values():
+        out.extend([obj] if isinstance(obj, ODVariable) else obj.values())
+    return out
 
 
 MODE_CST = 10  # cyclic synchronous torque
