@@ -45,8 +45,9 @@ from .hostbench import (
 from .inproc import handler_seconds
 from .loop import percentiles
 from .realtime import GcPause, RealtimeConfig, apply_process, apply_thread, rt_on
-from .rig import run
+from .rig import RunReport, run
 from .runconfig import RunConfig, load_run_config
+from .signals import join_or_stop
 from .templates import resolve
 
 
@@ -104,13 +105,14 @@ def bare_loop(
     lateness = array("d", bytes(8 * n))
     missed, wakes, late_wakes = [0], [0], [0]
     warnings: list[str] = []
+    stop = threading.Event()
 
     def body() -> None:
         warnings.extend(apply_thread(rt.priority, rt.cpu, "bare loop"))
         clock = MonotonicClock(spin_s)
         t0 = clock.now()
         slot = k = 0
-        while slot < n:  # the same slots as the stack's run: skipped ones are not made up
+        while slot < n and not stop.is_set():  # the stack's slots: skipped ones not made up
             target = t0 + slot * period
             clock.sleep_until(target)
             late = clock.now() - target
@@ -126,7 +128,7 @@ def bare_loop(
     th = threading.Thread(target=body, name="bare-loop")
     with GcPause(rt.gc_freeze):
         th.start()
-        th.join()
+        join_or_stop(th, stop.set)
     return Segment(lateness[: wakes[0]], missed[0], n * period, late_wakes[0]), warnings
 
 
@@ -211,6 +213,7 @@ def bench_realtime(cfg: RunConfig, rate_hz: float, duration_s: float, record: bo
 
     with open(os.devnull, "w") as quiet:
         report = run(cfg, with_sim=True, quiet=True, record=record, on_loop=grow, out=quiet)
+    _raise_if_interrupted(report)
     s = report.stats
     n = s.cycles
     return Segment(
@@ -242,10 +245,17 @@ def bench_lockstep(cfg: RunConfig, duration_s: float = 10.0, repeat: int = 3) ->
     for _ in range(repeat):
         t0 = time.perf_counter()
         with open(os.devnull, "w") as quiet:
-            run(cfg, with_sim=True, quiet=True, record=False, out=quiet)
+            _raise_if_interrupted(run(cfg, with_sim=True, quiet=True, record=False, out=quiet))
         rtf.append(duration_s / (time.perf_counter() - t0))
     rtf.sort()
     return {"best": rtf[-1], "median": rtf[len(rtf) // 2]}
+
+
+def _raise_if_interrupted(report: RunReport) -> None:
+    """A stop signal the run took (it stopped, shut down and recorded it) ends the bench too:
+    a bench that went on measuring ignored SIGTERM for a minute."""
+    if report.interrupted:
+        raise KeyboardInterrupt(report.interrupted)
 
 
 def _ratio(a: float, b: float) -> float | None:
@@ -288,21 +298,34 @@ def cmd_bench(args: argparse.Namespace) -> int:
     host_only: list[HostRun] = []
     floor = array("d")
     matrix: dict[tuple[str, int, int], list[HostRun]] = {k: [] for k in MATRIX}
-    for _ in range(rounds):
-        sg, floor_warnings = bare_loop(args.rate, seg_s, rt, cfg.run.spin_s)
-        bare_segs.append(sg)
-        warnings += [x for x in floor_warnings if x not in warnings]
-        for name, rec in modes.items():
-            stack_segs[name].append(bench_realtime(cfg, args.rate, seg_s, rec))
-        if not args.no_host:
-            host_only.append(run_host(cfg, "hil", 2, 1, args.rate, seg_s))
-            for key, runs in matrix.items():
-                runs.append(run_host(cfg, *key, args.rate, host_s))
-            floor.extend(work_floor(args.rate, host_s, rt, cfg.run.spin_s))
+    stage = ""
+    try:
+        for k in range(rounds):
+            stage = f"in round {k + 1} of {rounds}"
+            sg, floor_warnings = bare_loop(args.rate, seg_s, rt, cfg.run.spin_s)
+            bare_segs.append(sg)
+            warnings += [x for x in floor_warnings if x not in warnings]
+            for name, rec in modes.items():
+                print(f"hil bench: round {k + 1} of {rounds}: the full stack, telemetry+log "
+                      f"{name}", file=sys.stderr, flush=True)  # fmt: skip
+                stack_segs[name].append(bench_realtime(cfg, args.rate, seg_s, rec))
+            if not args.no_host:
+                host_only.append(run_host(cfg, "hil", 2, 1, args.rate, seg_s))
+                for key, runs in matrix.items():
+                    runs.append(run_host(cfg, *key, args.rate, host_s))
+                floor.extend(work_floor(args.rate, host_s, rt, cfg.run.spin_s))
+        stage = "in the lockstep run"
+        lockstep = bench_lockstep(cfg)
+    except KeyboardInterrupt as exc:
+        print(  # figures of some rounds would compare the floor and stacks unequally
+            f"hil bench: stopped by {exc or 'a signal'} {stage}: no figures",
+            file=sys.stderr,
+            flush=True,
+        )
+        raise
     bare = summarize(bare_segs)
     stacks = {name: summarize(segs) for name, segs in stack_segs.items()}
     main = stacks.get("on") or stacks["off"]
-    lockstep = bench_lockstep(cfg)
     result: dict[str, Any] = {
         "rate_hz": args.rate,
         "duration_s": args.duration,

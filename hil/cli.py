@@ -355,8 +355,6 @@ def _finish(args: argparse.Namespace, cfg: RunConfig, report: RunReport) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .rig import run
-
     cfg = _run_config(args, DEFAULT_DEMO)
     for g in cfg.groups:
         iface = cfg.bus_of(g).interface
@@ -365,14 +363,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 f"{cfg.path}: hil demo runs on an in-process bus ('virtual'); for "
                 f"{iface!r} use hil sim and hil run in two processes"
             )
-    return _finish(args, cfg, run(cfg, with_sim=True, quiet=args.quiet))
+    return _finish(args, cfg, _started(cfg, with_sim=True, quiet=args.quiet))
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    cfg = _run_config(args)
+    return _finish(args, cfg, _started(cfg, with_sim=False, quiet=args.quiet))
+
+
+def _started(cfg: RunConfig, with_sim: bool, quiet: bool) -> RunReport:
+    """:func:`hil.rig.run`; a stop signal during its start-up is said in the summary's words
+    (the run cleaned up before it raised: drives disabled, log closed)."""
     from .rig import run
 
-    cfg = _run_config(args)
-    return _finish(args, cfg, run(cfg, with_sim=False, quiet=args.quiet))
+    try:
+        return run(cfg, with_sim=with_sim, quiet=quiet)
+    except KeyboardInterrupt as exc:
+        print(f"interrupted by {exc or 'a signal'} during start-up, before the first cycle: "
+              "drives disabled, log closed", flush=True)  # fmt: skip
+        raise
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -728,13 +737,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.exit_code
     func: Callable[[argparse.Namespace], int] = args.func
     try:
-        with interrupts():
+        # The program itself (no argv) leaves the stop signals ignored: its summary is out
+        # and its exit code decided; a second Ctrl-C while it exited made it die of it.
+        with interrupts(then_ignore=argv is None):
             return func(args)
     except HilError as exc:
         print(f"hil {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"hil {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        why = f" ({exc})" if str(exc) else ""
+        print(f"hil {args.command}: interrupted{why}", file=sys.stderr)
         return 130
     except BrokenPipeError:
         # Standard output closed (`| head`, a terminal gone): a run stopped as on Ctrl-C

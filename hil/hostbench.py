@@ -42,6 +42,7 @@ from .realtime import GcPause, apply_thread
 from .record import RecordLayout, RecordRing
 from .runconfig import RunConfig
 from .safety import Safety, SafetyConfig
+from .signals import join_or_stop
 
 TAU_MAX = 10.0  # N m, every synthetic joint
 WIRE_BITRATE = 1_000_000  # classic CAN at 1 Mbit/s for the wire-time column
@@ -409,8 +410,10 @@ def run_host(
         th = threading.Thread(target=body, name="control-loop")
         with GcPause(rt.gc_freeze):
             th.start()
-            th.join()
-        loop.shutdown()
+            try:
+                join_or_stop(th, loop.stop)
+            finally:
+                loop.shutdown()
         if err:
             raise err[0]
         s = loop.stats
@@ -473,12 +476,15 @@ def work_floor(rate_hz: float, duration_s: float, rt: Any, spin_s: float) -> arr
     period, n = 1.0 / rate_hz, round(duration_s * rate_hz)
     out = array("d", bytes(8 * n))
     perf = time.perf_counter
+    stop = threading.Event()
 
     def body() -> None:
         apply_thread(rt.priority, rt.cpu, "work floor")
         clock = MonotonicClock(spin_s)
         t0 = clock.now()
         for slot in range(n):
+            if stop.is_set():
+                return
             clock.sleep_until(t0 + slot * period)
             t = perf()
             _work(iters)
@@ -487,7 +493,7 @@ def work_floor(rate_hz: float, duration_s: float, rt: Any, spin_s: float) -> arr
     th = threading.Thread(target=body, name="work-floor")
     with GcPause(rt.gc_freeze):
         th.start()
-        th.join()
+        join_or_stop(th, stop.set)
     return out
 
 

@@ -255,12 +255,12 @@ class _StopSignals:
         if self.loop is not None:
             self.loop.stop()
         elif self.raising:
-            raise KeyboardInterrupt
+            raise KeyboardInterrupt(self.signal)
 
     def start(self, loop: ControlLoop) -> None:
         """``loop`` is about to run: a signal latched during start-up ends the run first."""
         if self.signal:
-            raise KeyboardInterrupt
+            raise KeyboardInterrupt(self.signal)
         self.loop = loop
 
     def shutting_down(self) -> None:

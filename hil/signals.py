@@ -18,17 +18,26 @@ STOP_SIGNALS = tuple(
 )
 
 
+#: Set by the first stop signal any handler took: a command stopping on it is not cut short
+#: by the next (:func:`interrupts`).
+_STOPPING = threading.Event()
+
+
 @contextmanager
-def on_stop_signals(handler: Callable[[int], None]) -> Iterator[None]:
+def on_stop_signals(handler: Callable[[int], None], then_ignore: bool = False) -> Iterator[None]:
     """``handler(signum)`` on each of :data:`STOP_SIGNALS` inside the block (main thread only:
-    elsewhere Python cannot set a handler, and the block runs without)."""
+    elsewhere Python cannot set a handler, and the block runs without); after it the
+    previous handlers, or none (ignored) with ``then_ignore``."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     old = {s: signal.getsignal(s) for s in STOP_SIGNALS}
 
     def on_signal(signum: int, frame: object) -> None:
-        handler(signum)
+        try:
+            handler(signum)
+        finally:
+            _STOPPING.set()
 
     for s in old:
         signal.signal(s, on_signal)
@@ -36,16 +45,34 @@ def on_stop_signals(handler: Callable[[int], None]) -> Iterator[None]:
         yield
     finally:
         for s, h in old.items():
-            signal.signal(s, h)
+            signal.signal(s, signal.SIG_IGN if then_ignore else h)
 
 
 def _interrupt(signum: int) -> None:
-    raise KeyboardInterrupt
+    """The first stop signal raises; a later one, while the command stops on the first
+    (a run's shutdown, a bench's, the summary after), is let be."""
+    if not _STOPPING.is_set():
+        _STOPPING.set()
+        raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
-def interrupts() -> contextlib.AbstractContextManager[None]:
-    """Every stop signal raises :class:`KeyboardInterrupt`, as Ctrl-C does."""
-    return on_stop_signals(_interrupt)
+def interrupts(then_ignore: bool = False) -> contextlib.AbstractContextManager[None]:
+    """Every stop signal raises :class:`KeyboardInterrupt` (its signal's name), as Ctrl-C
+    does, once: the first of the block's (one a command's own handler took included)."""
+    _STOPPING.clear()
+    return on_stop_signals(_interrupt, then_ignore)
+
+
+def join_or_stop(thread: threading.Thread, stop: Callable[[], None]) -> None:
+    """Wait for ``thread``; a stop signal meanwhile calls ``stop()`` and waits for the
+    thread to end before it is raised on (a measuring thread left running held the
+    process after Ctrl-C, and used buses already shut)."""
+    try:
+        thread.join()
+    except KeyboardInterrupt:
+        stop()
+        thread.join()
+        raise
 
 
 def start_helpers_deaf_to_hangup() -> None:

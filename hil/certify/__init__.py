@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -120,8 +121,23 @@ def certify(config: Path, opts: Options) -> dict[str, Any]:
     for name in names:
         todo = jobs(exp, spec, name, opts.runs, chunk, opts.seed, duration)
         line = ProgressLine(name, opts.runs) if not opts.quiet else (lambda res, n: None)
+        done = [0]
+
+        def progress(res: ChunkResult, n: int, done: list[int] = done, line: Any = line) -> None:
+            done[0] += n
+            line(res, n)
+
         t0 = time.perf_counter()
-        res = ChunkResult.concat(execute(todo, opts.scheduler, workers, line))
+        try:
+            res = ChunkResult.concat(execute(todo, opts.scheduler, workers, progress))
+        except KeyboardInterrupt as exc:  # the workers are shut down on the way out
+            print(
+                f"certify {name}: stopped by {exc or 'a signal'} after {done[0]} of "
+                f"{opts.runs} runs: no verdict, no report written",
+                file=sys.stderr,
+                flush=True,
+            )
+            raise
         wall = time.perf_counter() - t0
         rep = summarize(todo[0], res, opts.runs)
         rep["certificate"] = certs[name]

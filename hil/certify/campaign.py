@@ -312,6 +312,10 @@ class _client:
         return self.client
 
     def __exit__(self, *exc: object) -> None:
+        if exc[0] is not None:  # stopped (Ctrl-C): the cancelled tasks are no news
+            import logging
+
+            logging.getLogger("distributed").setLevel(logging.ERROR)
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()  # type: ignore[attr-defined]
