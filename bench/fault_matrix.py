@@ -3,8 +3,10 @@
 Columns (docs/faults.md): the fault; the designed outcome; detected after (cycles the
 loop ran from the injection's onset to the cycle that latched the fault, inclusive; the
 time in brackets); the reaction seen; max |tau| per joint over every torque frame on the
-wire (with tau_max); records lost (cycles run minus rows in the MCAP log); the verdict
-against the design (ok, FAIL with the reasons below the table, or "known bug").
+wire (with tau_max), and over every integration step of the simulated arm (what acted on
+it); the true arm's largest excursion beyond its soft limits, degrees (0: none); records
+lost (cycles run minus rows in the MCAP log); the verdict against the design (ok, FAIL
+with the reasons below the table, or "known bug").
 Asserts nothing; prints figures.
 
 Run: python bench/fault_matrix.py [--only NAME ...] [--no-zenoh]
@@ -35,8 +37,8 @@ def main() -> int:
         print(f"no such case; known: {', '.join(c.name for c in CASES)}", file=sys.stderr)
         return 2
     head = (
-        f"{'fault':24} {'designed':22} {'detected after':16} {'reaction':42} "
-        f"{'max |tau| (N m)':16} {'lost':>4}  verdict"
+        f"{'fault':26} {'designed':22} {'detected after':16} {'reaction':42} "
+        f"{'|tau| wire':12} {'|tau| arm':12} {'beyond':>6} {'lost':>4}  verdict"
     )
     print(head)
     print("-" * len(head))
@@ -55,6 +57,8 @@ def main() -> int:
             )
             detected = f"{o.detect} ({o.detect_s:.3f} s)" if o.detect is not None else "-"
             tau = "/".join(f"{v:.1f}" for v in o.max_tau)
+            applied = "/".join(f"{v:.1f}" for v in o.max_applied)
+            beyond = beyond_soft_limits(o.arm_deg, o.soft_limits)
             if case.bug:
                 verdict = "known bug" if bad else "FIXED? (xpass)"
                 notes.append(f"{case.name}: known bug: {case.bug}")
@@ -66,14 +70,24 @@ def main() -> int:
             if o.attempts > 1:
                 verdict += f" (attempt {o.attempts})"
             print(
-                f"{case.name:24} {designed:22} {detected:16} {o.reaction()[:42]:42} "
-                f"{tau:16} {o.records_lost:>4}  {verdict}",
+                f"{case.name:26} {designed:22} {detected:16} {o.reaction()[:42]:42} "
+                f"{tau:12} {applied:12} {beyond:6.2f} {o.records_lost:>4}  {verdict}",
                 flush=True,
             )
     print(f"\n{len(cases)} cases in {time.perf_counter() - t0:.1f} s; tau_max = 150/15 N m")
     for n in notes:
         print(f"  {n}")
     return 0
+
+
+def beyond_soft_limits(
+    arm_deg: list[tuple[float, float]], soft: tuple[tuple[float, float], ...]
+) -> float:
+    """The true arm's largest excursion past a soft limit over the run, degrees."""
+    return max(
+        (max(lim_lo - lo, hi - lim_hi, 0.0) for (lo, hi), (lim_lo, lim_hi) in zip(arm_deg, soft)),
+        default=0.0,
+    )
 
 
 if __name__ == "__main__":
