@@ -456,7 +456,11 @@ def start_holding_torque(
         stop_sims(sim)
         if code not in (-signal.SIGKILL, 4):  # refused or failed: not the guest's slowness
             pytest.fail(f"the run did not start (exit {code}): {all_described([run, sim])}")
-    pytest.skip("in 3 starts the guest's loop latched a fault before it could be killed")
+        faults = [ln for ln in run.stdout().splitlines() if "fault" in ln.lower()]
+    pytest.skip(
+        "in 3 starts the guest's loop latched a fault before it could be killed; the last: "
+        + (" | ".join(faults[-3:]) or "no fault line (killed with no torque held)")
+    )
 
 
 def sigkill_past_the_timeout(

@@ -145,8 +145,9 @@ def test_candump_decoded_against_the_eds_is_what_the_log_says(cia402_run):
     assert not [f for f in frames if f[0] in (EMCY + 1, EMCY + 2)], "an EMCY on the bus"
     sync_t = [t for t, arb, _ in stamped if arb == SYNC]
     assert all(data == b"" for arb, data in frames if arb == SYNC), "SYNC data, 0x1019 = 0"
-    # The loop's SYNCs, one that ends the last period, one after the disabling RPDO1s.
-    assert len(sync_t) == steps + 2
+    # The loop's SYNCs, the shutdown's zero-torque cycle's, one that ends it, one after
+    # the disabling RPDO1s.
+    assert len(sync_t) == steps + 3
 
     late = []
     for j, node in enumerate(NODES):
@@ -175,12 +176,13 @@ def test_candump_decoded_against_the_eds_is_what_the_log_says(cia402_run):
             assert t >= sync_t[m], f"node {node}: TPDO1 {m} before its SYNC"
             if m < steps:
                 assert t <= sync_t[m + 1], f"node {node}: TPDO1 {m} after SYNC {m + 1}"
-            if m <= steps:  # Operation Enabled in CST (bit 12: follows the command)
+            if m <= steps + 1:  # Operation Enabled in CST (bit 12: follows the command)
                 assert sw & 0x6F == 0x27 and sw & 0x1000, f"{sw:#06x} at SYNC {m}"
         late += [m for m, (t, _, _) in enumerate(tpdos[:-1]) if t > sync_t[m + 1]]
         # The SYNC after the disabling RPDO1: it acted by PDO, Switch On Disabled.
         assert tpdos[-1][2] & 0x4F == 0x40, f"{tpdos[-1][2]:#06x} after the last cycle"
-        assert sorted(torques) == list(range(steps + 1)) and cws[steps] == 0x0000
+        assert sorted(torques) == list(range(steps + 2)) and cws[steps + 1] == 0x0000
+        assert torques[steps] == 0.0 and cws[steps] == 0x000F  # zero torque, then disable
         assert all(cws[k] == 0x000F for k in range(steps))  # enable operation
         assert [tpdos[k][1] * rad for k in range(steps)] == [logged_q[k][j] for k in range(steps)]
         lsb = rated[node] / 1000.0
@@ -193,5 +195,5 @@ def test_candump_decoded_against_the_eds_is_what_the_log_says(cia402_run):
         assert b"\x05" in beats and beats[-1] == b"\x7f"  # pre-operational at the end
     print(
         f"\n  candump: {len(stamped)} frames, {moved} out of send order in the log; "
-        f"TPDO1s after the next SYNC: {sorted(set(late))} (of SYNCs {steps}, {steps + 1})"
+        f"TPDO1s after the next SYNC: {sorted(set(late))} (of SYNCs {steps}..{steps + 2})"
     )

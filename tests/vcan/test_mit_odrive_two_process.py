@@ -96,13 +96,16 @@ def test_two_processes_run_every_cycle_and_end_disabled(polled_run):
     assert [d["torque"] for d in odrive["drives"] + mit["drives"]] == [0.0, 0.0]
     assert odrive["tau"] == mit["tau"] == [0.0]  # each group's joint of the plant
     c = odrive["counters"]
-    assert c["torques"] == steps and c["ignored_torques"] == 0 and c["bad_frames"] == 0, c
+    # one per cycle and the shutdown's zero before the axis goes idle
+    assert c["torques"] == steps + 1 and c["ignored_torques"] == 0 and c["bad_frames"] == 0, c
     assert c["watchdog_trips"] == 0 and c["refused_states"] == 0, c
     c = mit["counters"]
-    assert c["commands"] == steps and c["ignored_commands"] == 0 and c["bad_frames"] == 0, c
+    assert c["commands"] == steps + 1 and c["ignored_commands"] == 0 and c["bad_frames"] == 0, c
     assert c["timeouts"] == 0, c
     host = summary(polled_run["run"])
-    assert host["bad"] == 0 and host["stale"] == 0, host
+    # the shutdown's zero cycle polls too; its answer may come after the loop stopped
+    # reading, counted stale (no position taken from it)
+    assert host["bad"] == 0 and host["stale"] <= 1, host
 
 
 def test_candump_decoded_by_each_profiles_codec_is_what_the_log_says(polled_run):
@@ -124,25 +127,28 @@ def test_candump_decoded_by_each_profiles_codec_is_what_the_log_says(polled_run)
     # of it (a double one ulp off the host's can round to the float32 beside it: 2^-23).
     wire = [decode_torque(d) for _, d in _odrive_frames(frames, Cmd.SET_INPUT_TORQUE)]
     want = [direction[0] * tau[0] / ratio[0] for tau in logged_tau]
-    assert len(wire) == steps
+    assert len(wire) == steps + 1 and wire[-1] == 0.0  # the shutdown's zero, last
     assert all(abs(w - x) <= 2**-23 * abs(x) for w, x in zip(wire, want))
     assert any(abs(w) > 0.5 for w in wire)  # real torques, not zeros
     estimates = _odrive_frames(frames, Cmd.GET_ENCODER_ESTIMATES)
     rtrs = [t for t, d in estimates if d is None]
     turns = [decode_estimates(d)[0] for _, d in estimates if d is not None]
-    assert len(rtrs) == len(turns) == steps  # one RTR per cycle, each answered
+    # one RTR per cycle and the shutdown's zero cycle's, each answered
+    assert len(rtrs) == len(turns) == steps + 1
     joint = [direction[0] * p * 2 * math.pi / ratio[0] for p in turns]
     assert max(abs(a - q[0]) for a, q in zip(joint, logged_q)) < 1e-12
 
     # MIT, joint 2.
     sent, replies = _mit_frames(frames, cfg)
     kinds = [c if isinstance(c, str) else "cmd" for _, c in sent]
-    assert kinds == ["exit", "enter"] + ["cmd"] * steps + ["exit"]
+    assert kinds == ["exit", "enter"] + ["cmd"] * (steps + 1) + ["exit"]
     assert len(replies) == len(sent)  # every frame answered, none twice
     codec = _mit_codec(cfg)
+    # the shutdown's zero before exit: the field's code nearest 0 (it has no zero code)
+    assert abs(sent[-2][1].t_ff) <= codec.torque_floor + 1e-12
     step = 2 * codec.model.t_max / 4095  # one 12-bit torque code
     floor = codec.torque_floor  # the smallest |torque| a code carries
-    for k, (_, c) in enumerate(sent[2:-1]):
+    for k, (_, c) in enumerate(sent[2:-2]):
         assert c.kp == 0.0 and c.kd == 0.0, (k, c)
         assert_toward_zero(c.t_ff, direction[1] * logged_tau[k][1] / ratio[1], step, floor, k)
     assert any(abs(c.t_ff) > 1.0 for _, c in sent[2:-1])

@@ -91,8 +91,9 @@ def test_moteus_frames_on_the_wire_are_fd_and_their_torques_are_the_logs(moteus_
     ratio, sign = cfg.transmission.ratio, cfg.transmission.direction
     for j, servo in enumerate(cfg.moteus.node_ids):
         wire = _position_torques(frames, servo)
-        assert wire[0] == 0.0 and len(wire) == 1 + steps  # enable, then one per cycle
-        joint = np.array(wire[1:]) * ratio[j] * sign[j]
+        # enable, one per cycle, the shutdown's zero before the stop
+        assert wire[0] == 0.0 and wire[-1] == 0.0 and len(wire) == 1 + steps + 1
+        joint = np.array(wire[1:-1]) * ratio[j] * sign[j]
         # float32 toward zero at the servo: at most one float32 step below the log's value
         tol = np.abs(np.spacing(np.float32(tr.tau[:, j] / ratio[j]))) * ratio[j]
         assert np.all(np.abs(joint - tr.tau[:, j]) <= tol)

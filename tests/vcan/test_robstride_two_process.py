@@ -78,7 +78,7 @@ def test_two_processes_run_every_cycle_and_end_in_reset_mode(lockstep_run):
     assert [(d["state"], d["torque"]) for d in sim["drives"]] == [("RESET", 0.0)] * 2, sim
     assert sim["tau"] == [0.0, 0.0]
     c = sim["counters"]
-    assert c["commands"] == 2 * steps and c["ignored_commands"] == 0, c
+    assert c["commands"] == 2 * (steps + 1) and c["ignored_commands"] == 0, c  # + the zeros
     assert c["bad_frames"] == 0 and c["foreign_frames"] == 0 and c["timeouts"] == 0, c
     host = summary(lockstep_run["run"])
     assert host["bad"] == 0 and host["stale"] == 0 and host["foreign"] == 0, host
@@ -99,11 +99,13 @@ def test_candump_decoded_by_the_codec_is_what_the_log_says(lockstep_run):
     sent, feedback = _by_motor(frames, cfg)
     for j, (motor, codec) in enumerate(_codecs(cfg).items()):
         kinds = [c if isinstance(c, str) else "cmd" for _, c in sent[motor]]
-        assert kinds == ["stop", "enable"] + ["cmd"] * steps + ["stop"], (motor, kinds[:4])
+        assert kinds == ["stop", "enable"] + ["cmd"] * (steps + 1) + ["stop"], (motor, kinds[:4])
+        # the shutdown's zero before the stop: the code nearest 0 (the field has no zero)
+        assert abs(sent[motor][-2][1].t) <= codec.torque_floor + 1e-12
         assert len(feedback[motor]) == len(sent[motor])  # every frame answered, none twice
         step = 2 * codec.model.t_max / 65535  # one 16-bit torque code
         floor = codec.torque_floor
-        cmds = [c for _, c in sent[motor][2:-1]]
+        cmds = [c for _, c in sent[motor][2:-2]]
         for k, c in enumerate(cmds):
             assert c.kp == 0.0 and c.kd == 0.0, (motor, k, c)
             want = direction[j] * logged_tau[k][j] / ratio[j]

@@ -162,7 +162,10 @@ def test_candump_torque_frames_are_what_the_log_says_went_on_the_wire(paper_run)
             logged[(node, m["cycle"] & 0xFFFF)] = tau
     steps = round(PAPER_S / cfg.run.period_s)
     assert len(logged) == len(nodes) * steps
-    assert on_wire.keys() == logged.keys()
+    # and the shutdown's cycle of zero set-points, after the last logged one, before DISABLE
+    shutdown = {(n, steps & 0xFFFF) for n in nodes}
+    assert on_wire.keys() == logged.keys() | shutdown
+    assert all(on_wire[k] == 0.0 for k in shutdown)
     lsb = cfg.protocol.torque_lsb
     worst = max(abs(on_wire[k] - logged[k]) for k in logged)
     assert worst <= lsb * (1 + 1e-6), f"worst torque mismatch {worst} N m"
