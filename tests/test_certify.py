@@ -392,17 +392,24 @@ def test_runs_beyond_T_fail_the_verdict(tmp_path, capsys):
     assert rep["l00"]["runs_beyond_T"] == 2 and "2 runs exceed T" in rep["l00"]["failures"]
 
 
-def test_a_run_that_would_trip_the_rig_s_safety_fails_the_verdict(tmp_path, capsys):
-    """A run config's own [safety]: the run from its start, its peak speed and overshoot
-    measured with the shipped limits (none tripped); with the speed limit at half that
-    peak, and with the elbow's soft limit between its target and its overshoot, the same
-    run fails the verdict on that limit."""
-    text = (CONFIG / "sim_vcan.toml").read_text()
+def _rig_from_rest(tmp_path, name):
+    """A shipped run config (its files found from anywhere) with a [certify] table whose
+    one draw starts at rest at (0, 0), no worst cases written."""
+    text = (CONFIG / name).read_text()
     p = tmp_path / "rig.toml"
     for key in ("robot", "controller"):
         ref = next(ln for ln in text.splitlines() if ln.startswith(f"{key} = "))
         text = text.replace(ref, f'{key} = "{CONFIG / ref.split(chr(34))[1]}"')
     p.write_text(text + "\n[certify]\nworst_cases = 0\nq0_deg = [[0.0, 0.0], [0.0, 0.0]]\n")
+    return p
+
+
+def test_a_run_that_would_trip_the_rig_s_safety_fails_the_verdict(tmp_path, capsys):
+    """A run config's own [safety]: the run from its start, its peak speed and overshoot
+    measured with the shipped limits (none tripped); with the speed limit at half that
+    peak, and with the elbow's soft limit between its target and its overshoot, the same
+    run fails the verdict on that limit."""
+    p = _rig_from_rest(tmp_path, "sim_vcan.toml")
     code, rep = _verdict(tmp_path, capsys, p, "--runs", "1", "--duration", "3")
     s = rep["spsdc-ga"]
     cfg = load_run_config(p)
@@ -478,12 +485,7 @@ def test_margins_to_the_drives_own_limits(tmp_path, capsys, rig):
     """The report's margin to each drive's own torque limit: on the default protocol the
     limit the host gives (DRIVE_LIMIT = tau_max), so the same as to tau_max; on MIT
     motors the motor's field range times the gear ratio, at the joint."""
-    text = (CONFIG / rig).read_text()
-    p = tmp_path / "rig.toml"
-    for key in ("robot", "controller"):
-        ref = next(ln for ln in text.splitlines() if ln.startswith(f"{key} = "))
-        text = text.replace(ref, f'{key} = "{CONFIG / ref.split(chr(34))[1]}"')
-    p.write_text(text + "\n[certify]\nworst_cases = 0\nq0_deg = [[0.0, 0.0], [0.0, 0.0]]\n")
+    p = _rig_from_rest(tmp_path, rig)
     _, rep = _verdict(tmp_path, capsys, p, "--runs", "1", "--duration", "1")
     s = rep["spsdc-ga"]
     cfg = load_run_config(p)
