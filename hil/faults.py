@@ -355,6 +355,7 @@ class FaultyBus(can.BusABC):
         self._babbler: threading.Thread | None = None
         self._delayed: list[tuple[float, int, can.Message]] = []
         self._delay_seq = itertools.count()
+        self._delivering = False  # a held frame popped, not yet on the wire
         self._delay_cv = threading.Condition()
         self._delayer: threading.Thread | None = None
         super().__init__(channel=str(getattr(bus, "channel_info", side)))
@@ -467,6 +468,8 @@ class FaultyBus(can.BusABC):
         self._observe(msg)
         with self._lock:
             out = self._plan(msg)
+        if out and self._behind_delayed(out):
+            return
         for m in out:
             self.inner.send(m, timeout)
 
@@ -569,6 +572,19 @@ class FaultyBus(can.BusABC):
                 self._delayer.start()
             self._delay_cv.notify()
 
+    def _behind_delayed(self, msgs: Sequence[can.Message]) -> bool:
+        """Frames sent while earlier ones are held wait behind them (a bridge's queue, a
+        drive held up: what one node sends stays in order), so that a delay that ends
+        does not let the next frames overtake the last held ones."""
+        with self._delay_cv:
+            if not self._delayed and not self._delivering:
+                return False
+            due = max((d for d, _, _ in self._delayed), default=0.0)
+            for m in msgs:
+                heapq.heappush(self._delayed, (due, next(self._delay_seq), _copy(m)))
+            self._delay_cv.notify()
+        return True
+
     def _deliver_delayed(self) -> None:
         cv = self._delay_cv
         while True:
@@ -581,8 +597,13 @@ class FaultyBus(can.BusABC):
                 if self._closing.is_set():
                     return
                 _, _, msg = heapq.heappop(self._delayed)
-            with contextlib.suppress(can.CanError, OSError):  # the bus is going away
-                self.inner.send(msg, 0.01)
+                self._delivering = True  # until sent: a frame sent meanwhile goes behind it
+            try:
+                with contextlib.suppress(can.CanError, OSError):  # the bus is going away
+                    self.inner.send(msg, 0.01)
+            finally:
+                with cv:
+                    self._delivering = False
 
     def _babble(self) -> None:
         cfg = self.cfg

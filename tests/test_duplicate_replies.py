@@ -138,16 +138,21 @@ def attacked_run(profile: str, lockstep: bool, every: bool) -> tuple[Any, Pairin
 
 
 def spurious(rep: Any, lockstep: bool, every: bool) -> bool:
-    """A real-time run the machine spoiled: a fault before the onset, or a timing fault
-    where the attack latches none, or a twin so late that its reply answered the next
-    request (then told from the one after as a second, different reply)."""
+    """A real-time run the machine spoiled: a fault before the onset, a timing fault, a
+    twin so late that the host gave a request up (then the reply taken may be the one
+    before: tests/test_late_replies.py holds that case), or, with every reply copied, a
+    copy that took a late reply's place (the reply after it is then a second, different
+    one: the attack latched, by another name)."""
     s = rep.stats
-    if lockstep or not s.fault:
+    if lockstep:
         return False
-    if s.fault_cycle < ONSET[lockstep]:
+    if rep.io_counters.extra["lost_replies"]:
         return True
-    late = s.fault_reason in TIMING or s.fault_reason is FaultReason.SPOOFED_FEEDBACK
-    return late and (not every or s.fault_reason is not FaultReason.DUPLICATE_FEEDBACK)
+    if not s.fault:
+        return False
+    if s.fault_cycle < ONSET[lockstep] or s.fault_reason in TIMING:
+        return True
+    return every and s.fault_reason is FaultReason.SPOOFED_FEEDBACK
 
 
 @pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
@@ -162,6 +167,7 @@ def test_copies_of_replies_are_never_positions(profile, every, lockstep):
         pytest.skip(f"three real-time runs spoiled by the machine's load: {rep.stats.fault}")
     s, c = rep.stats, rep.io_counters
     assert pairing.stale() == []
+    assert c.extra["lost_replies"] == 0 or not lockstep  # a copy is never a lost reply's
     assert len(pairing.taken) >= 2 * (s.cycles - s.stale_cycles - 2)  # every fresh cycle's
     cfg = rig_config(f"config/sim_{profile}.toml")
     for j, (lo, hi) in enumerate(cfg.safety.soft_limits_deg):

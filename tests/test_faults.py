@@ -199,6 +199,24 @@ def test_delay_and_babble_threads_are_bounded_and_stop_with_the_bus():
     assert fb._babbler is not None and not fb._babbler.is_alive()
 
 
+def test_frames_sent_behind_a_delayed_one_keep_their_order():
+    """What a node sends after a held frame waits behind it, as a held-up node's or a
+    bridge's queue would: a delay that ends lets no frame overtake (a drive's replies
+    come in order, which the polled profiles' pairing relies on)."""
+    fb, rx = pair(delay_s=0.05, frames=("torque",))
+    try:
+        fb.send(sync(1))
+        fb.send(torque(1, 1))  # held 50 ms
+        fb.send(sync(2))  # not affected, sent at once: it goes behind the torque
+        got = [rx.recv(1.0) for _ in range(3)]
+    finally:
+        fb.shutdown()
+        rx.shutdown()
+    assert [m.arbitration_id if m else None for m in got] == [
+        SYNC_ID, CODEC.torque_id(1), SYNC_ID]  # fmt: skip
+    assert got[2] is not None and got[2].data == sync(2).data
+
+
 def test_faults_are_refused_against_real_drives_and_where_they_cannot_work():
     cfg = demo_config(faults={"node_dies_at_cycle": 10})
     with pytest.raises(ConfigError, match="simulated rig only"):

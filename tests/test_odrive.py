@@ -238,7 +238,7 @@ def test_a_second_different_estimate_for_one_rtr_is_another_nodes(rig):
     io, _, other = rig
     io.startup(1.0, enable=False)  # its RTR answered: the position the axis gave
     q0 = io._next_q[0] if io._arrived[0] else io.q[0]
-    genuine = io._answer[0]
+    genuine = io._answered[0]
     assert genuine is not None
     arb = od.frame_id(0, od.Cmd.GET_ENCODER_ESTIMATES)
     other.send(can.Message(arbitration_id=arb, data=genuine, is_extended_id=False))

@@ -28,7 +28,6 @@ copy of a reply is counted and never a position (:mod:`hil.drives.polled`).
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Sequence
 
 import can
@@ -80,27 +79,16 @@ class MitIO(RequestIO[bytes]):
         self.dq, self.tau_meas = self.velocity, self.torque  # JointIO's names, same lists
         if cfg.reply_bytes == 8:  # byte 6, taken as °C (its offset not checked here)
             self.temp_c = [float("nan")] * n
-        #: Per motor, the kinds of our frames not yet answered, oldest first: a motor answers
-        #: in order, so a reply answers the oldest (the replies carry no sequence number).
-        self._pending: list[deque[int]] = [deque(maxlen=4) for _ in range(n)]
-        self._answered: list[Reply | None] = [None] * n  # the reply taken for the last frame
         self._held = [codec.encode_torque(0.0) for codec in self.codecs]
         self._msgs = [
             can.Message(arbitration_id=node, is_extended_id=False, dlc=8) for node in self.nodes
         ]
-        self.counters.extra["unsolicited_replies"] = 0
-        self.counters.extra["lost_replies"] = 0
 
     # ---------------------------------------------------------------- send
     def _frame(self, j: int, data: bytes, kind: int) -> None:
         m = self._msgs[j]
         m.data = bytearray(data)
-        pending = self._pending[j]
-        if kind == _CMD and pending:  # last cycle's frame was never answered: lost
-            self.counters.extra["lost_replies"] += len(pending)
-            pending.clear()
-        pending.append(kind)
-        self._answered[j] = None
+        self.requested(j, kind, supersede=kind == _CMD)  # a mode change is answered in turn
         self.send(m)
 
     def _all(self, data: bytes) -> None:
@@ -161,19 +149,9 @@ class MitIO(RequestIO[bytes]):
         self._on_reply(j, r)
 
     def _on_reply(self, j: int, r: Reply) -> None:
-        pending = self._pending[j]
-        if not pending:
-            prev = self._answered[j]
-            if prev is None:
-                self.counters.stale_frames += 1
-                self.counters.extra["unsolicited_replies"] += 1
-            elif (prev.p, prev.v, prev.t) != (r.p, r.v, r.t):
-                self.spoofed(j, f"a second, different MIT reply from motor {r.motor}")
-            else:
-                self.duplicate(j)
+        kind = self.paired(j, (r.p, r.v, r.t))
+        if kind is None:
             return
-        kind = pending.popleft()
-        self._answered[j] = r
         node = self.nodes[j]
         if r.error:
             text = ERRORS.get(r.error, "unknown error")

@@ -97,8 +97,6 @@ class MoteusIO(RequestIO[bytes]):
         self.temp_c: list[float] | None = [math.nan] * n
         self.mode = [-1] * n  # the latest reply's mode register
         self.fault_code = [0] * n
-        self._pending: list[int] = [0] * n  # our frames to each servo not yet answered
-        self._answered: list[Reply | None] = [None] * n
         self._msgs = []
         for node in self.nodes:
             arb = arbitration_id(cfg.source_id, node, True)
@@ -108,18 +106,13 @@ class MoteusIO(RequestIO[bytes]):
                     bitrate_switch=cfg.bitrate_switch,
                 )
             )  # fmt: skip
-        self.counters.extra["unsolicited_replies"] = 0
-        self.counters.extra["lost_replies"] = 0
 
     # ---------------------------------------------------------------- send
     def _frame(self, j: int, data: bytes) -> None:
         m = self._msgs[j]
         m.data = bytearray(data)
         m.dlc = len(data)
-        if self._pending[j]:  # the last frame was never answered: lost
-            self.counters.extra["lost_replies"] += self._pending[j]
-        self._pending[j] = 1
-        self._answered[j] = None
+        self.requested(j)
         self.send(m)
 
     def _all(self, data: bytes) -> None:
@@ -170,18 +163,8 @@ class MoteusIO(RequestIO[bytes]):
             self.counters.foreign_frames += 1
 
     def _on_reply(self, j: int, r: Reply) -> None:
-        if not self._pending[j]:
-            prev = self._answered[j]
-            if prev is None:
-                self.counters.stale_frames += 1
-                self.counters.extra["unsolicited_replies"] += 1
-            elif prev != r:
-                self.spoofed(j, f"a second, different moteus reply from servo {self.nodes[j]}")
-            else:
-                self.duplicate(j)
+        if self.paired(j, r) is None:
             return
-        self._pending[j] = 0
-        self._answered[j] = r
         self.mode[j] = r.mode
         self.fault_code[j] = r.fault
         state = _STATE.get(r.mode)

@@ -50,7 +50,7 @@ _TURN = 2.0 * math.pi
 
 
 class OdriveIO(PolledIO):
-    _unit = "axis"
+    _unit, _reply_name = "axis", "Get_Encoder_Estimates (encoder_msg_rate_ms must be 0)"
 
     def __init__(
         self, bus: can.BusABC, cfg: OdriveConfig, joints: Sequence[int] | None = None
@@ -69,13 +69,9 @@ class OdriveIO(PolledIO):
             can.Message(arbitration_id=frame_id(node, Cmd.SET_INPUT_TORQUE), is_extended_id=False)
             for node in self.nodes
         ]
+        # One estimate answers each RTR (encoder_msg_rate_ms = 0), paired with it as a
+        # request's reply: a second, different one for the same RTR is another node's.
         self._poll_unused = False  # a poll's answers not yet a cycle's positions
-        # One estimate answers each RTR (encoder_msg_rate_ms = 0): per axis whether the
-        # RTR still waits for it, and the payload that answered it, which a second,
-        # different one for the same RTR must equal (else another node sends as the axis).
-        self._asked = [False] * n
-        self._answer: list[bytearray | None] = [None] * n
-        self.counters.extra["unsolicited_estimates"] = 0
         self._rtr = [
             can.Message(
                 arbitration_id=frame_id(node, Cmd.GET_ENCODER_ESTIMATES),
@@ -109,7 +105,7 @@ class OdriveIO(PolledIO):
         self.frames_sent()
         self._poll_unused = True
         for j, m in enumerate(self._rtr):
-            self._asked[j], self._answer[j] = True, None
+            self.requested(j)
             self.send(m)
 
     def begin_cycle(self, cycle: int) -> None:
@@ -140,11 +136,9 @@ class OdriveIO(PolledIO):
         try:
             if cmd == Cmd.GET_ENCODER_ESTIMATES:
                 pos, vel = decode_estimates(msg.data)
-                if not self._asked[j]:
-                    self._second_estimate(j, node, msg.data)
-                    return
                 # the received Message is ours alone (a bus builds one per frame): no copy
-                self._asked[j], self._answer[j] = False, msg.data
+                if self.paired(j, msg.data) is None:
+                    return
                 self.velocity[j] = vel * _TURN
                 self.take_position(j, pos * _TURN)
             elif cmd == Cmd.HEARTBEAT:
@@ -154,23 +148,6 @@ class OdriveIO(PolledIO):
         except ProtocolError as exc:
             self.counters.bad_frames += 1
             self.event("warning", "bad_frame", f"{self.label(j)}: {exc}")
-
-    def _second_estimate(self, j: int, node: int, data: bytearray) -> None:
-        """An estimate no RTR of ours waits for: a copy of the answer is counted; a different
-        one for the same RTR is another node's (a forged or replayed position, which as the
-        last to arrive would once have been the joint's), or cyclic estimates left on."""
-        first = self._answer[j]
-        if first is None:
-            self.counters.stale_frames += 1
-            self.counters.extra["unsolicited_estimates"] += 1
-        elif first != data:
-            self.spoofed(
-                j,
-                f"{self.label(j)} (axis {node}): two different Get_Encoder_Estimates for one "
-                "RTR (a forged or replayed position, or encoder_msg_rate_ms is not 0)",
-            )
-        else:
-            self.duplicate(j)
 
     def _on_heartbeat(self, j: int, node: int, data: bytearray) -> None:
         hb = decode_heartbeat(data)

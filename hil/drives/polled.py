@@ -7,16 +7,29 @@ sent at cycle k bring the positions of cycle k + 1: a reading that arrives betwe
 during ``collect`` counts at once. A cycle in which nothing went out (a dry run) asks
 for fresh readings with the profile's :meth:`PolledIO.poll`.
 
-The replies carry no sequence number, so a reply is paired with its request by when it
-is read: before a request goes out, everything queued is read (:meth:`PolledIO.frames_sent`)
-and none of it can be taken for the new request's answer. What is read there answered an
-earlier request: a reply that came after its cycle's deadline (counted stale, its
-position never used) or a copy of a reply already taken. A copy (a CAN bridge looping
-frames, a second interface on the wire, CAN's own double reception after an error in
-a frame's last bit) is counted (``duplicate_frames``); copies of one drive's replies for
-:data:`DUPLICATE_LIMIT` requests in a row latch DUPLICATE_FEEDBACK: another node repeats
-that drive's frames, and a copy that came a little later would be taken for the next
-request's answer, with nothing in it to tell.
+The replies carry no sequence number, so a reply is paired with its request by order and
+by when it is read (:meth:`PolledIO.requested`, :meth:`PolledIO.paired`): a drive answers
+its requests in order, one reply each. Before a request goes out, everything queued is
+read (:meth:`PolledIO.frames_sent`) and none of it can be taken for the new request's
+answer. What is read there answered an earlier request: a reply that came after its
+cycle's deadline (counted stale, its position never used) or a copy of a reply already
+taken. A copy (a CAN bridge looping frames, a second interface on the wire, CAN's own
+double reception after an error in a frame's last bit) is counted (``duplicate_frames``);
+copies of one drive's replies for :data:`DUPLICATE_LIMIT` requests in a row latch
+DUPLICATE_FEEDBACK: another node repeats that drive's frames, and a copy that came a
+little later would be taken for the next request's answer, with nothing in it to tell.
+
+A request still unanswered when the next goes out is given up (``lost_replies``), but its
+reply may yet come, late (a drive or a bus held up for more than a period): the first reply
+after the new request is taken for the new request's answer, and one more reply, for each
+request given up, is expected (``late_replies``: counted stale, never a position, never
+compared; :data:`LATE_REQUESTS` at most). Without that, a late reply taken for the next
+request's answer made that request's own reply "a second, different one": a slow drive
+latched SPOOFED_FEEDBACK. The replies expected stay expected until they come: a drive
+that keeps lagging answers each request before the next goes out, and the backlog comes
+only when it catches up. Another node's frames after a reply truly lost may take their
+place (as many, at most): none of them is a position, and a copy or a forgery after
+them is caught as before.
 
 Request/response drives (:class:`RequestIO`: MIT, Robstride, moteus) also share their
 start-up: every mode change is one frame to each drive, done once each has answered.
@@ -25,6 +38,7 @@ start-up: every mode change is one frame to each drive, done once each has answe
 from __future__ import annotations
 
 from abc import abstractmethod
+from collections import deque
 from collections.abc import Sequence
 from typing import Any, Generic, TypeVar
 
@@ -46,11 +60,15 @@ DUPLICATE_LIMIT = 3
 #: The most frames one drain before a request reads: a babbling node cannot hold the loop
 #: there (what is left is read by the next collect, as before the drain).
 _DRAIN_MAX = 256
+#: The most replies of given-up requests expected at once (and requests unanswered kept):
+#: later replies than that were lost, and frames after them are another node's.
+LATE_REQUESTS = 4
 
 
 class PolledIO(JointIO):
     nodes: Sequence[int]  # each joint's drive, by its node id
     _unit = "drive"  # what start-up errors call a drive: motor, servo, axis
+    _reply_name = "reply"  # what a drive answers with, as errors name it: "MIT reply"
 
     def __init__(self, bus: can.BusABC, n: int, joints: Sequence[int] | None = None) -> None:
         super().__init__(bus, n, joints)
@@ -63,6 +81,12 @@ class PolledIO(JointIO):
         self._awaited = False  # a cycle began since the last request: its collect waited
         self._copied = [False] * n  # a copy of the drive's reply since its last request
         self._copy_run = [0] * n  # requests in a row whose reply came twice
+        #: Per drive, the kinds of our requests not yet answered, oldest first.
+        self._pending: list[deque[int]] = [deque(maxlen=LATE_REQUESTS) for _ in range(n)]
+        self._answered: list[object] = [None] * n  # the reply taken for the newest
+        self._late = [0] * n  # replies of requests given up that may still come
+        for key in ("lost_replies", "late_replies", "unsolicited_replies"):
+            self.counters.extra[key] = 0
 
     @abstractmethod
     def poll(self) -> None:
@@ -107,6 +131,46 @@ class PolledIO(JointIO):
                 dispatch(msg)
         finally:
             self._draining = False
+
+    def requested(self, j: int, kind: int = 0, supersede: bool = True) -> None:
+        """A frame drive ``j`` answers goes out (``kind``: what :meth:`paired` returns for
+        its reply). With ``supersede``, requests it has not answered are given up: their
+        replies, if they still come, are late (a mode change does not: each is answered)."""
+        pending = self._pending[j]
+        if supersede and pending:
+            lost = len(pending)
+            self.counters.extra["lost_replies"] += lost
+            self._late[j] = min(self._late[j] + lost, LATE_REQUESTS)
+            pending.clear()
+        pending.append(kind)
+        self._answered[j] = None
+
+    def paired(self, j: int, reply: object) -> int | None:
+        """The kind of our request that ``reply`` (what identifies it: its decoded fields)
+        from drive ``j`` answers, or None where it answers none: a late reply of a request
+        given up, a reply before any request, a copy of the one taken (counted, see
+        :meth:`duplicate`) or a second, different one (SPOOFED_FEEDBACK)."""
+        pending = self._pending[j]
+        if pending:
+            self._answered[j] = reply
+            return pending.popleft()
+        extra = self.counters.extra
+        if self._late[j]:
+            self._late[j] -= 1
+            extra["late_replies"] += 1
+            self.counters.stale_frames += 1
+        elif self._answered[j] is None:
+            extra["unsolicited_replies"] += 1
+            self.counters.stale_frames += 1
+        elif self._answered[j] != reply:
+            self.spoofed(
+                j,
+                f"{self.label(j)}: a second, different {self._reply_name} from "
+                f"{self._unit} {self.nodes[j]} for one request",
+            )
+        else:
+            self.duplicate(j)
+        return None
 
     def duplicate(self, j: int) -> None:
         """A reply identical to the one taken for drive ``j``'s request: a copy."""
@@ -174,12 +238,10 @@ class RequestIO(PolledIO, Generic[_F]):
     _rest_frame: _F  # no torque, answered like any frame: start-up's first, disable's
     _enable_frame: _F  # into the mode that obeys commands
     _reset_frame: _F  # out of a fault (where the protocol can), without torque
-    _reply_name: str  # what start-up waits for: "MIT reply"
     _enabled_mode: str  # the mode the enable frame asks for: "motor mode"
     _fault_word = "a fault"  # what a drive that stays faulted after a reset reports
     _hint: str  # what to check when none answers at start-up; ``{cfg}`` is the profile's table
     cfg: Any  # the profile's table
-    _pending: Sequence[object]  # per drive, our frames it has not answered (falsy: none)
 
     #: This host enabled the drives and has not disabled them since: torque frames go out.
     _host_enabled = False

@@ -88,22 +88,15 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
         self.tau_meas = self._tau = [0.0] * n
         self.temp_c = self._temp = [float("nan")] * n
         self.mode = [-1] * n
-        self._pending: list[int] = [0] * n  # our frames not yet answered, per motor
-        self._answered: list[Feedback | None] = [None] * n
         self._held = [c.encode_torque(node, 0.0) for c, node in zip(self.codecs, self.nodes)]
         self._msgs = [can.Message(is_extended_id=True, dlc=8) for _ in self.nodes]
-        self.counters.extra["lost_replies"] = 0
 
     # ---------------------------------------------------------------- send
     def _frame(self, j: int, frame: tuple[int, bytes], command: bool) -> None:
         m = self._msgs[j]
         m.arbitration_id, data = frame
         m.data = bytearray(data)
-        if command and self._pending[j]:
-            self.counters.extra["lost_replies"] += self._pending[j]
-            self._pending[j] = 0
-        self._pending[j] += 1
-        self._answered[j] = None
+        self.requested(j, supersede=command)  # a mode change is answered in turn
         self.send(m)
 
     def _all(self, frame: tuple[int, int]) -> None:
@@ -174,17 +167,9 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
             self.drive_fault = replace(self.drive_fault, text=f"{self.drive_fault.text} ({text})")
 
     def _on_feedback(self, j: int, fb: Feedback) -> None:
-        if not self._pending[j]:
-            prev = self._answered[j]
-            if prev is None:
-                self.counters.stale_frames += 1
-            elif (prev.p, prev.v, prev.t, prev.mode) != (fb.p, fb.v, fb.t, fb.mode):
-                self.spoofed(j, f"a second, different feedback from motor {fb.motor}")
-            else:
-                self.duplicate(j)
+        key = (fb.p, fb.v, fb.t, fb.mode)
+        if self.paired(j, key) is None:
             return
-        self._pending[j] -= 1
-        self._answered[j] = fb
         self.mode[j] = fb.mode
         if fb.faults:
             self._fault(j, fb.faults, fault_text(fb.faults))
