@@ -454,8 +454,10 @@ class ControlLoop:
         The zero torques go out in a cycle of their own (a new SYNC: a second, different
         set-point for the last cycle is a conflict to a drive), so the last set-point each
         drive holds is zero: a drive that misses the DISABLE holds no torque until its
-        watchdog. Not after a fault reaction's DISABLE (zeros went out before it) or in a
-        dry run (no torque was ever sent).
+        watchdog. Like any cycle it first reads the answers to the last one (a polled drive's
+        reply to the last request; a period at most), so that none is given up as lost. Not
+        after a fault reaction's DISABLE (zeros went out before it) or in a dry run (no
+        torque was ever sent).
         """
         self.stats.state = LoopState.STOPPING
         for i in range(self.n):
@@ -463,7 +465,14 @@ class ControlLoop:
         try:
             if not self.timing.dry_run and not self._disabled_after_fault:
                 with contextlib.suppress(Exception):  # the DISABLE goes out whatever happens
+                    tm = self.timing
+                    wait = (
+                        tm.lockstep_rx_timeout_s
+                        if tm.lockstep
+                        else tm.rx_deadline_fraction * tm.period_s
+                    )
                     self.io.begin_cycle(self._next_slot)
+                    self.io.collect(self._next_slot, wait)
                     self.io.send_torques(self.tau, self._next_slot)
             self.io.disable(self.timing.shutdown_timeout_s)  # the drives zero their torque
         finally:

@@ -32,6 +32,8 @@ PROFILES = {
     "cia402": "config/sim_cia402.toml",
     "mixed": "config/sim_mixed.toml",
 }
+#: Gains that regulate at 10 ms behind a period of delay (tests/test_duplicate_replies.py).
+REALTIME_GAINS = {"K_P": [525.0, 56.25], "epsilon": 1.5}
 AT = 60  # the cycle a signal, an exception or a fault comes at: the arm is moving by then
 EXITS = ("end", "fault-zero", "fault-damping", "signal", "exception")
 
@@ -190,3 +192,39 @@ def test_on_the_wire_the_torque_before_each_disable_is_zero(profile: str, how: s
             before = [t for what, t in seq[:k] if what == "tau"]  # none: start-up's rest frame
             assert not before or before[-1] == 0.0, f"node {node}: {before[-3:]} before DISABLE"
         assert any(t for what, t in seq[: ks[-1]] if what == "tau")  # the run's own DISABLE
+
+
+@pytest.mark.parametrize("profile", ["mit", "moteus", "odrive", "robstride"])
+def test_the_zero_cycle_reads_the_last_answers_before_its_request(profile: str) -> None:
+    """The shutdown's zero cycle is a cycle: it reads the last request's answers before
+    its own goes out, so a run that ended cleanly gave no reply up (before, every MIT and
+    Robstride run in real time counted each motor's last reply lost, and a drain later
+    counted it stale). Real time, where replies take time to come; a run in which the
+    machine's load held a reply up before the shutdown is run again (its own count then
+    says nothing of the shutdown's)."""
+    realtime = {"lockstep": False, "period_s": 0.01, "rx_deadline_fraction": 0.9,
+                "inline_sim": False, "duration_s": 0.3}  # fmt: skip
+    before: dict[str, int] = {}
+
+    def on_loop(loop: Any) -> None:
+        shutdown = loop.shutdown
+
+        def counted() -> None:
+            c = loop.io.counters
+            before.update(c.extra, stale=c.stale_frames)
+            shutdown()
+
+        loop.shutdown = counted
+
+    for _ in range(3):
+        before.clear()
+
+        cfg = rig_config(PROFILES[profile], run=realtime, gains=REALTIME_GAINS)
+        rep = run(cfg, with_sim=True, quiet=True, record=False, on_loop=on_loop)
+        if not before.get("lost_replies") and not rep.stats.fault:
+            break
+    c = rep.io_counters
+    assert before, "the shutdown never ran"
+    assert not rep.stats.fault, rep.stats.fault
+    assert (c.extra["lost_replies"], c.stale_frames) == (
+        before["lost_replies"], before["stale"]), c  # fmt: skip

@@ -108,17 +108,19 @@ class MoteusIO(RequestIO[bytes]):
             )  # fmt: skip
 
     # ---------------------------------------------------------------- send
-    def _frame(self, j: int, data: bytes) -> None:
+    def _frame(self, j: int, data: bytes, supersede: bool = True) -> None:
         m = self._msgs[j]
         m.data = bytearray(data)
         m.dlc = len(data)
-        self.requested(j)
+        self.requested(j, supersede=supersede)
         self.send(m)
 
-    def _all(self, data: bytes) -> None:
+    def _all(self, data: bytes, supersede: bool = False) -> None:
+        """``data`` to every servo; a start-up, enable or disable frame is answered in turn
+        (the exchange waits for its own reply), a poll gives up the last cycle's."""
         self.frames_sent()
         for j in range(self.n):
-            self._frame(j, data)
+            self._frame(j, data, supersede)
 
     def _send_torques(self, tau: Sequence[float]) -> None:
         self.frames_sent()
@@ -133,7 +135,7 @@ class MoteusIO(RequestIO[bytes]):
 
     def poll(self) -> None:
         """A query-only frame: the servo's mode and command stand."""
-        self._all(self._query)
+        self._all(self._query, supersede=True)
 
     # ---------------------------------------------------------------- receive
     def _dispatch(self, msg: can.Message) -> None:
@@ -192,7 +194,7 @@ class MoteusIO(RequestIO[bytes]):
         its frame's command took effect. A servo in fault stays there (refused)."""
         self.frames_sent()
         for j in range(self.n):
-            self._frame(j, encode_position(0.0, self.max_torque[j]))
+            self._frame(j, encode_position(0.0, self.max_torque[j]), supersede=False)
         return self.wait_until(self._answered_all, timeout_s) and self._exchange(
             self._query, timeout_s
         )

@@ -78,7 +78,8 @@ class PolledIO(JointIO):
         self._collecting = False
         self._sent = False  # frames went out since the last begin_cycle
         self._draining = False  # reading what came before a request: no position taken
-        self._awaited = False  # a cycle began since the last request: its collect waited
+        self._awaited = False  # a collect waited since the last request (the shutdown's
+        # zero cycle has none: its replies, read as the DISABLE goes out, are not late)
         self._copied = [False] * n  # a copy of the drive's reply since its last request
         self._copy_run = [0] * n  # requests in a row whose reply came twice
         #: Per drive, the kinds of our requests not yet answered, oldest first.
@@ -224,7 +225,11 @@ class PolledIO(JointIO):
                 self.q[j] = self._next_q[j]
                 n_fresh += 1
         self._n_fresh = n_fresh
-        self._collecting = self._awaited = True
+        self._collecting = True
+
+    def collect(self, cycle: int, timeout_s: float) -> bool:
+        self._awaited = True  # a reply read after this, in a drain, came past its deadline
+        return super().collect(cycle, timeout_s)
 
 
 class RequestIO(PolledIO, Generic[_F]):

@@ -103,9 +103,9 @@ def test_two_processes_run_every_cycle_and_end_disabled(polled_run):
     assert c["commands"] == steps + 1 and c["ignored_commands"] == 0 and c["bad_frames"] == 0, c
     assert c["timeouts"] == 0, c
     host = summary(polled_run["run"])
-    # the shutdown's zero cycle polls too; its answers (one a drive) may come after the
-    # loop stopped reading, counted stale (no position taken from them)
-    assert host["bad"] == 0 and host["stale"] <= 2, host
+    # the shutdown's zero cycle reads the last answers before its own request, and the
+    # DISABLE's exchange waits for the zero cycle's: none given up, none late
+    assert host["bad"] == 0 and host["stale"] == 0, host
 
 
 def test_candump_decoded_by_each_profiles_codec_is_what_the_log_says(polled_run):

@@ -81,9 +81,9 @@ def test_two_processes_run_every_cycle_and_end_in_reset_mode(lockstep_run):
     assert c["commands"] == 2 * (steps + 1) and c["ignored_commands"] == 0, c  # + the zeros
     assert c["bad_frames"] == 0 and c["foreign_frames"] == 0 and c["timeouts"] == 0, c
     host = summary(lockstep_run["run"])
-    # the shutdown's zero commands are answered too, perhaps after the loop stopped
-    # reading: counted stale, one a motor at most (no position taken from them)
-    assert host["bad"] == 0 and host["stale"] <= 2 and host["foreign"] == 0, host
+    # the shutdown's zero cycle reads the last answers before its own commands go out,
+    # and the DISABLE's exchange waits for theirs: none given up, none late
+    assert host["bad"] == 0 and host["stale"] == 0 and host["foreign"] == 0, host
 
 
 def test_candump_decoded_by_the_codec_is_what_the_log_says(lockstep_run):
