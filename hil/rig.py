@@ -118,8 +118,11 @@ class StatusPrinter:
         quiet: bool,
         telemetry_down: str | None = None,
         recorder_alive: Callable[[], bool] | None = None,
+        io_counters: Callable[[dict[str, int]], None] | None = None,
     ) -> None:
         self.loop = loop
+        self.io_counters = io_counters  # where the frame counters go (the live status)
+        self._io_sent: dict[str, int] = {}
         self.out = out
         self.quiet = quiet
         # Shown on every line: a start-up warning scrolls away, a dead telemetry must not.
@@ -129,6 +132,15 @@ class StatusPrinter:
         self._last_event: tuple[float, str, str, str] | None = None
         self._last_line = 0.0
         self._window = min(STATUS_WINDOW, loop.history, max(1, round(1.0 / loop.timing.period_s)))
+
+    def _publish_io(self) -> None:
+        """The joint I/O's counters to the live status, when they changed."""
+        if self.io_counters is None:
+            return
+        now = self.loop.io.counters.as_dict()
+        if now != self._io_sent:
+            self.io_counters(now)
+            self._io_sent = now
 
     def _events(self) -> None:
         """Print the events queued since the last call (the loop's deque keeps the last 1024)."""
@@ -180,6 +192,7 @@ class StatusPrinter:
                 self.loop.stats.t, "error", "recorder_died", f"{self.telemetry_down} on"
             )
         self._events()
+        self._publish_io()
         if self.quiet:
             return
         now = time.monotonic()
@@ -455,6 +468,7 @@ def _run(
             quiet,
             telemetry.telemetry_down if telemetry else None,
             telemetry.alive if telemetry else None,
+            telemetry.io_counters if telemetry else None,
         )
         result: dict[str, BaseException] = {}
 

@@ -14,7 +14,7 @@ import time
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING
 
 import can
@@ -65,6 +65,12 @@ class IOCounters:
     unacked_setpoints: int = 0  # set-points a drive reports it never received
     duplicate_frames: int = 0  # a reply identical to the one taken for its request: a copy
     extra: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, int]:
+        """Every counter by name, the profile's own (``extra``) among them."""
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "extra"}
+        out.update(self.extra)
+        return out
 
 
 class JointIO(ABC):

@@ -178,6 +178,7 @@ class Consumer:
         self._lateness: deque[float] = deque(maxlen=TIMING_WINDOW)
         self._compute: deque[float] = deque(maxlen=TIMING_WINDOW)
         self._faults: deque[dict[str, Any]] = deque(maxlen=MAX_FAULTS)
+        self._io: dict[str, int] = {}
         self._missed = 0
         self._stale = 0
         self._dropped = 0
@@ -359,6 +360,11 @@ class Consumer:
             with self._lock:
                 self._faults.append(msg)
 
+    def handle_io(self, counters: dict[str, int]) -> None:
+        """The loop's frame counters as of its last status tick (``status()['io']``)."""
+        with self._lock:
+            self._io = {str(k): int(v) for k, v in counters.items()}
+
     def handle_frame(self, frame: Frame) -> None:
         """One captured frame into ``/can``, its log time its host time stamp."""
         if self._writer is not None:
@@ -411,6 +417,9 @@ class Consumer:
                     "dropped_records": self._dropped,
                     "events": self._events,
                 },
+                # The joint I/O's frame counters (rx, foreign, bad, stale, duplicate, lost
+                # and late replies, ...), as of the loop's last status tick.
+                "io": dict(self._io),
                 "log_path": self.path,
                 "run_id": self.run_id,
                 # Samples signed from now on have this sequence number or higher.
@@ -575,6 +584,9 @@ def _take_events(events: Any, consumer: Consumer) -> bool:
             return True
         if item is None:
             return True
+        if item[0] == "io":
+            consumer.handle_io(item[1])
+            continue
         consumer.handle_event(*item)
 
 

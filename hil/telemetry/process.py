@@ -177,6 +177,12 @@ class TelemetryProcess:
         with contextlib.suppress(Exception):
             self._events.put_nowait((float(t), str(level), str(code), str(text), time.time_ns()))
 
+    def io_counters(self, counters: dict[str, int]) -> None:
+        """The joint I/O's frame counters, for ``hil/<rig>/status`` (not logged: the run
+        summary has the final ones); never raises."""
+        with contextlib.suppress(Exception):
+            self._events.put_nowait(("io", dict(counters)))
+
     def stop(self, timeout: float = 10.0) -> dict[str, Any]:
         """End the run: the consumer drains the ring, finalizes the file, leaves Zenoh.
 
