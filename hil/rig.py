@@ -558,6 +558,8 @@ def summary_lines(cfg: RunConfig, report: RunReport) -> list[str]:
             f"others on the bus: another master's frames {c.master_frames}, conflicting "
             f"positions {c.conflicting_frames}; set-points unacknowledged {c.unacked_setpoints}"
         )
+        if c.extra:  # the profile's own: a polled drive's lost and late replies, ...
+            lines.append("drive counters: " + ", ".join(f"{k} {v}" for k, v in c.extra.items()))
     if report.energy_peak is not None:
         lines.append(
             f"energy balance: the arm gained at most {report.energy_peak:.3f} J beyond the "

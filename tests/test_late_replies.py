@@ -26,7 +26,7 @@ from can_helpers import rig_config
 from fault_cases import POLLED, TIMING, watch_arm
 from test_duplicate_replies import REALTIME, Pairing
 
-from hil.rig import run
+from hil.rig import run, summary_lines
 
 ONSET = 100  # 1 s at 100 Hz
 #: Longer than a period and the collect's deadline (0.9 T): each held-up reply arrives
@@ -53,7 +53,7 @@ def lags(pairing: Pairing) -> list[tuple[int, int, int | None]]:
     return out
 
 
-def held_up_run(profile: str, cycles: int) -> tuple[Any, Pairing, dict]:
+def held_up_run(profile: str, cycles: int) -> tuple[Any, Pairing, dict, Any]:
     ov: dict[str, dict[str, Any]] = {"run": {"duration_s": 2.0, "exit_on_fault": True}}
     for k, v in REALTIME.items():
         ov.setdefault(k, {}).update(v)
@@ -69,14 +69,14 @@ def held_up_run(profile: str, cycles: int) -> tuple[Any, Pairing, dict]:
 
     rep = run(cfg, with_sim=True, quiet=True, record=False, sim_hook=sim_hook,
               on_loop=pairing.on_loop)  # fmt: skip
-    return rep, pairing, arm
+    return rep, pairing, arm, cfg
 
 
 @pytest.mark.parametrize("cycles", [1, 5], ids=["one-cycle", "five-cycles"])
 @pytest.mark.parametrize("profile", POLLED)
 def test_replies_held_up_are_late_not_another_nodes(profile, cycles):
     for _ in range(3):
-        rep, pairing, arm = held_up_run(profile, cycles)
+        rep, pairing, arm, run_cfg = held_up_run(profile, cycles)
         s = rep.stats
         if s.fault_reason not in TIMING or (s.fault and s.fault_cycle >= ONSET):
             break  # a timing fault before the hold: the machine's load, run again
@@ -84,6 +84,9 @@ def test_replies_held_up_are_late_not_another_nodes(profile, cycles):
     assert not s.fault, s.fault
     assert c.extra["lost_replies"] >= 1, c  # the hold reached past a request
     assert c.extra["late_replies"] >= 1, c  # and its replies came, late
+    (line,) = [x for x in summary_lines(run_cfg, rep) if x.startswith("drive counters:")]
+    for key in ("lost_replies", "late_replies"):
+        assert f"{key} {c.extra[key]}" in line, line
     ages = lags(pairing)
     assert ages and all(lag is not None for _, _, lag in ages)
     worst = math.ceil(HOLD_S / PERIOD_S) + 1  # replies sent during the hold, at most
