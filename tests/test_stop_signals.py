@@ -187,12 +187,39 @@ def test_replay_stops_publishing_naming_the_signal(tmp_path):
     assert run_demo(demo_config(tmp_path, "off"), log, "--duration", "1").returncode == 0
     with hil("replay", str(log), "--publish", "--rate", "0.01",
              "--listen", "tcp/127.0.0.1:7463") as cmd:  # fmt: skip
-        cmd.wait_line(r"^final error")  # the analysis is out; publishing takes 100 s
+        cmd.wait_line(r"^publishing \d+ messages on hil/")  # it takes 100 s at this rate
         cmd.signal(signal.SIGHUP)
         rc = cmd.finish()
     assert rc == 130, cmd.text()
     clean(cmd)
-    assert cmd.stderr.strip().splitlines()[-1] == "hil replay: interrupted (SIGHUP)"
+    last = cmd.stderr.strip().splitlines()[-1]
+    m = re.fullmatch(r"hil replay: interrupted \(SIGHUP: published (\d+) of (\d+) messages\)", last)
+    assert m is not None, cmd.text()
+    assert int(m.group(1)) < int(m.group(2))  # stopped while it went on, and said how far
+
+
+def test_replay_onto_a_bus_stops_saying_how_many_frames_went_out(tmp_path):
+    from tests.test_can_capture import demo_config, run_demo
+
+    log = tmp_path / "run.mcap"
+    # in real time: the frames' times are the wall clock's, so playing them takes 4 s
+    done = run_demo(demo_config(tmp_path, "on"), log, "--duration", "4", lockstep=False)
+    assert done.returncode == 0, done.stderr
+    with hil("replay", str(log), "--to-bus", "stop-signals-replay",
+             "--interface", "virtual") as cmd:  # fmt: skip
+        cmd.wait_line(r"^sending \d+ CAN frames to virtual stop-signals-replay")
+        cmd.signal(signal.SIGINT)
+        rc = cmd.finish()
+    assert rc == 130, cmd.text()
+    clean(cmd)
+    last = cmd.stderr.strip().splitlines()[-1]
+    m = re.fullmatch(
+        r"hil replay: interrupted \(SIGINT: sent (\d+) of (\d+) CAN frames to virtual "
+        r"stop-signals-replay\)",
+        last,
+    )
+    assert m is not None, cmd.text()
+    assert int(m.group(1)) < int(m.group(2))  # it played in the log's time: 4 s of frames
 
 
 def test_an_interrupted_command_exits_with_130_not_the_signal(tmp_path):

@@ -83,6 +83,7 @@ def to_bus(
     host_frames: bool = False,
     drives_may_move: bool = False,
     listen_s: float = LISTEN_S,
+    starting: Callable[[str], None] | None = None,
 ) -> int:
     """Play the drives' frames (``dir`` rx) onto ``interface``/``channel``; error frames
     are not sent (as can.player). Returns the number sent.
@@ -91,7 +92,9 @@ def to_bus(
     they move the arm open loop, with no feedback, soft limits or ``tau_max``). Unless
     ``drives_may_move``, the bus is first listened to for ``listen_s`` and refused if
     anything speaks on it (a drive's heartbeat), and the playing stops at the first frame
-    heard from another device (a drive that answers only when spoken to).
+    heard from another device (a drive that answers only when spoken to). ``starting`` is
+    told what is played where as the playing starts: a stop signal from there on is raised
+    again saying how many frames went out.
     """
     msgs = [m for m in frames(log) if not m.is_error_frame and (host_frames or m.is_rx)]
     where = f"{interface} {channel}"
@@ -106,6 +109,8 @@ def to_bus(
                 "bus, and the log's host frames (ENABLE, limits, torques) would move them "
                 f"open loop; {DANGER_FLAG} plays them anyway"
             )
+        if starting is not None:
+            starting(f"sending {len(msgs)} CAN frames to {where} (Ctrl-C stops)")
         for m in can.MessageSync(msgs, timestamps=True, skip=skip):
             m.channel = None  # the log's bus index is no channel of the bus played onto
             bus.send(m)
@@ -118,6 +123,9 @@ def to_bus(
                 )
     except can.CanError as exc:
         raise BusError(f"{where}: sending frame {sent + 1} failed: {exc}") from None
+    except KeyboardInterrupt as exc:  # said with how far it got (hil.cli prints it)
+        why = f"{exc}: " if str(exc) else ""
+        raise KeyboardInterrupt(f"{why}sent {sent} of {len(msgs)} CAN frames to {where}") from None
     finally:
         bus.shutdown()
     return sent

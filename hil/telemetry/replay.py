@@ -11,6 +11,7 @@ import csv
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -159,8 +160,12 @@ def publish(
     end: float | None = None,
     rig: str | None = None,
     wait_s: float = 1.0,
+    starting: Callable[[str], None] | None = None,
 ) -> int:
     """Re-publish the log on ``hil/<rig>/replay/<topic>`` at its own pace times ``rate``.
+
+    ``starting`` is told where and how many, as the publishing starts: a stop signal from
+    there on is raised again saying how many were published.
 
     ``start``/``end`` select by message time ``t`` (s from the run's start); ``rig``
     defaults to the log's. Waits up to ``wait_s`` for a subscriber so the start is not
@@ -183,8 +188,12 @@ def publish(
         if not KEY_SEGMENT.fullmatch(rig):
             raise LogError(f"{log.path}: the log's rig {rig!r} is not a Zenoh key segment")
     base = f"hil/{rig}/replay"
-    session = open_session(tel_cfg)
+    session = None
+    sent = 0
     try:
+        if starting is not None:
+            starting(f"publishing {len(msgs)} messages on {base}/… at ×{rate:g} (Ctrl-C stops)")
+        session = open_session(tel_cfg)
         pubs = {
             topic: session.declare_publisher(
                 f"{base}/{topic.strip('/')}", encoding=zenoh.Encoding.APPLICATION_JSON
@@ -204,8 +213,13 @@ def publish(
             if delay > 0:
                 time.sleep(delay)
             pubs[topic].put(dumps(m))
+            sent += 1
+    except KeyboardInterrupt as exc:  # said with how far it got (hil.cli prints it)
+        why = f"{exc}: " if str(exc) else ""
+        raise KeyboardInterrupt(f"{why}published {sent} of {len(msgs)} messages") from None
     finally:
-        session.close()
+        if session is not None:
+            session.close()
     return len(msgs)
 
 
@@ -345,6 +359,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             args.interface or "socketcan",
             host_frames=args.include_host_frames,
             drives_may_move=args.drives_may_move,
+            starting=lambda line: print(line, flush=True),
         )
         which = "" if args.include_host_frames else " (the drives' only, not the host's)"
         print(f"sent {count} CAN frames{which} to {args.to_bus}")
@@ -353,7 +368,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             listen=tuple(args.listen or (() if args.connect else (DEFAULT_ENDPOINT,))),
             connect=tuple(args.connect or ()),
         )
-        count = publish(log, tel, args.rate, args.start, args.end, args.rig)
+        count = publish(log, tel, args.rate, args.start, args.end, args.rig,
+                        starting=lambda line: print(line, flush=True))  # fmt: skip
         print(f"published {count} messages")
     losses = [loss for f in log.files() for loss in f.losses]
     if losses:
