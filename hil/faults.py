@@ -752,6 +752,13 @@ class FaultInjector:
                 f"{where}: delay_s and babble on the host side send from a thread of their "
                 "own; drives served inline need run.inline_sim = false"
             )
+        if host and f.duplicate_rate and cfg.run.lockstep and not single_hil:
+            raise ConfigError(
+                f"{where}.duplicate_rate: in lockstep the {cfg.groups[0].profile} twin counts "
+                "time in the host's frames (a SYNC or a command starts a period), so a copy of "
+                "one would advance the simulated arm a period; copy the host's frames in real "
+                'time (run.lockstep = false), or the drives\' (side = "sim")'
+            )
         if f.sample_jitter_s and not (cfg.run.lockstep and f.sample_jitter_s < cfg.run.period_s):
             raise ConfigError(
                 f"{where}.sample_jitter_s: late samples are simulated in lockstep only "

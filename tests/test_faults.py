@@ -234,12 +234,17 @@ def test_faults_are_refused_against_real_drives_and_where_they_cannot_work():
         ("config/sim_moteus.toml", {"frames": ["all"], "corrupt_rate": 0.1, "corrupt": "jump"},
          "acts on STATE frames"),
         ("config/sim_mixed.toml", {"node_dies_at_cycle": 10}, "one drive group"),
+        *((f"config/sim_{p}.toml", {"side": "host", "frames": ["all"], "duplicate_rate": 1.0},
+           "counts time in the host's frames")
+          for p in ("mit", "odrive", "moteus", "robstride", "cia402")),
     ],
 )  # fmt: skip
 def test_a_profile_without_the_default_protocol_takes_only_frame_faults(config, faults, expected):
     """MIT, ODrive, moteus, Robstride, CiA 402 frames have no kinds the fault injection
     knows: frame faults act on all of them (by the loop's cycle); what needs the default
-    protocol's frames is refused before anything starts."""
+    protocol's frames is refused before anything starts, and so is a copy of the host's
+    frames in lockstep, where those twins count time in them (each copy advanced the
+    arm a period: the default protocol's SYNC carries its cycle, a copy advances nothing)."""
     cfg = rig_config(config, faults=faults)
     with pytest.raises(ConfigError, match=re.escape(expected)):
         run(cfg, with_sim=True, quiet=True, record=False)
