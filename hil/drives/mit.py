@@ -34,7 +34,7 @@ import can
 
 from ..budget import FrameSpec
 from ..errors import ProtocolError
-from ..plugins import DriveContext, DriveProfile, LoopTiming
+from ..plugins import DriveContext, DriveProfile
 from ..protocols.mit import (
     ENTER_MOTOR_MODE,
     ERRORS,
@@ -47,7 +47,7 @@ from ..protocols.mit import (
 )
 from ..protocols.state import DriveState
 from .base import check_motor_torque
-from .polled import RequestIO
+from .polled import REQUEST_RESPONSE, RequestIO
 
 _CMD, _ENTER, _EXIT, _ZERO = range(4)
 _KIND = {ENTER_MOTOR_MODE: _ENTER, EXIT_MOTOR_MODE: _EXIT, SET_ZERO: _ZERO}
@@ -206,11 +206,6 @@ def measures(ctx: DriveContext) -> tuple[str, ...]:
     return ("dq", "tau_meas", "temp_c") if ctx.section.reply_bytes == 8 else ("dq", "tau_meas")
 
 
-#: Command k's reply is cycle k+1's position, so the torque computed from a sample acts
-#: from the next command on: one period after its sample (README, the cycle).
-TIMING = LoopTiming(1, 0, "request/response: command k's reply is cycle k+1's position")
-
-
 def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     """The motor's own: its model's torque field ``±t_max`` (what its firmware applies)."""
     return tuple(Codec(MODELS[m]).field.t_max for m in ctx.section.models)
@@ -226,6 +221,6 @@ PROFILE = DriveProfile(
     frames,
     check,
     measures=measures,
-    timing=TIMING,
+    timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
 )

@@ -33,7 +33,7 @@ import can
 
 from ..budget import FrameSpec
 from ..errors import ConfigError, ProtocolError
-from ..plugins import DriveContext, DriveProfile, LoopTiming
+from ..plugins import DriveContext, DriveProfile
 from ..protocols.moteus import (
     FAULTS,
     Mode,
@@ -48,7 +48,7 @@ from ..protocols.moteus import (
 )
 from ..protocols.state import DriveState
 from .base import DriveFault
-from .polled import RequestIO
+from .polled import REQUEST_RESPONSE, RequestIO
 
 _TURN = 2.0 * math.pi
 _STATE: dict[int, DriveState] = {
@@ -227,11 +227,6 @@ def check(ctx: DriveContext) -> None:
             raise ConfigError(f"{cfg.path}: {name}: moteus servos need CAN-FD: set fd = true")
 
 
-#: Command k's reply is cycle k+1's position, so the torque computed from a sample acts
-#: from the next command on: one period after its sample (README, the cycle).
-TIMING = LoopTiming(1, 0, "request/response: command k's reply is cycle k+1's position")
-
-
 def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     """Every position command carries ``maximum_torque = tau_max``."""
     return ctx.tau_max
@@ -246,6 +241,6 @@ PROFILE = DriveProfile(
     "moteus (mjbots) over CAN-FD: position mode with kp = kd = 0, feed-forward torque",
     frames,
     check,
-    timing=TIMING,
+    timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
 )

@@ -45,6 +45,7 @@ from typing import Any, Generic, TypeVar
 import can
 
 from ..errors import StartupError
+from ..plugins import LoopTiming
 from ..protocols.state import DriveState
 from ..safety import FaultReason
 from .base import JointIO
@@ -63,6 +64,12 @@ _DRAIN_MAX = 256
 #: The most replies of given-up requests expected at once (and requests unanswered kept):
 #: later replies than that were lost, and frames after them are another node's.
 LATE_REQUESTS = 4
+
+
+#: A request/response drive's loop timing (MIT, moteus, Robstride): command k's reply is
+#: cycle k+1's position, so the torque computed from a sample acts from the next command
+#: on, one period after its sample (README, the cycle).
+REQUEST_RESPONSE = LoopTiming(1, 0, "request/response: command k's reply is cycle k+1's position")
 
 
 class PolledIO(JointIO):

@@ -28,7 +28,7 @@ import can
 
 from ..budget import FrameSpec
 from ..errors import ProtocolError
-from ..plugins import DriveContext, DriveProfile, LoopTiming
+from ..plugins import DriveContext, DriveProfile
 from ..protocols.robstride import (
     CONTROL,
     ENABLE,
@@ -51,7 +51,7 @@ from ..protocols.robstride import (
 )
 from ..protocols.state import DriveState
 from .base import check_motor_torque
-from .polled import RequestIO
+from .polled import REQUEST_RESPONSE, RequestIO
 
 #: Frames only a host sends to a motor; this one never sends GET_ID (type 0), so one to its
 #: motors is another master's, which also keeps the motor's CAN timeout fed. 7 sets the
@@ -217,11 +217,6 @@ def measures(ctx: DriveContext) -> tuple[str, ...]:
     return ("dq", "tau_meas", "temp_c")
 
 
-#: Command k's reply is cycle k+1's position, so the torque computed from a sample acts
-#: from the next command on: one period after its sample (README, the cycle).
-TIMING = LoopTiming(1, 0, "request/response: command k's reply is cycle k+1's position")
-
-
 def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     """The motor's own: its model's torque field ``±t_max`` (what its firmware applies)."""
     return tuple(Codec(MODELS[m]).field.t_max for m in ctx.section.models)
@@ -237,6 +232,6 @@ PROFILE = DriveProfile(
     frames,
     check,
     measures=measures,
-    timing=TIMING,
+    timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
 )
