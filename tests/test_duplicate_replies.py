@@ -124,7 +124,12 @@ def attacked_run(profile: str, lockstep: bool, every: bool) -> tuple[Any, Pairin
                               "from_cycle": onset}  # fmt: skip
     if not every:
         faults["until_cycle"] = onset
-    cfg = cfg.with_overrides(faults=faults)
+    return paired_run(cfg.with_overrides(faults=faults), profile)
+
+
+def paired_run(cfg: Any, profile: str) -> tuple[Any, Pairing, dict]:
+    """The whole rig's run of ``cfg``, its requests, replies and takes on one counter and
+    the true arm's range watched."""
     pairing = Pairing(profile, getattr(cfg, profile))
     arm: dict[str, list[float]] = {}
 

@@ -23,10 +23,10 @@ from typing import Any
 
 import pytest
 from can_helpers import rig_config
-from fault_cases import POLLED, TIMING, watch_arm
-from test_duplicate_replies import REALTIME, Pairing
+from fault_cases import POLLED, TIMING
+from test_duplicate_replies import REALTIME, Pairing, paired_run
 
-from hil.rig import run, summary_lines
+from hil.rig import summary_lines
 
 ONSET = 100  # 1 s at 100 Hz
 #: Longer than a period and the collect's deadline (0.9 T): each held-up reply arrives
@@ -60,16 +60,7 @@ def held_up_run(profile: str, cycles: int) -> tuple[Any, Pairing, dict, Any]:
     held = {"side": "sim", "frames": ("all",), "delay_s": HOLD_S, "from_cycle": ONSET,
             "until_cycle": ONSET + cycles - 1}  # fmt: skip
     cfg = rig_config(f"config/sim_{profile}.toml", **ov).with_overrides(faults=held)
-    pairing = Pairing(profile, getattr(cfg, profile))
-    arm: dict[str, list[float]] = {}
-
-    def sim_hook(node: Any) -> None:
-        pairing.on_sim(node)
-        watch_arm(getattr(node.plant, "plant", node.plant), arm)
-
-    rep = run(cfg, with_sim=True, quiet=True, record=False, sim_hook=sim_hook,
-              on_loop=pairing.on_loop)  # fmt: skip
-    return rep, pairing, arm, cfg
+    return (*paired_run(cfg, profile), cfg)
 
 
 @pytest.mark.parametrize("cycles", [1, 5], ids=["one-cycle", "five-cycles"])
