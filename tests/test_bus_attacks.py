@@ -13,6 +13,7 @@ from __future__ import annotations
 import itertools
 import math
 import re
+from typing import Any
 
 import can
 import pytest
@@ -350,21 +351,28 @@ def test_the_drive_takes_a_torque_limit_only_while_disabled(lockstep_host):
     assert until(lambda: h.plant.tau[0] == pytest.approx(-7.5, abs=lsb))
 
 
-def test_a_backwards_or_far_sync_does_not_integrate_the_lockstep_plant():
-    """Lockstep time follows the host's counter; a counter behind, or far ahead, is another
-    master's or a restarted host's: a new time base, never 2^32 periods of integration."""
+def lockstep_twin() -> tuple[Any, SimNode, Any]:
+    """The demo arm's twin in lockstep at 2.5 ms, booted, and ``sync(counter)`` handing
+    it a SYNC frame directly (the caller shuts ``node.bus`` down)."""
     cfg = demo_config()
     plant = Arm2DofPlant(cfg.robot.plant, cfg.robot.torque_bounds)
     plant.reset([0.5, 0.2])
     bus = can.Bus(interface="virtual", channel=f"attack-{next(_CH)}")
     node = SimNode(bus, CODEC, plant, NodeTiming(0.0025, TimeMode.LOCKSTEP, watchdog_s=0.02))
+    node.boot()
+
+    def sync(c: int) -> None:
+        node.handle(can.Message(arbitration_id=CODEC.cfg.sync_id, data=CODEC.encode_sync(c),
+                                is_extended_id=False))  # fmt: skip
+
+    return plant, node, sync
+
+
+def test_a_backwards_or_far_sync_does_not_integrate_the_lockstep_plant():
+    """Lockstep time follows the host's counter; a counter behind, or far ahead, is another
+    master's or a restarted host's: a new time base, never 2^32 periods of integration."""
+    plant, node, sync = lockstep_twin()
     try:
-        node.boot()
-
-        def sync(c):
-            node.handle(can.Message(arbitration_id=CODEC.cfg.sync_id, data=CODEC.encode_sync(c),
-                                    is_extended_id=False))  # fmt: skip
-
         sync(100)
         sync(101)
         assert plant.time == pytest.approx(0.0025)
@@ -375,26 +383,16 @@ def test_a_backwards_or_far_sync_does_not_integrate_the_lockstep_plant():
         assert all(math.isfinite(v) for v in plant.q + plant.dq)
         assert node.counters.time_jumps == 2
     finally:
-        bus.shutdown()
+        node.bus.shutdown()
 
 
 def test_a_replayed_old_sync_then_the_next_integrates_one_period():
     """A real drive cannot jump time, nor may its twin: an old SYNC replayed (counter 62
     after 101), then the host's next (102), is one period of the host's, not the 40 from
     62; a lost SYNC (103) leaves one period too. Each counter not one ahead is counted."""
-    cfg = demo_config()
-    plant = Arm2DofPlant(cfg.robot.plant, cfg.robot.torque_bounds)
-    plant.reset([0.5, 0.2])
-    bus = can.Bus(interface="virtual", channel=f"attack-{next(_CH)}")
     Ts = 0.0025
-    node = SimNode(bus, CODEC, plant, NodeTiming(Ts, TimeMode.LOCKSTEP, watchdog_s=0.02))
+    plant, node, sync = lockstep_twin()
     try:
-        node.boot()
-
-        def sync(c):
-            node.handle(can.Message(arbitration_id=CODEC.cfg.sync_id, data=CODEC.encode_sync(c),
-                                    is_extended_id=False))  # fmt: skip
-
         sync(100)
         sync(101)
         sync(62)  # replayed: behind, a new time base, nothing integrated
@@ -404,7 +402,7 @@ def test_a_replayed_old_sync_then_the_next_integrates_one_period():
         assert plant.time == pytest.approx(3 * Ts)
         assert node.counters.time_jumps == 3
     finally:
-        bus.shutdown()
+        node.bus.shutdown()
 
 
 # --------------------------------------------------------------------------- CiA 402

@@ -72,6 +72,15 @@ def _collect(ws: Any, wanted: set[str], deadline: float) -> dict[str, list[dict[
     return got
 
 
+def _ws_port(bridge: subprocess.Popen[str]) -> int:
+    """The port of the bridge's WebSocket, from the first line it prints."""
+    assert bridge.stdout is not None
+    line = bridge.stdout.readline()
+    found = re.search(r"Foxglove WebSocket on ws://127\.0\.0\.1:(\d+)", line)
+    assert found, (line, bridge.stderr.read() if bridge.poll() is not None else "")
+    return int(found.group(1))
+
+
 @pytest.mark.zenoh
 @pytest.mark.slow
 def test_a_foxglove_client_receives_the_rigs_channels(tmp_path: Path) -> None:
@@ -88,11 +97,7 @@ def test_a_foxglove_client_receives_the_rigs_channels(tmp_path: Path) -> None:
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
     )  # fmt: skip
     try:
-        assert bridge.stdout is not None
-        line = bridge.stdout.readline()
-        found = re.search(r"Foxglove WebSocket on ws://127\.0\.0\.1:(\d+)", line)
-        assert found, (line, bridge.stderr.read() if bridge.poll() is not None else "")
-        ws_port = int(found.group(1))
+        ws_port = _ws_port(bridge)
         wanted = {"/joint_state", "/control", "/timing", "/foxglove/joint_states"}
         with websockets.connect(f"ws://127.0.0.1:{ws_port}", subprotocols=SUBPROTOCOLS) as ws:
             assert ws.subprotocol in SUBPROTOCOLS
@@ -176,11 +181,7 @@ def test_a_web_page_origin_is_refused_unless_allowed() -> None:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
-        assert bridge.stdout is not None
-        line = bridge.stdout.readline()
-        found = re.search(r"Foxglove WebSocket on ws://127\.0\.0\.1:(\d+)", line)
-        assert found, (line, bridge.stderr.read() if bridge.poll() is not None else "")
-        port = int(found.group(1))
+        port = _ws_port(bridge)
         assert _handshake(port, "https://evil.example") == "refused 403"
         assert _handshake(port, "null") == "refused 403"  # a sandboxed page or a file
         assert _handshake(port, allowed) == "serverInfo"
