@@ -48,6 +48,10 @@ from .tuning import TuningReport, check, check_spsdc_ga
 
 M_A_FACTOR = 1.1  # M_a = 1.1 × the θ bound, (3a)
 M_A_FLOOR = 0.02  # of the largest bound, for parameters bounded by 0
+#: Where trials end with θ̂ held at a bound even with :func:`scaled_gamma`, that
+#: parameter's ``M_a`` is raised this much (where (3b) still holds): more room below the
+#: bound for the transient's wind-up, and a faster unwinding, ``∝ M_a − θ``.
+M_A_RAISE = 2.0
 SHARE_5 = 0.9  # of T − B^Ma_g given to M_P + M_D, (5)
 BANDWIDTH = 10.0  # rad/s of the P loop on the joint's largest inertia, at most
 #: The P bandwidth's factors tried, most aggressive first (then: refused).
@@ -184,6 +188,9 @@ class Trial:
     final_deg: float
     swing_deg: float
     speeds: tuple[float, ...]  # each joint's peak, deg/s (a period's step over the period)
+    #: The parameters whose θ̂ ends in s_a's saturated zone (beyond ``L_a``), 0-based: held
+    #: near ``±M_a`` by the transient's wind-up of ``φ_c``, which unwinds only slowly.
+    held: tuple[int, ...] = ()
 
     @property
     def peak_speed_deg_s(self) -> float:
@@ -195,19 +202,24 @@ def simulate(target: TuneTarget, gains: SpsdcGaGains) -> Trial:
     settled when every joint ends within :data:`TRIAL_BAND_DEG` and swings ≤ 0.2° over the
     last 2 s. Its first :data:`SPEED_PROBE_S` run alone first: a candidate too fast
     there is not run on (its final error and swing are then ``inf``)."""
-    probe = _closed_loop(target, gains, SPEED_PROBE_S)
+    probe, _ = _closed_loop(target, gains, SPEED_PROBE_S)
     if too_fast(target, Trial(False, math.inf, math.inf, _speeds(target, probe))):
         return Trial(False, math.inf, math.inf, _speeds(target, probe))
-    q = _closed_loop(target, gains, TRIAL_S)
+    q, theta_hat = _closed_loop(target, gains, TRIAL_S)
     err = np.degrees(q - np.asarray(target.q_d))
     tail = err[-round(2.0 / target.period_s) :]
     final = float(np.abs(err[-1]).max())
     swing = float((tail.max(axis=0) - tail.min(axis=0)).max())
     settled = final <= TRIAL_BAND_DEG and swing <= 0.2
-    return Trial(settled, final, swing, _speeds(target, q))
+    l_a = gains.L_a_fraction * np.asarray(gains.M_a)
+    held = tuple(int(j) for j in np.flatnonzero(np.abs(theta_hat[-1]) > l_a))
+    return Trial(settled, final, swing, _speeds(target, q), held)
 
 
-def _closed_loop(target: TuneTarget, gains: SpsdcGaGains, seconds: float) -> np.ndarray:
+def _closed_loop(
+    target: TuneTarget, gains: SpsdcGaGains, seconds: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The run's positions and θ̂, one row a period."""
     from .controllers import make_controller
     from .experiment import closed_loop
     from .plugins import load_simulator
@@ -219,7 +231,7 @@ def _closed_loop(target: TuneTarget, gains: SpsdcGaGains, seconds: float) -> np.
     steps = round(seconds / period_s)
     delay = max(target.timing.total)
     tr = closed_loop(ctrl, plant, rig.q0, steps, robot.torque_bounds, actuation_delay=delay)
-    return np.asarray(tr.q)
+    return np.asarray(tr.q), np.asarray(tr.theta_hat)
 
 
 def _speeds(target: TuneTarget, q: np.ndarray) -> tuple[float, ...]:
@@ -238,6 +250,8 @@ class Found:
     eps_why: str
     trial: Trial | None
     shares: tuple[float, ...] = ()  # per joint, of M_P, M_D's share of (5); () all 1
+    gamma_scaled: bool = False  # Γ by :func:`scaled_gamma`, not 1 per parameter
+    raised: tuple[int, ...] = ()  # the parameters whose M_a is raised M_A_RAISE times
 
 
 def propose(
@@ -252,18 +266,11 @@ def propose(
     on a rig with ``timing`` (None: no delay, the CAN-free loop's), simulated from
     ``rig``'s start within its speed limit where the robot has a plant."""
     model = make_model(robot)
-    M_a = adaptive_bound(robot, model)
-    head = [t - b for t, b in zip(robot.torque_bounds, model.gravity_bound(M_a))]
-    M_P = tuple(0.5 * SHARE_5 * h for h in head)
     timing = timing or Timing.uniform(robot.n, 0, 0, "no drive profile: the CAN-free loop")
     # strict: (8)'s slow adaptation does not settle in a trial's 10 s, so none is run
     sim = rig if rig is not None and q_d is not None and robot.plant is not None else None
     target = TuneTarget(robot, period_s, q_d, timing, None if strict else sim)
-    base = SpsdcGaGains(
-        kind="spsdc-ga", K_P=(1.0,) * robot.n, K_D=(1.0,) * robot.n, A=(1.0,) * robot.n,
-        B=(1.0,) * robot.n, Gamma=(1.0,) * robot.p, epsilon=3.0, M_P=M_P, M_D=M_P, M_a=M_a,
-    )  # fmt: skip
-    found = search(target, model, base, strict)
+    found = search_adaptation(target, model, adaptive_bound(robot, model), strict)
     report = check(robot, found.gains, period_s, q_d, timing)
     return Proposal(found.gains, _why(target, model, found), report)
 
@@ -308,7 +315,75 @@ def epsilons(
 
 
 class NotSettling(TuningError):
-    """No candidate the regulation condition accepts settles in its trial."""
+    """No candidate the regulation condition accepts settles in its trial; ``best``: the
+    one that comes closest."""
+
+    def __init__(self, message: str, best: Trial) -> None:
+        super().__init__(message)
+        self.best = best
+
+
+def scaled_gamma(M_a: Sequence[float]) -> tuple[float, ...]:
+    """``Γ_j = M_aj / max M_a``: each parameter's adaptation in proportion to its bound.
+
+    The transient's saturated error winds ``φ_cj`` up by ``ε Γ_j ∫(Gᵀ s_P)_j dt``, as much
+    for a small parameter as for a large one; past ``L_a`` the estimate is held near its
+    bound (``s_a``'s flat zone) and unwinds only at ``ε Γ_j (G²(M_a − θ))_j`` a second,
+    tens of seconds for a small parameter. Scaled, every parameter winds up the same
+    fraction of its bound, and the small ones, whose errors move the arm little, adapt
+    slowly.
+    """
+    top = max(M_a)
+    return tuple(m / top for m in M_a)
+
+
+def shaped(
+    robot: RobotConfig, model: RobotModel, M_a: Sequence[float], Gamma: Sequence[float]
+) -> SpsdcGaGains:
+    """The gains' bounds for ``M_a``: ``M_P = M_D``, of (5)'s share of what (3b) leaves
+    (the loop's gains are the search's: placeholders)."""
+    head = [t - b for t, b in zip(robot.torque_bounds, model.gravity_bound(M_a))]
+    M_P = tuple(0.5 * SHARE_5 * h for h in head)
+    one = (1.0,) * robot.n
+    return SpsdcGaGains(
+        kind="spsdc-ga", K_P=one, K_D=one, A=one, B=one, Gamma=tuple(Gamma), epsilon=3.0,
+        M_P=M_P, M_D=M_P, M_a=tuple(M_a),
+    )  # fmt: skip
+
+
+def search_adaptation(
+    target: TuneTarget, model: RobotModel, M_a: Sequence[float], strict: bool
+) -> Found:
+    """:func:`search` with ``Γ = 1`` per parameter; then, while no candidate settles and
+    the best ends with a θ̂ held at its bound, with :func:`scaled_gamma`, and with the held
+    parameters' ``M_a`` raised :data:`M_A_RAISE` times where (3b) allows (a floor too: the
+    room below it lets a centred link's estimate return to 0); refused, naming what held,
+    when none settles."""
+    robot = target.robot
+    try:
+        return search(target, model, shaped(robot, model, M_a, (1.0,) * robot.p), strict)
+    except NotSettling as exc:
+        if not exc.best.held:
+            raise
+        first = exc
+    try:
+        found = search(target, model, shaped(robot, model, M_a, scaled_gamma(M_a)), strict)
+        return replace(found, gamma_scaled=True)
+    except NotSettling as exc:
+        held = tuple(sorted({*first.best.held, *exc.best.held}))
+        tried = "Gamma_j = M_aj / max M_a"
+        last = exc
+    raised = tuple(m * M_A_RAISE if j in held else m for j, m in enumerate(M_a))
+    gravity = model.gravity_bound(raised)
+    if held and all(b < t for b, t in zip(gravity, robot.torque_bounds)):
+        names = ", ".join(f"theta_{j + 1}" for j in held)
+        tried += f", nor with M_a of {names} raised {M_A_RAISE:g}x"
+        try:
+            gains = shaped(robot, model, raised, scaled_gamma(raised))
+            return replace(search(target, model, gains, strict), gamma_scaled=True, raised=held)
+        except NotSettling as exc:
+            last = exc
+    raise NotSettling(f"{first}; nor with {tried} (best: {closest(last.best)})", last.best)
 
 
 class TooFast(TuningError):
@@ -355,7 +430,10 @@ def search(target: TuneTarget, model: RobotModel, base: SpsdcGaGains, strict: bo
             f"{last} (with M_P and M_D lowered to ({low}) of their share of (5)): raise"
             " safety.max_speed_deg_s if the arm may move that fast"
         )
-    raise TuningError(f"{last} (also with M_P and M_D lowered to ({low}) of their share of (5))")
+    assert isinstance(last, NotSettling)
+    raise NotSettling(
+        f"{last} (also with M_P and M_D lowered to ({low}) of their share of (5))", last.best
+    )
 
 
 def joint_ladders(
@@ -467,10 +545,18 @@ def _refused(target: TuneTarget, trials: list[Trial], first_refusal: str) -> Fou
     best = min(trials, key=lambda t: t.final_deg + t.swing_deg)  # a probe's inf: not best
     raise NotSettling(
         f"at {target.at}, none settles within {TRIAL_BAND_DEG:g} deg in {TRIAL_S:g} s"
-        " from the start"
-        f" (best: final {best.final_deg:.3g} deg, swing {best.swing_deg:.3g} deg over the last"
-        " 2 s): sample faster or shorten the delay"
+        f" from the start (best: {closest(best)}): sample faster or shorten the delay",
+        best,
     )
+
+
+def closest(trial: Trial) -> str:
+    """A trial's end: its final error and swing, and the estimates held at a bound."""
+    out = f"final {trial.final_deg:.3g} deg, swing {trial.swing_deg:.3g} deg over the last 2 s"
+    if trial.held:
+        js = ", ".join(f"theta_hat_{j + 1}" for j in trial.held)
+        out += f", {js} held at the bound M_a by the transient's wind-up of phi_c"
+    return out
 
 
 def _why(target: TuneTarget, model: RobotModel, found: Found) -> dict[str, str]:
@@ -504,9 +590,16 @@ def _why(target: TuneTarget, model: RobotModel, found: Found) -> dict[str, str]:
     damp = ", ".join(f"{d.damping:g}" for d in found.designs)
     eps_why = found.eps_why
     share = f"(5): M_P + M_D = {SHARE_5:g} (T - B^Ma_g), split evenly{speed_note}"
+    raised = ""
+    if found.raised:
+        names = ", ".join(f"theta_{j + 1}" for j in found.raised)
+        raised = (
+            f"; {M_A_RAISE:g}x that for {names}, whose estimate the transient's wind-up of"
+            " phi_c held at the bound (more room below it, a faster unwinding)"
+        )
     return {
         "M_a": f"(3a): {M_A_FACTOR:g} x the theta bound ({target.robot.theta_bound_source}), at"
-        f" least {M_A_FLOOR:g} x its largest entry",
+        f" least {M_A_FLOOR:g} x its largest entry{raised}",
         "M_P": share,
         "M_D": share,
         "K_P": bw,
@@ -516,6 +609,12 @@ def _why(target: TuneTarget, model: RobotModel, found: Found) -> dict[str, str]:
         "B": "A/4, the paper's ratio (section 5)",
         "K_D": f"damping ratio ({damp}) of the P loop through the dirty derivative, K_D B/A ="
         f" 2 zeta sqrt(K_P h): of {DAMPINGS}, the fastest joint loop over its inertia range",
-        "Gamma": "1 per parameter (theta in N m); epsilon sets the rate",
+        "Gamma": (
+            "M_aj / max M_a: each parameter's adaptation in proportion to its bound (with 1"
+            " per parameter, the transient's wind-up of phi_c held a small theta_hat at its"
+            " bound, unwinding for tens of seconds)"
+            if found.gamma_scaled
+            else "1 per parameter (theta in N m); epsilon sets the rate"
+        ),
         "epsilon": eps_why,
     }

@@ -89,14 +89,95 @@ def test_tuned_for_a_delayed_rig_the_first_lockstep_run_through_can_settles(tmp_
     assert (tail.max(axis=0) - tail.min(axis=0)).max() < 0.2
 
 
-def test_tune_says_which_limit_stops_it(tmp_path, capsys):
-    """At 10 ms behind a period of delay no proposal for the paper's arm settles within
-    10 s: refused in one line naming the limit, nothing written."""
-    code, out, _ = _tuned_rig(tmp_path, "sim_vcan.toml", ["--period", "0.01", "--delay", "1"])
-    err = capsys.readouterr().err.strip()
-    assert code == 2 and not out.exists()
-    assert len(err.splitlines()) == 1 and "none settles within 0.9 deg" in err
-    assert "actuation delay 1" in err and "T_s = 10 ms" in err
+def _slow_rig(tmp_path, name, period_s, delay):
+    """A shipped run config at ``period_s`` with ``delay`` periods of actuation delay
+    (``sim.actuation_delay_periods``, which the default protocol's timing declares), its
+    controller the file hil tune writes beside it."""
+    out = tmp_path / "tuned.toml"
+    text = (CONFIG / name).read_text()
+    ref = next(ln for ln in text.splitlines() if ln.startswith("robot = "))
+    text = text.replace(ref, f'robot = "{CONFIG / ref.split(chr(34))[1]}"')
+    ref = next(ln for ln in text.splitlines() if ln.startswith("controller = "))
+    text = text.replace(ref, f'controller = "{out}"')
+    text = re.sub(r"^period_s = .*$", f"period_s = {period_s}", text, count=1, flags=re.M)
+    text = text.replace("[sim]\n", f"[sim]\nactuation_delay_periods = {delay}\n", 1)
+    (tmp_path / "rig.toml").write_text(text)
+    return out, tmp_path / "rig.toml"
+
+
+@pytest.mark.parametrize(
+    "name, period_s, raised",
+    [
+        # the elbow's estimate, wound up by the transient, held at its bound: M_a raised
+        ("demo.toml", 0.01, (1.0, 2.0)),
+        # the centred links' estimates (bounded by 0) held at their floor: Gamma scaled
+        ("arm3dof.toml", 0.005, (1.0, 1.0, 1.0, 1.0)),
+    ],
+)
+def test_tuned_where_an_estimate_winds_up_to_its_bound_the_lockstep_run_settles(
+    tmp_path, capsys, name, period_s, raised
+):
+    """Rigs behind a period of delay where, with Gamma = 1, the transient's saturated
+    error winds phi_c up so far that a small parameter's estimate is held at its bound M_a
+    and unwinds for tens of seconds (hil tune refused both before): the proposal passes hil
+    check, and its first lockstep run through the CAN stack settles within 1 deg in 10 s,
+    no fault, every measured step under the speed limit, |tau| below T."""
+    from can_helpers import run_recorded
+
+    import hil.tune as tune
+
+    out, rig = _slow_rig(tmp_path, name, period_s, 1)
+    assert main(["tune", str(rig), "--out", str(out)]) == 0, capsys.readouterr().err
+    gains, text = load_controller(out), out.read_text()
+    assert "Gamma = [" in text and "# M_aj / max M_a" in text
+    assert gains.Gamma == pytest.approx([m / max(gains.M_a) for m in gains.M_a], rel=1e-5)
+    robot = load_run_config(rig).robot
+    floor = tune.M_A_FLOOR * max(robot.theta_bound)
+    M_a = [max(tune.M_A_FACTOR * b, floor) * r for b, r in zip(robot.theta_bound, raised)]
+    assert gains.M_a == pytest.approx(M_a, rel=1e-5)  # written to 6 digits
+    assert ("2x that for theta_2" in text) == (raised[-1] == 2.0)
+    capsys.readouterr()
+    assert main(["check", str(rig)]) == 0
+    assert "actuation delay 1" in capsys.readouterr().out
+    cfg = load_run_config(rig).with_overrides(run={"lockstep": True, "duration_s": 10.0})
+    rep, rec = run_recorded(cfg)
+    assert not rep.faulted, rep.stats.fault
+    err = np.degrees(rec["q"] - np.asarray(cfg.q_d))
+    assert np.abs(err[-1]).max() < 1.0
+    tail = err[-round(2.0 / period_s) :]
+    assert (tail.max(axis=0) - tail.min(axis=0)).max() < 0.2
+    speed = np.degrees(np.abs(np.diff(rec["q"], axis=0))).max() / period_s
+    assert speed < cfg.safety.max_speed_deg_s
+    assert (np.abs(rec["tau"]) < np.array(cfg.robot.torque_bounds)).all()
+
+
+def test_tune_says_which_limit_stops_it(monkeypatch):
+    """Where no candidate settles and the best ends with an estimate held at its bound,
+    tune tries Gamma scaled to M_a, then that parameter's M_a raised, then refuses in one
+    line naming what held (each trial here: the elbow's estimate held, 1.3 deg off)."""
+    import hil.tune as tune
+    from hil.config import load_robot
+    from hil.regulation import Timing
+
+    seen = []
+
+    def held(target, gains):
+        seen.append((gains.Gamma, gains.M_a))
+        return tune.Trial(False, 1.3, 0.0, (100.0, 100.0), held=(1,))
+
+    monkeypatch.setattr(tune, "simulate", held)
+    robot = load_robot(CONFIG / "robot_arm2dof.toml")
+    rig = tune.RigRun((0.0, 0.0), 1000.0)
+    with pytest.raises(tune.NotSettling) as exc:
+        tune.propose(robot, 0.0025, (0.785, 0.785), timing=Timing.uniform(2, 1, 0), rig=rig)
+    msg = str(exc.value)
+    assert "\n" not in msg and "theta_hat_2 held at the bound M_a" in msg
+    assert "nor with Gamma_j = M_aj / max M_a, nor with M_a of theta_2 raised 2x" in msg
+    M_a = tune.adaptive_bound(robot, make_model(robot))
+    gammas = {g for g, _ in seen}
+    assert (1.0, 1.0) in gammas and (1.0, M_a[1] / M_a[0]) in gammas
+    raised = (M_a[0], 2 * M_a[1])
+    assert (1.0, raised[1] / raised[0]) in gammas and raised in {m for _, m in seen}
 
 
 def _joint_decays(h, f, k_p, k_d, a, b, period_s, delay, seconds=20.0):
