@@ -65,7 +65,7 @@ class Case:
     period_s: float
     delay: int
     torque_ok: bool  # the torque-bound conditions (the controller's own check) accept it
-    verdict: str  # "accept", "warn", "refuse" (hil.tuning.check at this period and delay)
+    verdict: str  # "accept", "warn", "slow", "refuse" (hil.tuning.check at this period and delay)
     rho: float  # the worst ρ check computed (nan: it refused before the condition)
     settled: bool
     final_deg: float
@@ -85,8 +85,11 @@ def verdict(exp: Experiment, g: object, period_s: float, delay: int) -> tuple[bo
         rho = float(str(exc).split("rho = ")[1].split()[0]) if "rho = " in str(exc) else math.nan
         return True, "refuse", rho
     assert rep.regulation is not None
+    rho = rep.regulation.worst()[1]
+    if any(w.startswith("regulation: too slow") for w in rep.warnings):
+        return True, "slow", rho
     warned = any(w.startswith("regulation:") for w in rep.warnings)
-    return True, "warn" if warned else "accept", rep.regulation.worst()[1]
+    return True, "warn" if warned else "accept", rho
 
 
 def simulate(
@@ -199,27 +202,37 @@ def campaign(
 
 @dataclass(frozen=True)
 class Tally:
+    """The verdicts against the runs. Accepted: no refusal and no "too slow" (with or
+    without another warning); "too slow to settle" counts with the refused in both rates
+    (check says the set will not settle within a run)."""
+
     considered: int  # accepted by the torque-bound conditions
     acc_settled: int
     acc_unsettled: int
     ref_settled: int
     ref_unsettled: int
+    slow_settled: int
+    slow_unsettled: int
     warned: int
     warned_unsettled: int
 
     @classmethod
     def of(cls, cases: Sequence[Case]) -> Tally:
         c = [x for x in cases if x.torque_ok]
-        acc = [x for x in c if x.verdict != "refuse"]
-        ref = [x for x in c if x.verdict == "refuse"]
+
+        def count(verdicts: tuple[str, ...], settled: bool) -> int:
+            return sum(x.verdict in verdicts and x.settled == settled for x in c)
+
         return cls(
             len(c),
-            sum(x.settled for x in acc),
-            sum(not x.settled for x in acc),
-            sum(x.settled for x in ref),
-            sum(not x.settled for x in ref),
+            count(("accept", "warn"), True),
+            count(("accept", "warn"), False),
+            count(("refuse",), True),
+            count(("refuse",), False),
+            count(("slow",), True),
+            count(("slow",), False),
             sum(x.verdict == "warn" for x in c),
-            sum(x.verdict == "warn" and not x.settled for x in c),
+            count(("warn",), False),
         )
 
     @property
@@ -234,14 +247,16 @@ class Tally:
 
     @property
     def refused_among_settled(self) -> float:
-        n = self.acc_settled + self.ref_settled
-        return self.ref_settled / n if n else 0.0
+        n = self.acc_settled + self.ref_settled + self.slow_settled
+        return (self.ref_settled + self.slow_settled) / n if n else 0.0
 
     def row(self, label: str) -> str:
         return (
             f"| {label} | {self.considered} | {self.acc_settled} | {self.acc_unsettled} |"
-            f" {self.ref_settled} | {self.ref_unsettled} | {self.warned}"
-            f" ({self.warned_unsettled}) | {100 * self.unsettled_among_accepted:.1f} % |"
+            f" {self.ref_settled} | {self.ref_unsettled} |"
+            f" {self.slow_settled + self.slow_unsettled} ({self.slow_unsettled}) |"
+            f" {self.warned} ({self.warned_unsettled}) |"
+            f" {100 * self.unsettled_among_accepted:.1f} % |"
             f" {100 * self.unsettled_among_unwarned:.1f} % |"
             f" {100 * self.refused_among_settled:.1f} % |"
         )
@@ -249,9 +264,10 @@ class Tally:
 
 HEAD = (
     "| T_s, delay | torque-bound ok | accepted, settled | accepted, not settled |"
-    " refused, settled | refused, not settled | accepted with a warning (not settled) |"
-    " not settled / accepted | not settled / accepted unwarned | refused / settled |"
-    "\n|---|---|---|---|---|---|---|---|---|---|"
+    " refused, settled | refused, not settled | too slow (not settled) |"
+    " accepted with a warning (not settled) | not settled / accepted |"
+    " not settled / accepted unwarned | refused or too slow / settled |"
+    "\n|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
@@ -277,7 +293,7 @@ def main() -> int:
             print(Tally.of(sel).row(f"{T * 1e3:g} ms, {d}"))
     total = Tally.of(cases)
     print(total.row("all"))
-    bad = [c for c in cases if c.torque_ok and c.verdict != "refuse" and not c.settled]
+    bad = [c for c in cases if c.torque_ok and c.verdict in ("accept", "warn") and not c.settled]
     if bad:
         w = max(bad, key=lambda c: c.rho)
         print(

@@ -47,6 +47,17 @@ separation that :mod:`hil.discrete` assumes for the adaptation rate: it holds wh
 adaptation is slow against the joint loop and fails, with ``ρ ≥ 1``, when it is not.
 Coriolis terms vanish at rest; Coulomb friction is not linearisable and is left out.
 
+``θ̂ = θ`` is one equilibrium of many where ``G_d`` has fewer independent rows than there
+are parameters (a URDF arm's base parameters at one target; the 3-DOF arm's yaw carries
+no gravity): Corollary 1 fixes ``G_d θ̂ = G_d θ`` only. Measured on the 3-DOF arm, runs
+that settle end with up to two parameters at ``±M_a`` (``φ_c`` wound into ``σ_a``'s tail,
+``σ_a' ≈ 0``), the others inside their bounds keeping ``G_d θ̂``. Parts 2 to 4 are also
+computed at each such equilibrium (:func:`held_at_bounds`: every set of up to
+:data:`MAX_HELD` parameters that can be so held, ``S_j = 0`` for the held). Where no
+oscillation grows at ``θ̂ = θ`` (a growth there is the free parameters' drift towards a
+bound) the verdict judges the equilibrium whose decisive ρ is least; where one does, it
+judges ``θ̂ = θ`` (measured: those runs keep oscillating).
+
 **3. The saturated loop: a describing-function scan.** Gains whose equilibrium is stable
 may still end in a limit cycle once a saturation is reached: with ``K_P`` large against
 ``M_P`` the P term is linear within a few hundredths of a degree only, and a saturated
@@ -60,15 +71,32 @@ amplitude ``A`` predicts that an oscillation of about that size is sustained. Th
 the engineering approximation it is (one harmonic, all joints at one amplitude), not a
 proof in either direction.
 
-**Verdict** (:meth:`Regulation.judged`): refused when part 2 has ``ρ ≥ 1`` or part 3 has
-``ρ ≥ 1`` within the settling band (1°: the run cannot leave such a cycle); warned when
-part 3 has ``ρ ≥ 1`` beyond the band, or a joint alone (part 1) has ``ρ ≥ 1``. Part 1
-is not refused where part 2 exists, because it is not necessary: measured, a joint
-whose decoupled loop is unstable at every inertia it takes settles when a stiff,
-damped neighbour takes up its motion through ``H_12``; without a model ``H(q)`` part 1
-(on Property 1's ``[μ_m, μ_M]``) is all there is, and it refuses. ``bench/
-regulation_campaign.py`` measures the verdict against the closed loop over random gain
-sets, periods and delays; its table and command are in ``docs/regulation.md``.
+**4. Too slow to settle.** An oscillation the move excites decays at its mode's rate
+``σ = −ln|λ| / T_s``: from 10° to the band's 0.2° peak to peak it takes ``ln(100)/σ``.
+Part 2's slowest mode oscillating at :data:`OSCILLATION_HZ` or more must decay at
+:data:`SETTLE_RATE` = 0.4 1/s or more (11.5 s from 10°). Slow non-oscillating modes (the
+adaptation's creep, ``W ψ / k_p`` in position) are not judged so: measured, most sets
+with one settle (the transient has already taught ``θ̂``).
+
+**Verdict** (:meth:`Regulation.judged`), at the judged equilibrium: refused when part 2
+has ``ρ ≥ 1``, or part 3 has ``ρ ≥ 1`` within the settling band (1°: the run cannot
+leave such a cycle) growing at :data:`CYCLE_GROWTH` = 0.5 1/s or more (``ln ρ / T_s``);
+"too slow" under part 4 (a
+warning, ``regulation: too slow``: the set will not settle within a run, and
+``bench/regulation_campaign.py`` counts it with the refused); warned when part 3 has
+``ρ ≥ 1`` beyond the band, or within it growing slower (measured: most of those settle,
+the one-harmonic scan being within its own error of ``ρ = 1``), when ``θ̂ = θ`` fails
+where an equilibrium with parameters held does not, or when a joint alone (part 1) has
+``ρ ≥ 1``. Part 1 is not refused where part 2 exists, because it is
+not necessary: measured, a joint whose decoupled loop is unstable at every inertia it
+takes settles when a stiff, damped neighbour takes up its motion through ``H_12``;
+without a model ``H(q)`` part 1 (on Property 1's ``[μ_m, μ_M]``) is all there is, and it
+refuses. The two thresholds are set from ``bench/regulation_campaign.py``, which measures
+the verdict against the closed loop over random gain sets, periods and delays (tables
+and command in ``docs/regulation.md``). All of it is necessary conditions for local
+convergence and an estimate of the time to settle, not a global proof: the saturated
+transient, the adaptation winding ``θ̂`` up to ``M_a`` on the way, and Coulomb friction
+are not covered, and a warned set may not settle.
 """
 
 from __future__ import annotations
@@ -90,6 +118,18 @@ AMPLITUDES = tuple(float(v) for v in np.geomspace(1e-4, 1.0, 25))
 BAND_RAD = math.radians(1.0)
 #: Joint configurations sampled for the inertia range (:func:`hil.bounds.sample_points`).
 INERTIA_SAMPLES = 500
+#: Growth rate [1/s] a limit cycle predicted within the band (part 3) must reach to be
+#: refused: below it the one-harmonic scan is within its own error of ρ = 1 (measured,
+#: docs/regulation.md), and it warns.
+CYCLE_GROWTH = 0.5
+#: Decay rate [1/s] of the slowest oscillatory mode at the target below which the loop is
+#: too slow to settle in a run: an oscillation the move excites at 10° takes ln(10/0.1)/0.4
+#: = 11.5 s to fall within the band's 0.2° peak to peak.
+SETTLE_RATE = 0.4
+#: Frequency [Hz] from which a mode of the loop at the target counts as an oscillation.
+OSCILLATION_HZ = 0.5
+#: Parameters held at a bound at once, at most, in the equilibria part 2 looks at.
+MAX_HELD = 2
 
 
 @dataclass(frozen=True)
@@ -178,34 +218,89 @@ class JointMargin:
         )
 
 
+#: A finding of :meth:`Regulation.judged`: what, its figure (ρ, or a rate in 1/s for
+#: ``slow``), and what it means for the run.
+Finding = tuple[str, float, str]
+
+
+@dataclass(frozen=True)
+class Target:
+    """Parts 2 to 4 at the target, at one equilibrium of the adaptation: ``θ̂ = θ``
+    (``held`` empty) or parameters ``G_d θ̂ = G_d θ`` leaves free held at a bound."""
+
+    rho: float  # part 2
+    describing: tuple[tuple[float, float], ...]  # part 3: (amplitude rad, ρ)
+    oscillation: float  # part 4: the slowest oscillating mode's decay rate, 1/s (inf: none)
+    held: tuple[int, ...] = ()  # the parameters (0-based) at ±M_a, where σ_a' ≈ 0
+
+    @property
+    def name(self) -> str:
+        which = ", ".join(str(j + 1) for j in self.held)
+        return f"theta_hat {which} held at a bound" if self.held else "theta_hat = theta"
+
+
 @dataclass(frozen=True)
 class Regulation:
-    """Both parts of the condition, as ``hil check`` prints and judges them."""
+    """The parts of the condition, as ``hil check`` prints and judges them."""
 
     timing: Timing
     period_s: float
     joints: tuple[JointMargin, ...]
-    rho_target: float | None  # part 2 (None: no target, or the model has no H(q))
     inertia_source: str
     adaptive: bool = True  # part 2 includes an adaptation loop
     note: str = ""  # what the controller's linear form leaves out
-    describing: tuple[tuple[float, float], ...] = ()  # part 3: (amplitude rad, ρ)
+    target: Target | None = None  # at θ̂ = θ; None: no target, or the model has no H(q)
+    rests: tuple[Target, ...] = ()  # at the equilibria with parameters held at a bound
+
+    @property
+    def rho_target(self) -> float | None:
+        return self.target.rho if self.target is not None else None
+
+    @property
+    def rate_target(self) -> float | None:
+        rho = self.rho_target
+        if rho is None:
+            return None
+        return -self.growth(rho)
 
     @property
     def target_what(self) -> str:
         how = "adaptation included" if self.adaptive else "no adaptation in the form"
         return f"the whole loop at q_d ({how})"
 
-    def limit_cycle(self, within: bool) -> tuple[float, float] | None:
-        """Part 3's worst ``(A, ρ)`` with ``A`` within the band (``within``) or beyond it."""
-        sel = [c for c in self.describing if (c[0] <= BAND_RAD) == within]
+    def growth(self, rho: float) -> float:
+        """The growth rate [1/s] of a mode of spectral radius ``rho`` per period."""
+        return math.log(rho) / self.period_s if rho > 0 else -math.inf
+
+    def cycle(
+        self, at: Target, within: bool, strong: bool | None = None
+    ) -> tuple[float, float] | None:
+        """Part 3's worst ``(A, ρ)`` at ``at`` with ``A`` within the band (``within``) or
+        beyond it; ``strong`` True / False: only those with ``ρ ≥ 1`` growing at least /
+        less than :data:`CYCLE_GROWTH`."""
+        sel = [c for c in at.describing if (c[0] <= BAND_RAD) == within]
+        if strong is not None:
+            sel = [c for c in sel if c[1] >= RHO_REFUSE]
+            sel = [c for c in sel if (self.growth(c[1]) >= CYCLE_GROWTH) == strong]
         return max(sel, key=lambda c: c[1]) if sel else None
 
+    def decisive(self, at: Target) -> list[tuple[str, float]]:
+        """What refuses at ``at``: part 2, and a limit cycle within the band that grows."""
+        out = [(self.target_what, at.rho)]
+        c = self.cycle(at, within=True, strong=True)
+        if c is not None:
+            out.append((f"a limit cycle near {math.degrees(c[0]):.3g} deg (saturated)", c[1]))
+        return out
+
     @property
-    def rate_target(self) -> float | None:
-        if self.rho_target is None:
-            return None
-        return -math.log(self.rho_target) / self.period_s if self.rho_target > 0 else math.inf
+    def judged_at(self) -> Target:
+        """The equilibrium judged: ``θ̂ = θ`` where an oscillation grows there; otherwise the
+        one whose decisive ρ is least (settling needs one stable equilibrium, and a
+        non-oscillating growth at ``θ̂ = θ`` is the free parameters' drift to a bound)."""
+        assert self.target is not None
+        if self.target.oscillation <= 0.0:
+            return self.target
+        return min((self.target, *self.rests), key=lambda t: max(v for _, v in self.decisive(t)))
 
     def lines(self) -> list[str]:
         out = [
@@ -214,13 +309,17 @@ class Regulation:
             f"    inertia: {self.inertia_source}",
         ]
         out += [f"    {j.line()}" for j in self.joints]
-        if self.rho_target is not None:
+        if self.target is None:
+            return out + ([f"    left out: {self.note}"] if self.note else [])
+        at = self.judged_at
+        for t in (self.target,) if at is self.target else (self.target, at):
+            how = "" if not t.held else f", {t.name}"
             out.append(
-                f"    {self.target_what}: rho = {self.rho_target:.4f},"
-                f" slowest rate {self.rate_target:.3g} 1/s"
+                f"    {self.target_what}{how}: rho = {t.rho:.4f}, slowest rate"
+                f" {-self.growth(t.rho):.3g} 1/s, slowest oscillation {t.oscillation:.3g} 1/s"
             )
         for within in (True, False):
-            c = self.limit_cycle(within)
+            c = self.cycle(at, within)
             if c is not None:
                 where = "up to" if within else "beyond"
                 out.append(
@@ -232,38 +331,61 @@ class Regulation:
             out.append(f"    left out: {self.note}")
         return out
 
-    def judged(self) -> tuple[list[tuple[str, float]], list[tuple[str, float]]]:
-        """``(refused, warned)``: each a list of ``(what, ρ)`` with ``ρ ≥ RHO_REFUSE``.
+    def judged(self) -> tuple[list[Finding], list[Finding], list[Finding]]:
+        """``(refused, warned, slow)``.
 
-        Refused: the whole loop at the target (part 2), or a limit cycle predicted within
-        the settling band (part 3); with no part 2 (no ``H(q)`` or no target), a joint
-        (part 1). Warned: a joint over its inertia range when part 2 holds (the joints
-        couple: measured, a joint alone may be unstable where the whole loop is not), and
-        a limit cycle beyond the band (reached only from a large error, if at all).
+        Refused: the whole loop at the target (part 2), or a limit cycle within the
+        settling band growing at :data:`CYCLE_GROWTH` or more (part 3); with no part 2 (no
+        ``H(q)`` or no target), a joint (part 1). Warned: a joint over its inertia range
+        when part 2 holds (the joints couple: measured, a joint alone may be unstable where
+        the whole loop is not), a limit cycle beyond the band, or one within it that grows
+        slower. Slow: the slowest oscillation at the target decays slower than
+        :data:`SETTLE_RATE` (part 4: too slow to settle in a run).
         """
         joints = [(f"joint {j.joint} (h = {j.inertia_at:.4g} kg m^2)", j.rho) for j in self.joints]
-        if self.rho_target is None:
-            return [c for c in joints if c[1] >= RHO_REFUSE], []
-        refused = [(self.target_what, self.rho_target)]
-        warned = list(joints)
-        for within, out in ((True, refused), (False, warned)):
-            c = self.limit_cycle(within)
-            if c is not None:
-                out.append((f"a limit cycle near {math.degrees(c[0]):.3g} deg (saturated)", c[1]))
-        return (
-            [c for c in refused if c[1] >= RHO_REFUSE],
-            [c for c in warned if c[1] >= RHO_REFUSE],
-        )
+        if self.target is None:
+            return [(w, r, "") for w, r in joints if r >= RHO_REFUSE], [], []
+        at = self.judged_at
+        how = "" if at is self.target else f" ({at.name})"
+        refused = [(w + how, r, "") for w, r in self.decisive(at) if r >= RHO_REFUSE]
+        elsewhere = "it may not settle at another target where the joint has that inertia"
+        warned = [(w, r, elsewhere) for w, r in joints if r >= RHO_REFUSE]
+        far = self.cycle(at, within=False)
+        if far is not None and far[1] >= RHO_REFUSE:
+            warned.append((
+                f"a limit cycle near {math.degrees(far[0]):.3g} deg (saturated)", far[1],
+                "a large error may end in that limit cycle instead of settling",
+            ))  # fmt: skip
+        weak = self.cycle(at, within=True, strong=False)
+        if weak is not None:
+            warned.append((
+                f"a limit cycle near {math.degrees(weak[0]):.3g} deg (saturated)", weak[1],
+                f"it grows at {self.growth(weak[1]):.2g} 1/s, below {CYCLE_GROWTH:g}: within"
+                " the one-harmonic scan's error, it may settle or not",
+            ))  # fmt: skip
+        if at is not self.target:
+            worst = max(self.decisive(self.target), key=lambda c: c[1])
+            warned.append((
+                f"{worst[0]} at theta_hat = theta", worst[1],
+                f"it settles only where the adaptation holds {at.name.split(' held')[0]} at a"
+                f" bound (rho = {max(v for _, v in self.decisive(at)):.4f} there)",
+            ))  # fmt: skip
+        rate = at.oscillation
+        slow = []
+        if rate < SETTLE_RATE:
+            slow.append((
+                f"the slowest oscillation at q_d{how}", rate,
+                f"an oscillation the move excites at 10 deg takes"
+                f" {math.log(10.0 / 0.1) / max(rate, 1e-9):.3g} s to fall within 0.2 deg"
+                " peak to peak: too slow to settle in a run",
+            ))  # fmt: skip
+        return refused, warned, slow
 
     def worst(self) -> tuple[str, float]:
         """The decisive condition with the largest ρ, named (what ``hil check`` judges)."""
-        if self.rho_target is None:
+        if self.target is None:
             return max(((j.joint, j.rho) for j in self.joints), key=lambda c: c[1])
-        cands = [(self.target_what, self.rho_target)]
-        c = self.limit_cycle(True)
-        if c is not None:
-            cands.append(("a limit cycle within the band", c[1]))
-        return max(cands, key=lambda c: c[1])
+        return max(self.decisive(self.judged_at), key=lambda c: c[1])
 
 
 # --------------------------------------------------------------------------- linear algebra
@@ -438,6 +560,10 @@ def joint_margins(
 # --------------------------------------------------------------------------- the controllers
 
 
+#: Part 2's adaptation in the loop: ``(K_y, W, L)`` (:func:`closed_loop_matrix`).
+Adaptation = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
 @dataclass(frozen=True)
 class LinearForm:
     """A controller linearised at its equilibrium: part 1's joint loops and, for an
@@ -449,6 +575,8 @@ class LinearForm:
     #: Error amplitude [rad] -> the P and D paths' describing-function factors per joint
     #: (part 3); None: the controller has no saturated terms to scan.
     describing: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None
+    #: Part 2's other equilibria: the parameters held at a bound, and the adaptation there.
+    rests: tuple[tuple[tuple[int, ...], Adaptation], ...] = ()
 
     def scaled(self, alpha: np.ndarray, beta: np.ndarray) -> LinearForm:
         """The P paths at ``alpha``, the D paths at ``beta`` of their linear gains (a
@@ -462,6 +590,10 @@ class LinearForm:
         if ad is not None:
             ad = (ad[0], ad[1], ad[2] @ np.diag(alpha))
         return LinearForm(loops, ad, self.note)
+
+    def at_rest(self, adaptation: Adaptation) -> LinearForm:
+        """The form with the adaptation linearised at another equilibrium."""
+        return LinearForm(self.loops, adaptation, self.note, self.describing)
 
 
 def slope(s: Callable[[float], float], x: float, scale: float) -> float:
@@ -492,16 +624,51 @@ def spsdc_ga_form(model: Any, g: Any, period_s: float, q_d: Sequence[float] | No
     if q_d is None:
         return LinearForm(loops, describing=describing)
     sa = [make_saturation(g.sat_a, m, g.L_a_fraction) for m in g.M_a]
-    S = np.diag([slope(s, s.inverse(th), s.bound) for s, th in zip(sa, model.theta)])
     Gd = np.asarray(model.regressor(list(q_d)), dtype=float)
-    C = Gd @ S
-    Ur, sv, _ = np.linalg.svd(C, full_matrices=False)
-    W = Ur[:, sv > sv.max() * 1e-9] if sv.size and sv.max() > 0 else Ur[:, :0]
-    Gam = np.diag(g.Gamma)
+    theta = np.asarray(model.theta, dtype=float)
     P = np.diag([lp.k_p for lp in loops])
-    K_y = C @ Gam @ Gd.T
-    L = period_s * g.epsilon * W.T @ C @ Gam @ Gd.T @ P
-    return LinearForm(loops, (K_y, W, L), describing=describing)
+
+    def adaptation(S: np.ndarray) -> Adaptation:
+        C = Gd @ np.diag(S)
+        Ur, sv, _ = np.linalg.svd(C, full_matrices=False)
+        W = Ur[:, sv > sv.max() * 1e-9] if sv.size and sv.max() > 0 else Ur[:, :0]
+        Gam = np.diag(g.Gamma)
+        K_y = C @ Gam @ Gd.T
+        return K_y, W, period_s * g.epsilon * W.T @ C @ Gam @ Gd.T @ P
+
+    S = np.array([slope(s, s.inverse(th), s.bound) for s, th in zip(sa, theta)])
+    rests = tuple((held, adaptation(sh)) for held, sh in held_at_bounds(Gd, theta, sa))
+    return LinearForm(loops, adaptation(S), describing=describing, rests=rests)
+
+
+def held_at_bounds(
+    Gd: np.ndarray, theta: np.ndarray, sa: Sequence[Any]
+) -> list[tuple[tuple[int, ...], np.ndarray]]:
+    """Part 2's equilibria other than ``θ̂ = θ`` (module docstring): up to :data:`MAX_HELD`
+    parameters at ``±M_a`` (``σ_a' ≈ 0``), the others inside their bounds keeping ``G_d θ̂ =
+    G_d θ``. Each: the parameters held and ``S = diag σ_a'`` there."""
+    from itertools import combinations, product
+
+    p = len(theta)
+    rank = int(np.linalg.matrix_rank(Gd)) if Gd.size else 0
+    seen = np.abs(Gd).max(axis=0) > 0  # holding a parameter G_d does not see changes nothing
+    out = []
+    for k in range(1, min(p - rank, MAX_HELD) + 1):
+        for held in combinations(range(p), k):
+            free = [j for j in range(p) if j not in held]
+            if not all(seen[j] for j in held) or np.linalg.matrix_rank(Gd[:, free]) < rank:
+                continue
+            for signs in product((-1.0, 1.0), repeat=k):
+                at = np.array([sg * sa[j].bound for sg, j in zip(signs, held)])
+                rhs = Gd @ theta - Gd[:, list(held)] @ at
+                th_free = np.linalg.lstsq(Gd[:, free], rhs, rcond=None)[0]
+                if all(abs(t) < sa[j].bound for t, j in zip(th_free, free)):
+                    S = np.zeros(p)
+                    for t, j in zip(th_free, free):
+                        S[j] = slope(sa[j], sa[j].inverse(float(t)), sa[j].bound)
+                    out.append((held, S))
+                    break
+    return out
 
 
 def sk97_form(model: Any, g: Any, period_s: float, q_d: Sequence[float] | None) -> LinearForm:
@@ -530,6 +697,18 @@ def l00_form(model: Any, g: Any, period_s: float, q_d: Sequence[float] | None) -
     )
 
 
+def target_matrix(
+    dyn: Dynamics, form: LinearForm, q_d: Sequence[float], period_s: float, timing: Timing
+) -> np.ndarray:
+    """Part 2's one-period map at ``q_d`` (``H(q_d)``, all joints, the adaptation)."""
+    H = np.asarray(dyn.inertia(list(q_d)), dtype=float)
+    k_p, k_d, a, b = (
+        np.array([getattr(lp, k) for lp in form.loops]) for k in ("k_p", "k_d", "a", "b")
+    )
+    F = np.diag(dyn.viscous)
+    return closed_loop_matrix(H, F, k_p, k_d, a, b, period_s, timing, form.adaptation)
+
+
 def target_rho(
     dyn: Dynamics,
     form: LinearForm,
@@ -538,8 +717,17 @@ def target_rho(
     timing: Timing,
 ) -> float:
     """Part 2: ρ of the whole loop at ``q_d`` (``H(q_d)``, all joints, the adaptation)."""
-    H = np.asarray(dyn.inertia(list(q_d)), dtype=float)
-    return loop_rho(H, np.diag(dyn.viscous), form.loops, period_s, timing, form.adaptation)
+    return spectral_radius(target_matrix(dyn, form, q_d, period_s, timing))
+
+
+def oscillation_rate(M: np.ndarray, period_s: float) -> float:
+    """The slowest decay rate [1/s] of ``M``'s modes that oscillate at
+    :data:`OSCILLATION_HZ` or more (inf: none does)."""
+    ev = np.linalg.eigvals(M)
+    ev = ev[np.abs(ev) > 0]
+    hz = np.abs(np.angle(ev)) / (2.0 * math.pi * period_s)
+    osc = ev[hz >= OSCILLATION_HZ]
+    return float(-np.log(np.abs(osc)).max() / period_s) if osc.size else math.inf
 
 
 def describing_scan(
@@ -554,6 +742,20 @@ def describing_scan(
         alpha, beta = form.describing(amp)
         out.append((amp, target_rho(dyn, form.scaled(alpha, beta), q_d, period_s, timing)))
     return tuple(out)
+
+
+def target_of(
+    dyn: Dynamics,
+    form: LinearForm,
+    q_d: Sequence[float],
+    period_s: float,
+    timing: Timing,
+    held: tuple[int, ...] = (),
+) -> Target:
+    """Parts 2 to 4 at ``q_d``, the adaptation as ``form`` has it linearised."""
+    M = target_matrix(dyn, form, q_d, period_s, timing)
+    scan = describing_scan(dyn, form, q_d, period_s, timing)
+    return Target(spectral_radius(M), scan, oscillation_rate(M, period_s), held)
 
 
 def describing_gain(s: Callable[[float], float], x: float, scale: float) -> float:
@@ -579,13 +781,15 @@ def regulation(
     ranges, source = inertia_range(dyn, model.n, model.joint_ranges, model.property1)
     viscous = dyn.viscous if dyn is not None else _viscous_bound(model)
     joints = joint_margins(model.cfg.joints, form.loops, ranges, viscous, period_s, timing)
-    rho_t: float | None = None
-    scan: tuple[tuple[float, float], ...] = ()
+    target: Target | None = None
+    rests: tuple[Target, ...] = ()
     if dyn is not None and q_d is not None:
-        rho_t = target_rho(dyn, form, q_d, period_s, timing)
-        scan = describing_scan(dyn, form, q_d, period_s, timing)
+        target = target_of(dyn, form, q_d, period_s, timing)
+        rests = tuple(
+            target_of(dyn, form.at_rest(ad), q_d, period_s, timing, held) for held, ad in form.rests
+        )
     return Regulation(
-        timing, period_s, joints, rho_t, source, form.adaptation is not None, form.note, scan
+        timing, period_s, joints, source, form.adaptation is not None, form.note, target, rests
     )
 
 

@@ -26,6 +26,7 @@ from .errors import ConfigError, TuningError
 from .model import RobotModel, make_model
 from .regulation import (
     RHO_REFUSE,
+    SETTLE_RATE,
     Regulation,
     Timing,
     property1_findings,
@@ -348,22 +349,23 @@ def _property1(model: RobotModel) -> tuple[str, ...]:
 
 def judge(reg: Regulation) -> tuple[str, ...]:
     """Refuse (:class:`TuningError`) what :meth:`Regulation.judged` refuses; warnings for
-    the rest it flags."""
-    refused, warned = reg.judged()
+    the rest it flags, a loop too slow to settle among them (``regulation: too slow``)."""
+    refused, warned, slow = reg.judged()
     at = f"T_s = {reg.period_s * 1e3:g} ms, {reg.timing.text()}"
     if refused:
-        what, rho = max(refused, key=lambda c: c[1])
+        what, rho, _ = max(refused, key=lambda c: c[1])
         raise TuningError(
             f"regulation: {what} has rho = {rho:.4f} >= {RHO_REFUSE:g} at {at}: the sampled loop"
             " is unstable at its equilibrium and cannot settle there (it limit-cycles); lower"
             " K_D or K_P, or sample faster"
         )
-    return tuple(
-        f"regulation: {what} has rho = {rho:.4f} >= {RHO_REFUSE:g} at {at}: "
-        + (
-            "it may not settle at another target where the joint has that inertia"
-            if what.startswith("joint")
-            else "a large error may end in that limit cycle instead of settling"
-        )
-        for what, rho in warned
+    return (
+        *(
+            f"regulation: {w} has rho = {rho:.4f} >= {RHO_REFUSE:g} at {at}: {why}"
+            for w, rho, why in warned
+        ),
+        *(
+            f"regulation: too slow: {w} decays at {rate:.3g} 1/s < {SETTLE_RATE:g} at {at}: {why}"
+            for w, rate, why in slow
+        ),
     )

@@ -123,20 +123,101 @@ def test_the_paper_s_gains_pass_and_a_large_elbow_K_D_is_refused(exp, tmp_path, 
 
 def test_accepted_gains_settle_and_refused_ones_do_not_over_random_draws():
     """60 random gain sets × {2.5, 5, 10} ms × delay {0, 1}, each run 12 s (the campaign
-    of the docs, smaller): the bounds the issue sets, on what check accepts without a
-    warning (a warned set may settle or not: that is what the warning says)."""
+    of the docs, smaller). Accepted: neither refused nor "too slow" (which counts with the
+    refused: check says the set will not settle within a run). What check accepts without
+    a warning settles; with a warning, most do (docs/regulation.md: 6.2 % of all accepted
+    do not, on 200 sets; 8.0 % on this sample)."""
     rc = campaign_module()
     cases = rc.campaign(60, 11, [0.0025, 0.005, 0.01], [0, 1], 12.0)
     considered = [c for c in cases if c.torque_ok]
     passed = [c for c in considered if c.verdict == "accept"]
+    accepted = [c for c in considered if c.verdict in ("accept", "warn")]
     settled = [c for c in considered if c.settled]
     refused = [c for c in considered if c.verdict == "refuse"]
     assert len(passed) >= 40 and len(settled) >= 40 and len(refused) >= 100
     assert sum(not c.settled for c in passed) <= 0.05 * len(passed)
-    assert sum(c.verdict == "refuse" for c in settled) <= 0.15 * len(settled)
+    assert sum(not c.settled for c in accepted) <= 0.10 * len(accepted)
+    assert sum(c.verdict in ("refuse", "slow") for c in settled) <= 0.15 * len(settled)
     assert sum(not c.settled for c in refused) >= 0.9 * len(refused)
     # the torque-bound conditions alone accept most sets that never settle
     assert sum(not c.settled for c in considered) >= 0.5 * len(considered)
+
+
+def test_a_loop_too_slow_to_settle_is_said_so_and_its_rate_is_the_closed_loop_s(exp):
+    """A draw of the campaign whose whole loop is stable but whose slowest oscillation
+    decays at 0.22 1/s (shoulder: K_D = 18, 3.4 Hz): check says it is too slow to settle,
+    and the closed loop from the experiment's start still swings over the band at 12 s,
+    its swing falling at the rate check computes (from 6-8 s to 10-12 s)."""
+    from hil.experiment import closed_loop
+
+    g = dataclasses.replace(
+        exp.controllers["spsdc-ga"], K_P=(1153.0, 225.7), K_D=(17.97, 11.87), A=(36.42, 22.87),
+        B=(7.923, 7.920), Gamma=(4.601, 0.02292), epsilon=0.5012,
+    )  # fmt: skip
+    rep = check(exp.robot, g, 0.0025, exp.q_d, Timing.uniform(2, 0))
+    slow = [w for w in rep.warnings if w.startswith("regulation: too slow")]
+    assert len(slow) == 1 and "too slow to settle in a run" in slow[0]
+    from hil.regulation import SETTLE_RATE
+
+    rate = rep.regulation.target.oscillation
+    assert rate < SETTLE_RATE
+    ctrl = make_controller(make_model(exp.robot), g, 0.0025, exp.q_d)
+    plant = load_simulator().make_plant(exp.robot)
+    tr = closed_loop(ctrl, plant, exp.q0, 4800, exp.robot.torque_bounds)
+    err = np.degrees(tr.q - np.asarray(exp.q_d))
+    early, late = err[2400:3200], err[4000:4800]
+    pp_early, pp_late = np.ptp(early, axis=0).max(), np.ptp(late, axis=0).max()
+    assert pp_late > 0.2  # not settled at 12 s
+    assert math.log(pp_early / pp_late) / 4.0 == pytest.approx(rate, rel=0.15)
+
+
+def test_a_limit_cycle_that_barely_grows_within_the_band_warns_and_the_run_settles(exp):
+    """A draw of the campaign whose band scan has rho just above 1 within the band (growing
+    slower than CYCLE_GROWTH): within the one-harmonic scan's error, so check warns
+    instead of refusing, and the closed loop from the experiment's start settles."""
+    g = dataclasses.replace(
+        exp.controllers["spsdc-ga"], K_P=(1272.0, 286.7), K_D=(68.39, 140.7), A=(32.92, 52.22),
+        B=(41.58, 17.09), Gamma=(1.592, 0.016), epsilon=1.115,
+    )  # fmt: skip
+    rep = check(exp.robot, g, 0.0025, exp.q_d, Timing.uniform(2, 0))
+    weak = [w for w in rep.warnings if "limit cycle" in w and "it may settle or not" in w]
+    assert len(weak) == 1
+    final, swing = campaign_module().simulate(exp, [g], 0.0025, [0], 12.0)
+    assert final.max() <= 1.0 and swing.max() <= 0.2
+
+
+def test_a_urdf_arm_settles_where_its_adaptation_holds_parameters_at_a_bound():
+    """The 3-DOF arm at its target: G(q_d) has 2 independent rows for 4 parameters, so
+    θ̂ = θ is one equilibrium of a set. For a draw of the campaign the band scan at θ̂ = θ
+    predicts a limit cycle (rho 1.012 at 0.84 deg) while θ̂ = θ grows through no
+    oscillation; the run settles, ending with parameters at ±M_a and G_d θ̂ = G_d θ; check
+    accepts it with a warning naming the equilibrium it judged, and the one the run ends
+    at is stable in its own linearisation (part 2)."""
+    from hil.experiment import closed_loop
+
+    rc = campaign_module()
+    arm = rc.load_arm("arm3dof")
+    g = dataclasses.replace(
+        arm.controllers["spsdc-ga"], K_P=(94.47, 235.8, 195.4), K_D=(64.44, 416.0, 11.04),
+        A=(37.80, 27.88, 68.73), B=(52.26, 8.537, 46.27), Gamma=(0.4281, 3.121, 4.845, 1.622),
+        epsilon=8.234,
+    )  # fmt: skip
+    rep = check(arm.robot, g, 0.0025, arm.q_d, Timing.uniform(3, 0))
+    assert any("settles only where the adaptation holds" in w for w in rep.warnings)
+    reg = rep.regulation
+    model = make_model(arm.robot)
+    ctrl = make_controller(model, g, 0.0025, arm.q_d)
+    tr = closed_loop(ctrl, load_simulator().make_plant(arm.robot), arm.q0, 4800,
+                     arm.robot.torque_bounds)  # fmt: skip
+    err = np.degrees(tr.q - np.asarray(arm.q_d))
+    assert np.abs(err[-1]).max() < 0.01 and np.ptp(err[-800:], axis=0).max() < 0.01
+    th = tr.theta_hat[-1]
+    held = tuple(j for j, (t, m) in enumerate(zip(th, g.M_a)) if abs(t) > 0.999 * m)
+    Gd = np.asarray(model.regressor(list(arm.q_d)))
+    assert held and np.abs(Gd @ (th - np.asarray(model.theta))).max() < 1e-3
+    ends = [t for t in reg.rests if t.held == held]
+    assert len(ends) == 1 and ends[0].rho < 1.0
+    assert max(v for _, v in reg.decisive(reg.target)) > 1.0  # θ̂ = θ alone: refused
 
 
 @pytest.mark.parametrize(
