@@ -78,6 +78,12 @@ class LoopStats:
         return -1.0 if t is None else t
 
 
+def _asked(asked_at: float, t_sync: float) -> float:
+    """When this cycle's positions were asked for: a polled drive's last request
+    (``JointIO.asked_at``), else (NaN) the SYNC; the earlier where both are."""
+    return asked_at if asked_at < t_sync else t_sync
+
+
 def percentiles(values: Any, n: int) -> dict[str, float]:
     """Nearest-rank percentiles of the first ``n`` samples of one of :class:`LoopStats`' rings."""
     data = sorted(abs(v) for v in values[:n]) or [0.0]
@@ -294,6 +300,9 @@ class ControlLoop:
         cpu0 = time.thread_time()
         slot = 0
         t0 = clock.now()
+        # Where every drive reports its velocity with its position, the energy balance takes
+        # it (a composite's joint whose profile measures none is NaN throughout).
+        dq = io.dq if io.dq is not None and all(v == v for v in io.dq) else None
         self.event(
             0.0,
             "info",
@@ -341,7 +350,13 @@ class ControlLoop:
             if not all_fresh:
                 stats.stale_cycles += 1
             safety.check_feedback(
-                io.q, all_fresh, io.missing_joints() if not all_fresh else "", slot, t_sample
+                io.q,
+                all_fresh,
+                io.missing_joints() if not all_fresh else "",
+                slot,
+                t_sample,
+                None if tm.lockstep else (_asked(io.asked_at, t_sync), t_rx),
+                dq,
             )
             if all_fresh:  # the last two fresh samples: the fault reaction's velocity
                 q_prev[:] = q_last

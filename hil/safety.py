@@ -84,11 +84,13 @@ class SafetyConfig:
     #: OVER_TEMPERATURE; 0: no host-side limit (the drive's own protection only).
     max_temperature_c: float = 0.0
     #: The energy balance (:class:`EnergyCheck`): its window, and how many joules the arm
-    #: may gain beyond it before TORQUE_SIGN latches. 0 (the default): no check. In real
-    #: time the host does not know when the drives sampled, and a loaded machine was seen
-    #: to break the balance by 10 J: set it above the peak a run of the rig reports.
+    #: may gain beyond its slack before TORQUE_SIGN latches; 0: no check. The default, 2 J:
+    #: clean runs of every shipped rig, real time beside CPU burners included, stayed at
+    #: or below 0.21 J (bench/energy_peaks.py); a wrong transmission sign, which the soft
+    #: limits for either sign guard, showed 1.2 to 2.1 J; a torque reversed against its
+    #: encoder latches within 0.1 s, lockstep and real time (tests/test_energy_balance.py).
     energy_window_s: float = 0.1
-    energy_margin_j: float = 0.0
+    energy_margin_j: float = 2.0
 
     def __post_init__(self) -> None:
         n = len(self.tau_max)
@@ -170,9 +172,10 @@ def sign_proof_limits(
     return out
 
 
-#: A sample this late (fraction of the period) restarts the energy balance's window: its
-#: velocities, from the sample times, would be off by as much.
-LATE_SAMPLE = 0.2
+#: Where the velocities are the positions' central differences, a sample this late (a
+#: fraction of the period) restarts the energy balance's window: its spans either side
+#: differ by as much, and a difference over unequal spans errs in the acceleration.
+LATE_SAMPLE = 0.5
 
 
 class EnergyCheck:
@@ -181,18 +184,25 @@ class EnergyCheck:
     Over the last ``window`` periods ``s..e``: ``ΔU + ΔKE ≤ W``, with ``W = Σ τ·Δq`` the
     work of the torques sent (each held over its period, acting ``delay`` periods after
     it went out), ``U = ϒ(q)θ`` the model's potential and ``KE = ½ q̇ᵀH(q)q̇`` from the
-    model's inertia and the central difference of the positions (so ``e`` is one sample
-    old); friction only takes energy. A torque that acts with the wrong sign (a drive's
-    torque reversed against its encoder: the loop then pushes the arm away, into its
-    soft limits) breaks the balance at twice the rate it pumps energy in. The slack: the
-    potential's uncertainty ``Σ (θ_M − |θ|)·|Δϒ|``, a quarter of the kinetic energies
-    (the difference's error), ``Σ |τ_k − τ_{k−1}|·|Δq|`` (a set-point takes over when it
-    arrives, within the period), and ``margin_j`` J. A wrong transmission sign (position
-    and torque both reversed) keeps the host's balance, but where gravity tells the
-    mirror image apart.
+    model's inertia; friction only takes energy. The velocities: the drives' own, where
+    every drive reports one with its position (MIT, moteus, ODrive, Robstride), else the
+    central difference of the positions (so ``e`` is one sample old). The host does not
+    know when a drive sampled, only that it was after the frame it answers went out (the
+    SYNC, or a polled drive's last command) and before its reply came in: a difference
+    takes the span between its two samples least favourable to the balance, the longest
+    at ``e``, the shortest at ``s``. Timed by the SYNCs alone, clean real-time runs on a
+    loaded machine broke the balance by up to 12 J (a polled drive samples when the last
+    command arrives, up to a period before the SYNC's stamp). A torque that acts with the
+    wrong sign (a drive's torque reversed against its encoder: the loop then pushes the
+    arm away, into its soft limits) breaks the balance at twice the rate it pumps energy
+    in. The slack: the potential's uncertainty ``Σ (θ_M − |θ|)·|Δϒ|``, a quarter of the
+    kinetic energies (a difference's or a drive's estimate's error), ``Σ |τ_k −
+    τ_{k−1}|·|Δq|`` (a set-point takes over when it arrives, within the period), and
+    ``margin_j`` J. A wrong transmission sign (position and torque both reversed) keeps
+    the host's balance, but where gravity tells the mirror image apart.
     """
 
-    #: The kinetic energies' relative slack (a central difference of sampled positions).
+    #: The kinetic energies' relative slack (a velocity's error).
     KE_SLACK = 0.25
 
     def __init__(
@@ -216,8 +226,10 @@ class EnergyCheck:
         self._ups = [[0.0] * self.p for _ in range(size)]  # ϒ(q) of each sample
         self._w = [0.0] * size  # cumulative work at each sample
         self._dw = [0.0] * size  # cumulative bound of its error (when a torque took over)
-        self._ke = [0.0] * size  # kinetic energy at each sample (once its next is in)
-        self._t = [0.0] * size  # when each was sampled (a late cycle samples late)
+        self._ke = [0.0] * size  # kinetic energy at each sample (once its next is in) ...
+        self._ke_hi = [0.0] * size  # ... its least and its largest for the sample times
+        self._t = [0.0] * size  # when each was sampled at the earliest ...
+        self._tl = [0.0] * size  # ... and at the latest (its reply in)
         self._v = [0.0] * self.n
         self._len = 0  # samples since the last restart (at most size)
         self._k = 0  # the newest sample's slot in the rings
@@ -233,13 +245,17 @@ class EnergyCheck:
         last[:] = tau
         ring.insert(0, last)
 
-    def sample(self, q: Sequence[float], t: float) -> str:
-        """Take this cycle's positions, sampled at ``t`` (s); what is wrong, or ''."""
+    def sample(
+        self, q: Sequence[float], t: float, t_late: float, dq: Sequence[float] | None = None
+    ) -> str:
+        """Take this cycle's positions, sampled between ``t`` and ``t_late`` (s), and the
+        drives' velocities measured with them where they report them (``dq``, rad/s: the
+        kinetic energy then needs no sample times); what is wrong, or ''."""
         size, k = len(self._w), self._k
         nk = (k + 1) % size
         qn, qk = self._q[nk], self._q[k]
         qn[:] = q
-        self._t[nk] = t
+        self._t[nk], self._tl[nk] = t, t_late
         self.model.potential_into(q, self._ups[nk])
         w = dw = 0.0
         if self._len:
@@ -253,33 +269,35 @@ class EnergyCheck:
                 dw += abs((held - tau[d[i] + 1][i]) * step)
         self._w[nk] = self._w[k] + w if self._len else 0.0
         self._dw[nk] = self._dw[k] + dw if self._len else 0.0
-        if self._len >= 2:  # the previous sample's velocity, from its two neighbours
+        if dq is not None:
+            self._ke[nk] = self._ke_hi[nk] = 0.5 * self._quadratic(q, dq)
+        elif self._len >= 2:  # the previous sample's velocity, from its two neighbours
             kp = (k - 1) % size
             qp, v = self._q[kp], self._v
-            dt = t - self._t[kp]
+            shortest, longest = t - self._tl[kp], t_late - self._t[kp]
             for i in range(self.n):
                 v[i] = q[i] - qp[i]
-            H = self.inertia(qk).tolist()  # plain floats: a numpy element costs ~0.1 us
-            ke = 0.0
-            for i in range(self.n):
-                row, vi = H[i], v[i]
-                for j in range(self.n):
-                    ke += vi * row[j] * v[j]
-            self._ke[k] = 0.5 * ke / (dt * dt) if dt > 0.0 else math.inf
+            ke = 0.5 * self._quadratic(qk, v)
+            self._ke[k] = ke / (longest * longest) if longest > 0.0 else math.inf
+            self._ke_hi[k] = ke / (shortest * shortest) if shortest > 0.0 else math.inf
         self._k = nk
-        self._len = min(self._len + 1, size)
-        if self._len < 3:  # no kinetic energy yet
+        self._len = n = min(self._len + 1, size)
+        # The newest sample with a kinetic energy (``e``) and the oldest since the restart
+        # that has one, at most ``window`` periods before it (``s``).
+        if dq is not None:
+            e, back = nk, n - 1
+        else:
+            e, back = k, n - 3
+        if back < 1:
             return ""
-        # From the restart's second sample (the first with a velocity) until the window is
-        # full, then the last ``window`` periods.
-        e, s = k, (nk + 2 if self._len == size else nk - self._len + 2) % size
+        s = (e - min(back, self.window)) % size
         us, ue = self._ups[s], self._ups[e]
         du = slack = 0.0
         for j in range(self.p):
             dy = ue[j] - us[j]
             du += dy * self.theta[j]
             slack += self.slack[j] * abs(dy)
-        ke_s, ke_e = self._ke[s], self._ke[e]
+        ke_s, ke_e = self._ke_hi[s], self._ke[e]
         slack += self.KE_SLACK * (ke_s + ke_e) + self._dw[e] - self._dw[s]
         gained = du + ke_e - ke_s - (self._w[e] - self._w[s]) - slack
         if gained > self.peak:
@@ -289,8 +307,19 @@ class EnergyCheck:
         return (
             f"the arm gained {gained:.2f} J more than the torques sent gave it in "
             f"{(e - s) % size} cycles (margin {self.margin:g} J): a torque acting with the wrong "
-            "sign (a drive's torque reversed against its encoder?), or a push from outside"
+            "sign (a drive's torque reversed against its encoder, a wrong transmission "
+            "direction?), or a push from outside"
         )
+
+    def _quadratic(self, q: Sequence[float], v: Sequence[float]) -> float:
+        """``vᵀ H(q) v``."""
+        H = self.inertia(q).tolist()  # plain floats: a numpy element costs ~0.1 us
+        out = 0.0
+        for i in range(self.n):
+            row, vi = H[i], v[i]
+            for j in range(self.n):
+                out += vi * row[j] * v[j]
+        return out
 
 
 class Safety:
@@ -348,9 +377,19 @@ class Safety:
             self.energy.restart()
 
     def check_feedback(
-        self, q: Sequence[float], all_fresh: bool, missing: str, slot: int, t_sync: float
+        self,
+        q: Sequence[float],
+        all_fresh: bool,
+        missing: str,
+        slot: int,
+        t_sync: float,
+        sampled: tuple[float, float] | None = None,
+        dq: Sequence[float] | None = None,
     ) -> None:
-        """Stale data, jumps and soft limits (``missing`` names the silent joints).
+        """Stale data, jumps and soft limits (``missing`` names the silent joints); the
+        drives sampled ``q`` within ``sampled`` (s, on a clock of its own: from its request
+        out to its replies in; None: at ``t_sync``, as in lockstep), ``dq`` with it where
+        they measure velocities (for :class:`EnergyCheck`).
 
         A jump is judged against the time since the last fresh sample, not one period: the
         slots since then (skipped ones included), or the time between the two SYNCs the
@@ -389,10 +428,11 @@ class Safety:
                 return
         e = self.energy
         if e is not None and not self.faulted:
-            late = t_sync - slot * self.period_s
-            if prev is None or slot != self._slot_prev + 1 or late > LATE_SAMPLE * self.period_s:
-                e.restart()  # a skipped slot, or a late sample: spans the balance cannot time
-            why = e.sample(q, t_sync)
+            late = dq is None and t_sync - slot * self.period_s > LATE_SAMPLE * self.period_s
+            if prev is None or slot != self._slot_prev + 1 or late:
+                e.restart()  # a skipped slot (no SYNC, no torque for it), a late sample
+            a, b = (t_sync, t_sync) if sampled is None else sampled
+            why = e.sample(q, a, b, dq)
             if why:
                 self.trip(FaultReason.TORQUE_SIGN, why)
         if prev is None:

@@ -82,8 +82,6 @@ COPY = {"side": "sim", "frames": ["all"], "duplicate_rate": 1.0, "from_cycle": 2
 POLLED = ("mit", "odrive", "moteus", "robstride")
 #: Bus attacks run with tau_max below the actuators' T = 150/15 N m: the drives must keep to it.
 LOW = {"safety": {"tau_max": [60.0, 8.0]}}
-#: The energy balance on (safety.energy_margin_j is 0 by default).
-ENERGY = {"safety": {"energy_margin_j": 5.0}}
 
 
 def wrong_sign(joint: int) -> dict[str, dict[str, Any]]:
@@ -202,9 +200,9 @@ CASES: list[Case] = [
     Case("wrong-sign-joint-2", {}, None, overrides=wrong_sign(2), onset=1),
     # ---- a drive whose torque is reversed against its encoder: the loop pushes the arm away
     Case("reversed-torque-joint-1", {}, FaultReason.TORQUE_SIGN, within=25,
-         overrides={"sim": {"torque_direction": [-1, 1]}, **ENERGY}, onset=1),
+         overrides={"sim": {"torque_direction": [-1, 1]}}, onset=1),
     Case("reversed-torque-joint-2", {}, FaultReason.TORQUE_SIGN, within=50,
-         overrides={"sim": {"torque_direction": [1, -1]}, **ENERGY}, onset=1),
+         overrides={"sim": {"torque_direction": [1, -1]}}, onset=1),
 ]  # fmt: skip
 
 

@@ -26,6 +26,10 @@ from hil.runconfig import load_run_config
 from hil.safety import FaultReason, Safety, SafetyConfig, sign_proof_limits
 
 PROFILES = {"hil": "config/demo.toml", "mit": "config/sim_mit.toml"}
+#: Every profile's simulated rig: a torque reversed against its encoder (the energy balance).
+ALL_PROFILES = PROFILES | {
+    p: f"config/sim_{p}.toml" for p in ("moteus", "odrive", "robstride", "cia402")
+}
 #: Asymmetric limits: each joint may go to 170/160 deg one way, only to −20 the other.
 LIMITS = {"soft_limits_deg": [[-20.0, 170.0], [-20.0, 160.0]]}
 
@@ -35,8 +39,15 @@ def _flipped(j: int) -> list[int]:
 
 
 def _config(profile: str, q_d: list[float], flip: list[int], verified: bool) -> Any:
-    """The profile's rig with :data:`LIMITS`; the arm's sign ``flip`` times the host's."""
-    cfg = rig_config(PROFILES[profile], run={"duration_s": 1.0, "q_d_deg": q_d}, safety=LIMITS)
+    """The profile's rig with :data:`LIMITS`; the arm's sign ``flip`` times the host's. The
+    soft limits for either sign alone: the energy balance off, as where the robot file has
+    no ``H(q)`` (where gravity tells the mirror image apart it may latch first:
+    TORQUE_SIGN at 2.07 J, cycle 59 of the overshoot below)."""
+    cfg = rig_config(
+        PROFILES[profile],
+        run={"duration_s": 1.0, "q_d_deg": q_d},
+        safety={**LIMITS, "energy_margin_j": 0.0},
+    )
     host = cfg.transmission.direction or (1, 1)
     return cfg.with_overrides(
         transmission={"directions_verified": verified},
@@ -151,18 +162,16 @@ def test_a_start_pose_whose_mirror_is_beyond_is_refused():
 
 # ---------------------------------------------------------------- a torque reversed
 
-ENERGY = {"energy_margin_j": 5.0}  # the balance on (off by default): lockstep times exactly
-
 
 @pytest.mark.parametrize("joint", [0, 1])
-@pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.parametrize("profile", ALL_PROFILES)
 def test_a_drive_whose_torque_is_reversed_latches_before_the_limits(profile: str, joint: int):
     """A drive's torque reversed against its encoder (``sim.torque_direction``): the loop
     pushes that joint away and it ran into its soft limit (measured before: SOFT_LIMIT at
     cycle 200 with the arm at −229° beyond −170°; joint 2: POSITION_JUMP, the arm at
-    −226° beyond −160°). The energy balance latches TORQUE_SIGN within 0.1 s, the arm
-    inside its limits all along (the fault reaction's fall included)."""
-    cfg = rig_config(PROFILES[profile], sim={"torque_direction": _flipped(joint)}, safety=ENERGY)
+    −226° beyond −160°). The energy balance, on by default, latches TORQUE_SIGN within
+    0.1 s, the arm inside its limits all along (the fault reaction's fall included)."""
+    cfg = rig_config(ALL_PROFILES[profile], sim={"torque_direction": _flipped(joint)})
     box: dict[str, Any] = {}
     rep = run(cfg, with_sim=True, quiet=True, record=False, sim_hook=_arm(box))
     s = rep.stats
@@ -180,10 +189,10 @@ def test_a_drive_whose_torque_is_reversed_latches_before_the_limits(profile: str
      "config/arm3dof.toml", "config/ur5e.toml"],
 )  # fmt: skip
 def test_the_energy_balance_holds_on_every_shipped_rig(path: str):
-    """Every shipped simulated rig, 2 s from rest to its target: the arm never gains more
-    than a tenth of the margin beyond the slack (measured: at most 0.007 J), as the
-    summary says."""
-    cfg = rig_config(path, run={"duration_s": 2.0}, safety=ENERGY)
+    """Every shipped simulated rig, 2 s from rest to its target, the default config: the
+    arm never gains more than a tenth of the margin beyond the slack (measured: at most
+    0.007 J), as the summary says."""
+    cfg = rig_config(path, run={"duration_s": 2.0})
     box: dict[str, Any] = {}
     rep = run(cfg, with_sim=True, quiet=True, record=False, on_loop=lambda lp: box.update(lp=lp))
     assert not rep.stats.fault

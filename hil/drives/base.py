@@ -70,6 +70,11 @@ class IOCounters:
 class JointIO(ABC):
     """Positions in, torques out, for ``n`` joints; never blocks past the deadline it is given."""
 
+    #: When (``time.perf_counter``) the frames that the positions of the next collect
+    #: answer went out, where that is not the cycle's :meth:`begin_cycle` (a polled drive
+    #: answers the last torque command): no drive sampled them before. NaN: the SYNC.
+    asked_at = math.nan
+
     def __init__(self, bus: can.BusABC, n: int, joints: Sequence[int] | None = None) -> None:
         self.bus = bus
         self.n = n

@@ -10,6 +10,7 @@ reads the others' traffic as foreign (counted). The members work in motor space
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Iterable, Sequence
 
@@ -53,6 +54,11 @@ class CompositeIO(JointIO):
     @counters.setter
     def counters(self, value: IOCounters) -> None:
         """JointIO's own counters: a composite has none of its own to count in."""
+
+    @property
+    def asked_at(self) -> float:  # type: ignore[override]
+        """The earliest member's: no drive sampled before it."""
+        return min((t for t in (io.asked_at for io, _ in self.members) if t == t), default=math.nan)
 
     def _gather(self) -> None:
         """Copy the members' per-joint state, events and faults into the rig's view."""

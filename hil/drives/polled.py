@@ -37,6 +37,7 @@ start-up: every mode change is one frame to each drive, done once each has answe
 
 from __future__ import annotations
 
+import time
 from abc import abstractmethod
 from collections import deque
 from collections.abc import Sequence
@@ -115,6 +116,7 @@ class PolledIO(JointIO):
             self._drain()
             self._count_copies()
             self._awaited = False
+            self.asked_at = time.perf_counter()
         self._collecting = False
         self._sent = True
         self._arrived[:] = self._none_arrived
