@@ -303,6 +303,8 @@ class ControlLoop:
         # Where every drive reports its velocity with its position, the energy balance takes
         # it (a composite's joint whose profile measures none is NaN throughout).
         dq = io.dq if io.dq is not None and all(v == v for v in io.dq) else None
+        if dq is not None and safety.energy is not None:
+            safety.energy.dq_limit = io.dq_limit
         self.event(
             0.0,
             "info",

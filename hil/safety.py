@@ -178,6 +178,11 @@ def sign_proof_limits(
 LATE_SAMPLE = 0.5
 
 
+def _at_limit(v: Sequence[float], limit: Sequence[float]) -> bool:
+    """Whether a velocity is within 1 % of the largest its frames carry."""
+    return any(abs(x) >= 0.99 * m for x, m in zip(v, limit))
+
+
 class EnergyCheck:
     """The arm cannot gain more energy than the torques sent give it (passivity).
 
@@ -232,6 +237,9 @@ class EnergyCheck:
         self._tl = [0.0] * size  # ... and at the latest (its reply in)
         self._v = [0.0] * self.n
         self._len = 0  # samples since the last restart (at most size)
+        #: The largest |velocity| the drives report (a joint's list; None: no bound): a
+        #: sample with one at it is no sample (the arm may be faster), as a stale one.
+        self.dq_limit: Sequence[float] | None = None
         self._k = 0  # the newest sample's slot in the rings
         self.peak = -math.inf  # the largest gain seen beyond the slack (J): the margin used
 
@@ -251,6 +259,9 @@ class EnergyCheck:
         """Take this cycle's positions, sampled between ``t`` and ``t_late`` (s), and the
         drives' velocities measured with them where they report them (``dq``, rad/s: the
         kinetic energy then needs no sample times); what is wrong, or ''."""
+        if dq is not None and self.dq_limit is not None and _at_limit(dq, self.dq_limit):
+            self._len = 0
+            return ""
         size, k = len(self._w), self._k
         nk = (k + 1) % size
         qn, qk = self._q[nk], self._q[k]

@@ -11,6 +11,7 @@ encoder still latches TORQUE_SIGN before the arm reaches its soft limits.
 
 from __future__ import annotations
 
+import math
 import random
 from typing import Any
 
@@ -38,15 +39,21 @@ REALTIME = {
 }  # fmt: skip
 
 
-def _swing(width: float, spans: bool, velocity: bool) -> float:
+def _swing(
+    width: float, spans: bool, velocity: bool, clip: float = math.inf, told: bool = True
+) -> float:
     """The demo arm swinging freely from (1.2, −0.8) rad, no torque, 2 s: each sample taken
     at a random time up to ``width`` after its stamp, the balance told that span
-    (``spans``) or the stamp alone, the plant's velocity (``velocity``) or none. Its peak."""
+    (``spans``) or the stamp alone, the plant's velocity (``velocity``) or none, that
+    velocity as frames carrying at most ``clip`` rad/s report it (the balance ``told``
+    so). Its peak."""
     cfg = load_run_config(ROOT / "config/demo.toml")
     model = make_model(cfg.robot)
     dyn = model.dynamics()
     assert dyn is not None
     energy = EnergyCheck(model, dyn.inertia, [0, 0], 40, 1e9)
+    if told:
+        energy.dq_limit = [clip, clip]
     plant = Arm2DofPlant(cfg.robot.plant, cfg.robot.torque_bounds)
     plant.reset([1.2, -0.8])
     rng = random.Random(7)
@@ -59,7 +66,7 @@ def _swing(width: float, spans: bool, velocity: bool) -> float:
         energy.sent([0.0, 0.0])
         energy.sample(
             list(plant.q), stamp, stamp + width if spans else stamp,
-            list(plant.dq) if velocity else None,
+            [max(-clip, min(clip, v)) for v in plant.dq] if velocity else None,
         )  # fmt: skip
     return energy.peak
 
@@ -74,6 +81,15 @@ def test_a_passive_arm_sampled_at_unknown_times_gains_nothing():
     assert _swing(width, spans=False, velocity=True) <= 0.0  # no sample time needed
     assert _swing(0.0, spans=False, velocity=False) <= 0.0  # exact stamps, as in lockstep
     assert _swing(width, spans=False, velocity=False) > 3 * DEFAULT_MARGIN  # the old cause
+
+
+def test_a_velocity_at_its_frames_limit_is_no_measurement():
+    """MIT and Robstride frames carry ±v_max (MIT's AK70-10 behind an 8:1 gear: 6.25 rad/s
+    at the joint, which a tuned run of sim_mit reached: 5.9 J of false gain where the arm
+    was faster). The swing is faster than 1 rad/s: clipped there, the balance breaks
+    unless it knows the limit; told, a sample at it restarts the window."""
+    assert _swing(0.0, spans=False, velocity=True, clip=1.0, told=False) > DEFAULT_MARGIN
+    assert _swing(0.0, spans=False, velocity=True, clip=1.0) <= 0.0
 
 
 def test_the_balance_is_on_by_default():

@@ -85,6 +85,9 @@ class JointIO(ABC):
         #: each joint's latest: velocity (rad/s), torque (N m), temperature (°C). A
         #: profile's own lists are motor side; :class:`CompositeIO` gives them in joint space.
         self.dq: list[float] | None = None
+        #: The largest |velocity| the profile's frames carry, per joint (None: no bound): a
+        #: velocity reported at it may be larger.
+        self.dq_limit: list[float] | None = None
         self.tau_meas: list[float] | None = None
         self.temp_c: list[float] | None = None
         self.fresh = [False] * n

@@ -42,6 +42,12 @@ class CompositeIO(JointIO):
         nan = float("nan")  # a joint whose profile does not measure it
         ios = [io for io, _ in self.members]
         self.dq = [nan] * n if any(io.dq is not None for io in ios) else None
+        if any(io.dq_limit is not None for io in ios):
+            self.dq_limit = [math.inf] * n
+            for io, joints in self.members:
+                for i, j in enumerate(joints):
+                    if io.dq_limit is not None:
+                        self.dq_limit[j] = abs(self.tr.joint_velocity(j, io.dq_limit[i]))
         self.tau_meas = [nan] * n if any(io.tau_meas is not None for io in ios) else None
         self.temp_c = [nan] * n if any(io.temp_c is not None for io in ios) else None
 

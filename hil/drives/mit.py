@@ -77,6 +77,7 @@ class MitIO(RequestIO[bytes]):
         self.torque = [0.0] * n
         self.temperature: list[int | None] = [None] * n
         self.dq, self.tau_meas = self.velocity, self.torque  # JointIO's names, same lists
+        self.dq_limit = [MODELS[m].v_max for m in cfg.models]
         if cfg.reply_bytes == 8:  # byte 6, taken as °C (its offset not checked here)
             self.temp_c = [float("nan")] * n
         self._held = [codec.encode_torque(0.0) for codec in self.codecs]

@@ -85,6 +85,7 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
         self._joint_of = {node: i for i, node in enumerate(self.nodes)}
         n = self.n
         self.dq = self._dq = [0.0] * n  # the same lists: typed as measured here
+        self.dq_limit = [MODELS[m].v_max for m in cfg.models]
         self.tau_meas = self._tau = [0.0] * n
         self.temp_c = self._temp = [float("nan")] * n
         self.mode = [-1] * n
