@@ -76,6 +76,11 @@ class IOCounters:
 class JointIO(ABC):
     """Positions in, torques out, for ``n`` joints; never blocks past the deadline it is given."""
 
+    #: When (``time.perf_counter``) the frames that the positions of the next collect
+    #: answer went out, where that is not the cycle's :meth:`begin_cycle` (a polled drive
+    #: answers the last torque command): no drive sampled them before. NaN: the SYNC.
+    asked_at = math.nan
+
     def __init__(self, bus: can.BusABC, n: int, joints: Sequence[int] | None = None) -> None:
         self.bus = bus
         self.n = n
@@ -86,6 +91,9 @@ class JointIO(ABC):
         #: each joint's latest: velocity (rad/s), torque (N m), temperature (°C). A
         #: profile's own lists are motor side; :class:`CompositeIO` gives them in joint space.
         self.dq: list[float] | None = None
+        #: The largest |velocity| the profile's frames carry, per joint (None: no bound): a
+        #: velocity reported at it may be larger.
+        self.dq_limit: list[float] | None = None
         self.tau_meas: list[float] | None = None
         self.temp_c: list[float] | None = None
         self.fresh = [False] * n

@@ -10,6 +10,7 @@ reads the others' traffic as foreign (counted). The members work in motor space
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Iterable, Sequence
 
@@ -41,6 +42,12 @@ class CompositeIO(JointIO):
         nan = float("nan")  # a joint whose profile does not measure it
         ios = [io for io, _ in self.members]
         self.dq = [nan] * n if any(io.dq is not None for io in ios) else None
+        if any(io.dq_limit is not None for io in ios):
+            self.dq_limit = [math.inf] * n
+            for io, joints in self.members:
+                for i, j in enumerate(joints):
+                    if io.dq_limit is not None:
+                        self.dq_limit[j] = abs(self.tr.joint_velocity(j, io.dq_limit[i]))
         self.tau_meas = [nan] * n if any(io.tau_meas is not None for io in ios) else None
         self.temp_c = [nan] * n if any(io.temp_c is not None for io in ios) else None
 
@@ -53,6 +60,11 @@ class CompositeIO(JointIO):
     @counters.setter
     def counters(self, value: IOCounters) -> None:
         """JointIO's own counters: a composite has none of its own to count in."""
+
+    @property
+    def asked_at(self) -> float:  # type: ignore[override]
+        """The earliest member's: no drive sampled before it."""
+        return min((t for t in (io.asked_at for io, _ in self.members) if t == t), default=math.nan)
 
     def _gather(self) -> None:
         """Copy the members' per-joint state, events and faults into the rig's view."""
