@@ -231,8 +231,6 @@ class Outcome:
     soft_limits: tuple[tuple[float, float], ...]  # degrees
     attempts: int = 1
     period_s: float = 0.0
-    #: Per counter, the largest the live status showed (``status()["io"]``) over the run.
-    io_status: dict[str, int] = field(default_factory=dict)
 
     @property
     def detect_s(self) -> float | None:
@@ -513,7 +511,6 @@ def _run_once(case: Case, tmp: Path, probe: StatusProbe | None, tag: str) -> Out
         max_applied=arm.get("tau", []),
         arm_deg=list(zip(arm.get("lo", []), arm.get("hi", []))),
         drive_codes=_drive_codes(box.get("node")),
-        io_status=_io_seen(watcher.replies),
         tau_max=cfg.safety.tau_max,
         soft_limits=cfg.safety.soft_limits_deg,
         period_s=cfg.run.period_s,
@@ -645,15 +642,6 @@ _MOTOR_TORQUE = {"mit": _mit_torque, "odrive": _odrive_torque, "moteus": _moteus
                  "robstride": _robstride_torque}  # fmt: skip
 
 
-def _io_seen(replies: list[dict[str, Any]]) -> dict[str, int]:
-    """Per frame counter, the largest any status reply showed."""
-    seen: dict[str, int] = {}
-    for r in replies:
-        for k, v in r.get("io", {}).items():
-            seen[k] = max(seen.get(k, 0), v)
-    return seen
-
-
 def watch_arm(plant: Any, arm: dict[str, list[float]]) -> None:
     """Track the true arm (positions in degrees, applied torque) over every integration."""
     n = len(plant.q)
@@ -712,9 +700,6 @@ def problems(o: Outcome) -> list[str]:
             bad.append(f"latched {s.fault_reason.name} at cycle {s.fault_cycle}: {s.fault}")
         if c.anomaly and not o.counters.get(c.anomaly):
             bad.append(f"counter {c.anomaly} does not show the anomaly: {o.counters}")
-        io_name = c.anomaly.removeprefix("io.") if c.anomaly.startswith("io.") else None
-        if io_name and o.status is not None and not o.io_status.get(io_name):
-            bad.append(f"the live status never showed {io_name}: {o.io_status}")
         if o.status is None:
             bad.append("no status reply from Zenoh")
         elif o.status["faults"]:

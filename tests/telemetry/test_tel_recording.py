@@ -128,6 +128,29 @@ def test_status_lists_faults_and_monitor_once_shows_them(tmp_path: Path) -> None
 
 
 @pytest.mark.zenoh
+def test_status_carries_the_frame_counters_the_loop_pushed(tmp_path: Path) -> None:
+    """``hil/<rig>/status`` answers the joint I/O's counters as the loop's status tick
+    last pushed them (``io``), in a query from another Zenoh session."""
+    from fault_cases import StatusProbe
+
+    port = free_port()
+    probe = StatusProbe(port)  # listens; the recorder connects to it
+    tp = _process(tmp_path, TelemetryConfig(rig=RIG, listen=(), connect=(endpoint(port),)))
+    try:
+        tp.start()
+        pushed = {"rx_frames": 1200, "stale_frames": 2, "late_replies": 1}
+        tp.io_counters(pushed)
+        status = None
+        end = time.monotonic() + 20  # bounds a hang only
+        while time.monotonic() < end and not (status and status.get("io")):
+            status = probe.query(RIG)
+        assert status is not None and status["io"] == pushed, status
+    finally:
+        tp.stop()
+        probe.close()
+
+
+@pytest.mark.zenoh
 def test_monitor_says_so_when_nothing_arrives() -> None:
     from hil.errors import HilError
     from hil.telemetry.monitor import run_monitor
