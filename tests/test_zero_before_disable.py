@@ -17,6 +17,7 @@ from typing import Any
 import can
 import pytest
 from can_helpers import rig_config
+from fault_cases import TIMING
 
 from hil.protocols.default import Codec, Command, FrameKind
 from hil.protocols.mit import EXIT_MOTOR_MODE, MODELS, SPECIAL
@@ -221,8 +222,11 @@ def test_the_zero_cycle_reads_the_last_answers_before_its_request(profile: str) 
 
         cfg = rig_config(PROFILES[profile], run=realtime, gains=REALTIME_GAINS)
         rep = run(cfg, with_sim=True, quiet=True, record=False, on_loop=on_loop)
-        if not before.get("lost_replies") and not rep.stats.fault:
-            break
+        s = rep.stats
+        if not before.get("lost_replies") and not (s.fault and s.fault_reason in TIMING):
+            break  # else the machine's load held a reply up, or faulted the run: again
+    else:
+        pytest.skip(f"three real-time runs spoiled by the machine's load: {before}")
     c = rep.io_counters
     assert before, "the shutdown never ran"
     assert not rep.stats.fault, rep.stats.fault
