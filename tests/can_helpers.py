@@ -28,6 +28,17 @@ def demo_config(**overrides: dict[str, Any]) -> RunConfig:
     return rig_config("config/demo.toml", **overrides)
 
 
+#: Real time at 10 ms, the drives in a process of their own: gains that regulate there
+#: behind a period of delay (tests/vcan), with margins for a shared 2-core machine.
+REALTIME: dict[str, dict[str, Any]] = {
+    "run": {"lockstep": False, "period_s": 0.01, "rx_deadline_fraction": 0.9,
+            "inline_sim": False},
+    "gains": {"K_P": [525.0, 56.25], "epsilon": 1.5},
+    "sim": {"watchdog_timeout_s": 0.25},
+    "safety": {"stale_limit": 6},
+}  # fmt: skip
+
+
 def rig_config(path: str, **overrides: dict[str, Any]) -> RunConfig:
     """A config of ``config/`` on a private virtual channel, lockstep, no telemetry."""
     cfg = load_run_config(ROOT / path)

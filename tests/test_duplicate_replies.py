@@ -19,21 +19,13 @@ from typing import Any
 
 import can
 import pytest
-from can_helpers import rig_config
+from can_helpers import REALTIME, rig_config
 from fault_cases import POLLED, TIMING, watch_arm
 
 from hil.rig import run
 from hil.safety import FaultReason
 
 ONSET = {True: 200, False: 100}  # lockstep 400 Hz (0.5 s), real time 100 Hz (1 s)
-#: Real time at 10 ms: gains that regulate there behind a period of delay (tests/vcan).
-REALTIME = {
-    "run": {"lockstep": False, "period_s": 0.01, "rx_deadline_fraction": 0.9,
-            "inline_sim": False},
-    "gains": {"K_P": [525.0, 56.25], "epsilon": 1.5},
-    "sim": {"watchdog_timeout_s": 0.25},
-    "safety": {"stale_limit": 6},
-}  # fmt: skip
 
 
 def reply_joint(profile: str, section: Any) -> Any:

@@ -16,7 +16,7 @@ import random
 from typing import Any
 
 import pytest
-from can_helpers import ROOT, rig_config
+from can_helpers import REALTIME, ROOT, rig_config
 from fault_cases import TIMING, watch_arm
 from test_direction import ALL_PROFILES, _flipped
 
@@ -28,15 +28,6 @@ from hil.safety import EnergyCheck, FaultReason, SafetyConfig
 
 PERIOD = 0.0025
 DEFAULT_MARGIN = SafetyConfig(tau_max=(1.0,), soft_limits_deg=((-1.0, 1.0),)).energy_margin_j
-#: Real time at 10 ms: gains that regulate there behind a period of delay (as the fault
-#: matrix's real-time rows and tests/test_duplicate_replies.py).
-REALTIME = {
-    "run": {"lockstep": False, "period_s": 0.01, "rx_deadline_fraction": 0.9,
-            "inline_sim": False},
-    "gains": {"K_P": [525.0, 56.25], "epsilon": 1.5},
-    "sim": {"watchdog_timeout_s": 0.25},
-    "safety": {"stale_limit": 6},
-}  # fmt: skip
 
 
 def _swing(

@@ -22,9 +22,9 @@ import math
 from typing import Any
 
 import pytest
-from can_helpers import rig_config
+from can_helpers import REALTIME, rig_config
 from fault_cases import POLLED, TIMING
-from test_duplicate_replies import REALTIME, Pairing, paired_run
+from test_duplicate_replies import Pairing, paired_run
 
 from hil.rig import summary_lines
 
