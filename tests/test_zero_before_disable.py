@@ -16,7 +16,7 @@ from typing import Any
 
 import can
 import pytest
-from can_helpers import rig_config
+from can_helpers import REALTIME, rig_config
 from fault_cases import TIMING
 
 from hil.protocols.default import Codec, Command, FrameKind
@@ -33,8 +33,6 @@ PROFILES = {
     "cia402": "config/sim_cia402.toml",
     "mixed": "config/sim_mixed.toml",
 }
-#: Gains that regulate at 10 ms behind a period of delay (tests/test_duplicate_replies.py).
-REALTIME_GAINS = {"K_P": [525.0, 56.25], "epsilon": 1.5}
 AT = 60  # the cycle a signal, an exception or a fault comes at: the arm is moving by then
 EXITS = ("end", "fault-zero", "fault-damping", "signal", "exception")
 
@@ -203,8 +201,7 @@ def test_the_zero_cycle_reads_the_last_answers_before_its_request(profile: str) 
     counted it stale). Real time, where replies take time to come; a run in which the
     machine's load held a reply up before the shutdown is run again (its own count then
     says nothing of the shutdown's)."""
-    realtime = {"lockstep": False, "period_s": 0.01, "rx_deadline_fraction": 0.9,
-                "inline_sim": False, "duration_s": 0.3}  # fmt: skip
+    realtime = {**REALTIME["run"], "duration_s": 0.3}
     before: dict[str, int] = {}
 
     def on_loop(loop: Any) -> None:
@@ -220,7 +217,7 @@ def test_the_zero_cycle_reads_the_last_answers_before_its_request(profile: str) 
     for _ in range(3):
         before.clear()
 
-        cfg = rig_config(PROFILES[profile], run=realtime, gains=REALTIME_GAINS)
+        cfg = rig_config(PROFILES[profile], run=realtime, gains=REALTIME["gains"])
         rep = run(cfg, with_sim=True, quiet=True, record=False, on_loop=on_loop)
         s = rep.stats
         if not before.get("lost_replies") and not (s.fault and s.fault_reason in TIMING):
