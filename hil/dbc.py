@@ -14,7 +14,7 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
-from .protocols.default import LAYOUTS, Field, WireConfig, _frame_ids
+from .protocols.default import LAYOUTS, Field, WireConfig, frame_ids
 
 HOST = "HOST"
 
@@ -55,7 +55,7 @@ def build_dbc(cfg: WireConfig) -> str:
 
     drives = [_drive(n) for n in cfg.node_ids]
     messages = []
-    for (kind, node), arb in sorted(_frame_ids(cfg).items(), key=lambda item: item[1]):
+    for (kind, node), arb in sorted(frame_ids(cfg).items(), key=lambda item: item[1]):
         layout = LAYOUTS[kind]
         if layout.from_host:
             sender, receivers = HOST, [_drive(node)] if layout.per_node else drives

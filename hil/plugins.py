@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     import can
 
     from .budget import FrameSpec
+    from .canids import CanId
     from .config import RobotConfig
     from .controllers.base import Controller
     from .drives.base import JointIO
@@ -101,6 +102,9 @@ class DriveProfile:
     #: ``ctx.tau_max``: torque or current); None where the host does not set or know it
     #: (``hil certify`` reports its runs' margins to it). None: not declared.
     torque_limit: Callable[[DriveContext], Sequence[float | None]] | None = None
+    #: Every CAN id the group's frames use, host's and drives' (:mod:`hil.canids`): two
+    #: groups on one bus may not share one. None: not declared, not checked.
+    can_ids: Callable[[DriveContext], Sequence[CanId]] | None = None
 
     def loop_timing(self, ctx: DriveContext) -> LoopTiming:
         t = self.timing

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 from .budget import check_budget
 from .bus import BusConfig
+from .canids import check_ids
 from .config import (
     MAX_DURATION_S,
     RobotConfig,
@@ -385,6 +386,14 @@ def validate(cfg: RunConfig) -> None:
     for prof, ctx in cfg.contexts():
         if prof.check is not None:
             prof.check(ctx)
+    check_ids(
+        str(path),
+        (
+            (f"[buses.{g.bus}]" if g.bus else "[bus]", prof.name, prof.can_ids(ctx))
+            for g, (prof, ctx) in zip(cfg.groups, cfg.contexts())
+            if prof.can_ids is not None
+        ),
+    )
     check_budget(cfg)
 
 

@@ -55,6 +55,7 @@ import canopen
 from canopen.nmt import NMT_STATES
 
 from ..budget import FrameSpec
+from ..canids import CanId
 from ..errors import ConfigError, StartupError
 from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.cia402 import (
@@ -865,6 +866,28 @@ def torque_limit(ctx: DriveContext) -> tuple[float | None, ...]:
     )
 
 
+#: CiA 301's predefined connection set (v4.2): each node's ids, base + node id.
+PREDEFINED = (
+    (0x080, "EMCY"), (0x180, "TPDO1"), (0x200, "RPDO1"), (0x280, "TPDO2"), (0x300, "RPDO2"),
+    (0x380, "TPDO3"), (0x400, "RPDO3"), (0x480, "TPDO4"), (0x500, "RPDO4"),
+    (0x580, "SDO server to client"), (0x600, "SDO client to server"),
+    (0x700, "NMT error control (heartbeat)"),
+)  # fmt: skip
+
+
+def can_ids(ctx: DriveContext) -> list[CanId]:
+    """NMT and SYNC (one meaning for any CANopen group), and each node's whole predefined
+    connection set: a CANopen device may use any of its ids, whether this host maps them
+    or not."""
+    out = [
+        CanId(0x000, "CANopen NMT", service="CiA 301 NMT"),
+        CanId(SYNC_ID, "CANopen SYNC", service="CiA 301 SYNC"),
+    ]
+    for n in ctx.section.node_ids:
+        out += [CanId(base + n, f"CiA 402 node {n}'s {what}") for base, what in PREDEFINED]
+    return out
+
+
 PROFILE = DriveProfile(
     "cia402",
     "cia402",
@@ -876,4 +899,5 @@ PROFILE = DriveProfile(
     check,
     timing=timing,
     torque_limit=torque_limit,
+    can_ids=can_ids,
 )

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import can
 
 from ..budget import FrameSpec
+from ..canids import CanId
 from ..errors import ProtocolError, StartupError
 from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.default import (
@@ -37,6 +38,7 @@ from ..protocols.default import (
     TorqueLimitAck,
     WireConfig,
     encode_ack,
+    frame_ids,
 )
 from ..safety import FaultReason
 from .base import JointIO, check_position_range, check_torque_range
@@ -382,6 +384,14 @@ def timing(ctx: DriveContext) -> LoopTiming:
     return LoopTiming(d, 0, why)
 
 
+def can_ids(ctx: DriveContext) -> list[CanId]:
+    """Every frame of the layout, per node where it is per node (:func:`frame_ids`)."""
+    return [
+        CanId(arb, f"the default protocol's {LAYOUTS[kind].frame_name(node)}")
+        for (kind, node), arb in frame_ids(ctx.section).items()
+    ]
+
+
 def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     """DRIVE_LIMIT: each drive is given ``tau_max`` before ENABLE and must acknowledge it."""
     return ctx.tau_max
@@ -398,4 +408,5 @@ PROFILE = DriveProfile(
     check,
     timing=timing,
     torque_limit=torque_limit,
+    can_ids=can_ids,
 )

@@ -33,6 +33,7 @@ from collections.abc import Sequence
 import can
 
 from ..budget import FrameSpec
+from ..canids import CanId
 from ..errors import ProtocolError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.mit import (
@@ -207,6 +208,13 @@ def measures(ctx: DriveContext) -> tuple[str, ...]:
     return ("dq", "tau_meas", "temp_c") if ctx.section.reply_bytes == 8 else ("dq", "tau_meas")
 
 
+def can_ids(ctx: DriveContext) -> list[CanId]:
+    """Each motor's command id (its node id) and the master id every motor answers on."""
+    cfg = ctx.section
+    out = [CanId(n, f"the MIT command to motor {n}") for n in cfg.node_ids]
+    return [*out, CanId(cfg.master_id, f"the MIT motors' replies (master id {cfg.master_id:#x})")]
+
+
 def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     """The motor's own: its model's torque field ``±t_max`` (what its firmware applies)."""
     return tuple(Codec(MODELS[m]).field.t_max for m in ctx.section.models)
@@ -224,4 +232,5 @@ PROFILE = DriveProfile(
     measures=measures,
     timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
+    can_ids=can_ids,
 )

@@ -32,6 +32,7 @@ from collections.abc import Sequence
 import can
 
 from ..budget import FrameSpec
+from ..canids import CanId
 from ..errors import ConfigError, ProtocolError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.moteus import (
@@ -232,6 +233,20 @@ def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     return ctx.tau_max
 
 
+def can_ids(ctx: DriveContext) -> list[CanId]:
+    """A servo takes any frame whose low 7 bits name it and whose prefix (bits 16-28) is
+    0, 11- or 29-bit ("whether or not a frame is extended is not considered", moteus
+    ``docs/protocol/can.md``); it answers ``servo << 8 | host``, 29-bit above 0x7ff."""
+    host = ctx.section.source_id
+    out = []
+    for n in ctx.section.node_ids:
+        out.append(CanId(n, f"every moteus frame to servo {n}", mask=0x07F))
+        out.append(CanId(n, f"every moteus frame to servo {n}", extended=True, mask=0x1FFF007F))
+        reply = arbitration_id(n, host, False)
+        out.append(CanId(reply, f"moteus servo {n}'s replies", extended=reply > 0x7FF))
+    return out
+
+
 PROFILE = DriveProfile(
     "moteus",
     "moteus",
@@ -243,4 +258,5 @@ PROFILE = DriveProfile(
     check,
     timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
+    can_ids=can_ids,
 )

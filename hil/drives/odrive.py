@@ -24,6 +24,7 @@ from collections.abc import Sequence
 import can
 
 from ..budget import FrameSpec
+from ..canids import CanId
 from ..errors import ProtocolError, StartupError
 from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.odrive import (
@@ -242,6 +243,15 @@ def measures(ctx: DriveContext) -> tuple[str, ...]:
     return ("dq",)
 
 
+def can_ids(ctx: DriveContext) -> list[CanId]:
+    """Each axis' block of 32 ids, ``node << 5 | cmd``: CANSimple gives every command
+    number of a node its meaning, in both directions, whether this host uses it or not."""
+    return [
+        CanId(frame_id(n, 0), f"ODrive axis {n}'s CANSimple commands", mask=0x7E0)
+        for n in ctx.section.node_ids
+    ]
+
+
 PROFILE = DriveProfile(
     "odrive",
     "odrive",
@@ -252,4 +262,5 @@ PROFILE = DriveProfile(
     frames,
     measures=measures,
     timing=LoopTiming(0, 0, "estimates polled by RTR as the cycle starts; torque on receipt"),
+    can_ids=can_ids,
 )

@@ -27,6 +27,7 @@ from dataclasses import replace
 import can
 
 from ..budget import FrameSpec
+from ..canids import CanId
 from ..errors import ProtocolError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.robstride import (
@@ -223,6 +224,21 @@ def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     return tuple(Codec(MODELS[m]).field.t_max for m in ctx.section.models)
 
 
+def can_ids(ctx: DriveContext) -> list[CanId]:
+    """A motor reads every 29-bit frame whose target byte (bits 7-0) names it, whatever
+    its type and data area 2, and answers the host with ``type << 24 | … | motor << 8 |
+    host`` (:mod:`hil.protocols.robstride`: the manuals' id layout)."""
+    host = ctx.section.host_id
+    out = []
+    for n in ctx.section.node_ids:
+        out.append(CanId(n, f"every Robstride frame to motor {n}", extended=True, mask=0xFF))
+        out.append(
+            CanId(n << 8 | host, f"Robstride motor {n}'s frames to the host", extended=True,
+                  mask=0xFFFF)
+        )  # fmt: skip
+    return out
+
+
 PROFILE = DriveProfile(
     "robstride",
     "robstride",
@@ -235,4 +251,5 @@ PROFILE = DriveProfile(
     measures=measures,
     timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
+    can_ids=can_ids,
 )

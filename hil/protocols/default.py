@@ -502,7 +502,7 @@ class WireConfig:
             math.isfinite(self.torque_lsb) and self.torque_lsb > 0,
             "torque_lsb must be a positive finite number",
         )
-        _frame_ids(self)
+        frame_ids(self)
 
 
 def _refuse_torque(torque_nm: float) -> NoReturn:
@@ -533,7 +533,7 @@ def raw_toward_zero(torque_nm: float, lsb: float, limit: int) -> int:
     return -r if torque_nm < 0 else r
 
 
-def _frame_ids(cfg: WireConfig) -> dict[tuple[FrameKind, int], int]:
+def frame_ids(cfg: WireConfig) -> dict[tuple[FrameKind, int], int]:
     """Every (kind, node) the config uses -> its CAN id; node is 0 for SYNC and COMMAND."""
     ids: dict[tuple[FrameKind, int], int] = {}
     owner: dict[int, str] = {}
@@ -563,7 +563,7 @@ class Codec:
 
     def __init__(self, cfg: WireConfig) -> None:
         self.cfg = cfg
-        self._id_of = _frame_ids(cfg)
+        self._id_of = frame_ids(cfg)
         self._route = {arb: key for key, arb in self._id_of.items()}
         self._nodes = frozenset(cfg.node_ids)
         self._lsb = cfg.torque_lsb

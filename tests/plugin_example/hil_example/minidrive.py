@@ -40,6 +40,7 @@ import can
 from firmware_sim.bus_node import BusNode, NodeTiming, TimeMode
 from firmware_sim.drive import Drive, Event, Setpoint
 from firmware_sim.node import NodeCounters
+from hil.canids import CanId
 from hil.config import require
 from hil.drives.base import JointIO
 from hil.errors import ProtocolError, StartupError
@@ -486,6 +487,12 @@ def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) ->
     return MiniDriveNode.from_sim(ctx, bus, plant, lockstep, Codec(ctx.section))
 
 
+def can_ids(ctx: DriveContext) -> list[CanId]:
+    """The block of every kind and node under ``base_id`` (its low 10 bits free)."""
+    base = ctx.section.base_id
+    return [CanId(base, "minidrive frames", extended=True, mask=~(_ID_SPAN - 1))]
+
+
 PROFILE = DriveProfile(
     "minidrive",
     "minidrive",
@@ -493,4 +500,5 @@ PROFILE = DriveProfile(
     make_io,
     make_node,
     "an example: SYNC-driven torque drives on 29-bit ids (tests/plugin_example)",
+    can_ids=can_ids,
 )
