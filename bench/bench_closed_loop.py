@@ -13,9 +13,9 @@ import time
 import timeit
 from pathlib import Path
 
-from hil.config import load_experiment
 from hil.controllers import make_controller
 from hil.experiment import run_experiment
+from hil.loaders import load_experiment
 from hil.model import make_model
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import hil
 from hil.bench import bench_lockstep
-from hil.config import load_robot
 from hil.controllers import make_controller
+from hil.loaders import load_robot
 from hil.model import make_model
 from hil.tune import propose
 

@@ -33,9 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from hil import batch
-from hil.config import Experiment, load_experiment
+from hil.config import Experiment
 from hil.controllers import make_controller
 from hil.errors import TuningError
+from hil.loaders import load_experiment
 from hil.model import make_model
 from hil.plugins import controllers, load_simulator
 from hil.regulation import Timing

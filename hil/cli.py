@@ -15,13 +15,9 @@ from typing import TYPE_CHECKING, Any
 
 from . import __version__
 from .cliargs import Parser, UsageError, log_path, seconds
-from .config import (
-    MAX_DURATION_S,
-    MAX_EXPERIMENT_S,
-    ConfigError,
-    load_experiment,
-)
+from .config import MAX_DURATION_S, MAX_EXPERIMENT_S, ConfigError
 from .errors import CalibrationError, HilError, LogError
+from .loaders import load_experiment
 from .signals import interrupts, on_stop_signals
 from .templates import resolve, shipped
 
@@ -42,7 +38,8 @@ def _out_dir(path: Path) -> Path:
 
 def cmd_check(args: argparse.Namespace) -> int:
     """Any shipped kind of config, validated whole: experiment, run, robot or controller."""
-    from .config import check_dimensions, load_controller, load_robot, read_toml
+    from .config import check_dimensions, read_toml
+    from .loaders import load_controller, load_robot
     from .runconfig import load_run_config
     from .tuning import check, clamp_warnings
 
@@ -117,7 +114,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     """Gains for a robot file, or for a run config's robot, period, target, drive
     profiles' timing, start and speed limit (the config loaded whole, its controller
     file aside: that is what tune writes)."""
-    from .config import load_robot, read_toml
+    from .config import read_toml
+    from .loaders import load_robot
     from .regulation import Timing
     from .runconfig import load_run_config
     from .tune import RigRun, propose
@@ -288,7 +286,7 @@ def _run_config(args: argparse.Namespace, default: str | None = None) -> RunConf
 
         cfg = dataclasses.replace(cfg, realtime=rt_on(cfg.realtime))
     if getattr(args, "controller", None) is not None:
-        from .config import load_controller
+        from .loaders import load_controller
 
         gains = load_controller(_controller_file(cfg.path, args.controller))
         cfg = dataclasses.replace(cfg, gains=gains)

@@ -3,7 +3,9 @@
 Every file is read by one generic loader driven by the dataclasses' type hints,
 so unknown keys, missing keys and wrong types are reported the same way
 everywhere: one :class:`ConfigError` naming the file and the dotted key.
-Files reference each other by paths relative to the referring file.
+Files reference each other by paths relative to the referring file. This is the
+bottom layer: it imports nothing of the package but its errors; reading a whole robot,
+controller or experiment file, whose parts the plug-ins validate, is :mod:`hil.loaders`.
 """
 
 from __future__ import annotations
@@ -346,83 +348,6 @@ class RobotConfig:
         return f"robot.theta_uncertainty = {self.theta_uncertainty:g}"
 
 
-# --------------------------------------------------------------------------- loading
-
-
-def load_robot_table(table: Mapping[str, Any], source: Path | str) -> RobotConfig:
-    """A ``[robot]`` table: the common part here, ``params`` by the model's plug-in and
-    ``plant`` by the simulator (when one is installed: a real rig needs none)."""
-    from .plugins import load_simulator, robot_models, simulator_installed
-
-    raw = dict(table)
-    params, plant = raw.pop("params", None), raw.pop("plant", None)
-    robot = load_section(RobotConfig, raw, source, "robot")
-    plugin = robot_models.get(robot.model, f"{source}: robot.model")
-    if plugin.params is not None:
-        robot = dataclasses.replace(
-            robot, params=load_section(plugin.params, params or {}, source, "robot.params")
-        )
-    elif params is not None:
-        raise ConfigError(f"{source}: robot.params: robot model {robot.model!r} takes none")
-    if plugin.complete is not None:
-        try:
-            robot = plugin.complete(robot, source)
-        except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
-    for key in ("torque_bounds", "theta", "property1"):
-        if not getattr(robot, key):
-            raise ConfigError(f"{source}: robot.{key}: missing required key")
-    if plant is not None:
-        if not isinstance(plant, dict):
-            raise ConfigError(f"{source}: robot.plant: expected a table, got {plant!r}")
-        if simulator_installed():
-            plant = load_simulator().plant_config(robot, plant, str(source))
-        robot = dataclasses.replace(robot, plant=plant)
-    return robot
-
-
-def load_robot(path: Path) -> RobotConfig:
-    """Load and validate a robot file, its regressor bounds against the computed ones too."""
-    robot = load_robot_table(_only_table(path, "robot"), path)
-    from .model import make_model  # the model needs this module: imported late
-
-    try:
-        make_model(robot)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
-    return robot
-
-
-def _only_table(path: Path, key: str) -> dict[str, Any]:
-    data = read_toml(path)
-    extra = sorted(set(data) - {key})
-    if extra:
-        raise ConfigError(f"{path}: unknown top-level key {extra[0]!r} (expected only [{key}])")
-    table = data.get(key)
-    if not isinstance(table, dict):
-        raise ConfigError(f"{path}: missing table [{key}]")
-    return table
-
-
-def load_controller(path: Path) -> Gains:
-    return load_controller_table(_only_table(path, "controller"), path)
-
-
-def load_controller_table(table: Mapping[str, Any], path: Path | str) -> Gains:
-    """A ``[controller]`` table (from a file, or from a log's recorded config)."""
-    from .plugins import controllers
-
-    kind = table.get("kind")
-    if not isinstance(kind, str):
-        raise ConfigError(
-            f"{path}: controller.kind: expected a controller name (installed: "
-            f"{', '.join(map(repr, controllers.names()))}), got {kind!r}"
-        )
-    plugin = controllers.get(kind, f"{path}: controller.kind")
-    gains: Gains = load_section(plugin.gains, table, path, "controller")
-    return gains
-
-
 def check_dimensions(robot: RobotConfig, gains: Gains, source: Path | str) -> None:
     """A controller file must fit the robot it drives."""
     n, p = gains.joints(), gains.parameters()
@@ -494,41 +419,3 @@ class Experiment:
     settle_band_deg: float
     files: tuple[Path, ...] = field(default=())
     limits: RigLimits | None = None  # a run config's [safety]; None: an experiment's none
-
-
-def _resolve(base: Path, ref: str) -> Path:
-    p = Path(ref)
-    return p if p.is_absolute() else (base.parent / p)
-
-
-def load_experiment(path: Path, allow: frozenset[str] = frozenset()) -> Experiment:
-    """An experiment file; ``allow``: other top-level tables a caller reads (``[certify]``)."""
-    sec = load_file(ExperimentSection, path, "experiment", allow)
-    robot_path = _resolve(path, sec.robot)
-    robot = load_robot(robot_path)
-    for key, vec in (("q_d_deg", sec.q_d_deg), ("q0_deg", sec.q0_deg)):
-        if len(vec) != robot.n:
-            raise ConfigError(f"{path}: experiment.{key} must have {robot.n} entries")
-    controllers: dict[str, Gains] = {}
-    files = [path, robot_path]
-    for name, ref in sec.controllers.items():
-        cpath = _resolve(path, ref)
-        gains = load_controller(cpath)
-        if gains.kind != name:
-            raise ConfigError(
-                f"{path}: experiment.controllers.{name} points to a {gains.kind!r} controller"
-            )
-        check_dimensions(robot, gains, cpath)
-        controllers[name] = gains
-        files.append(cpath)
-    return Experiment(
-        path=path,
-        robot=robot,
-        controllers=controllers,
-        q_d=tuple(math.radians(v) for v in sec.q_d_deg),
-        q0=tuple(math.radians(v) for v in sec.q0_deg),
-        duration_s=sec.duration_s,
-        period_s=sec.period_s,
-        settle_band_deg=sec.settle_band_deg,
-        files=tuple(files),
-    )

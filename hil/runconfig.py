@@ -28,14 +28,13 @@ from .config import (
     Vec,
     check_dimensions,
     convert_fields,
-    load_controller,
-    load_robot,
     load_section,
     read_toml,
     require,
 )
 from .errors import ConfigError
 from .faults import FaultConfig
+from .loaders import load_controller, load_robot
 from .plugins import DriveContext, DriveProfile, drive_profiles, load_simulator, simulator_installed
 from .realtime import RealtimeConfig
 from .regulation import Timing

@@ -15,6 +15,6 @@ def root() -> Path:
 
 @pytest.fixture(scope="session")
 def paper_experiment():
-    from hil.config import load_experiment
+    from hil.loaders import load_experiment
 
     return load_experiment(CONFIG / "experiment_paper.toml")

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from can_helpers import DROPPY, ROOT, WireTap, demo_config, reset_at, run_recorded
 
-from hil.config import load_experiment
 from hil.controllers import make_controller
 from hil.experiment import closed_loop, quantizer
+from hil.loaders import load_experiment
 from hil.model import make_model
 from hil.plugins import load_simulator
 from hil.rig import run

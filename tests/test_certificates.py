@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from hil.bounds import regressor_sup, sampled_regressor_sup, sup_abs_sin
-from hil.config import load_robot
 from hil.controllers import make_controller
 from hil.errors import ConfigError, TuningError
+from hil.loaders import load_robot
 from hil.model import RobotModel, make_model
 from hil.tuning import check
 

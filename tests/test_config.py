@@ -10,8 +10,8 @@ from conftest import ROOT
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil.config import load_controller, load_experiment, load_robot
 from hil.errors import ConfigError
+from hil.loaders import load_controller, load_experiment, load_robot
 
 
 def write(tmp_path: Path, name: str, text: str) -> Path:

@@ -14,9 +14,9 @@ import pytest
 pytest.importorskip("pinocchio", reason="robots from a URDF need pin (pip install pin)")
 
 import hil
-from hil.config import load_robot
 from hil.controllers import make_controller
 from hil.controllers.spsdc_ga import VECTOR_MIN_N
+from hil.loaders import load_robot
 from hil.model import make_model
 from hil.tune import propose
 

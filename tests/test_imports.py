@@ -214,6 +214,22 @@ def test_no_import_cycle(edges):
     assert not found, "import cycles: " + "; ".join(" -> ".join(c) for c in found)
 
 
+#: The configuration layer: data and the generic loading, below every plug-in, model and
+#: controller (their owners validate their parts, :mod:`hil.loaders`).
+CONFIG_LAYER = ("hil.config", "hil.errors")
+
+
+def test_the_configuration_layer_imports_nothing_above_it(edges):
+    """Not even inside a function: a deferred import hid a cycle through the plug-in
+    registry, the models and the controllers, back to the config they are read from."""
+    bad = [
+        e
+        for e in edges
+        if e.importer in CONFIG_LAYER and e.target not in CONFIG_LAYER and not e.type_only
+    ]
+    assert not bad, "; ".join(f"{e.importer} (line {e.line}) imports {e.target}" for e in bad)
+
+
 def test_firmware_sim_imports_only_the_protocols_and_public_interfaces(edges):
     bad = forbidden_sim_imports(edges)
     assert not bad, "firmware_sim imports host modules: " + "; ".join(
@@ -229,7 +245,7 @@ def test_the_scan_sees_the_imports_it_checks(edges):
     assert ("firmware_sim.node", "hil.protocols.default", True, False) in got
     assert ("firmware_sim.node", "hil.plugins", True, True) in got  # under TYPE_CHECKING
     assert ("hil.drives.default", "hil.drives.base", True, False) in got  # relative import
-    assert ("hil.config", "hil.plugins", False, False) in got  # inside a function
+    assert ("hil.telemetry.config", "hil.telemetry.zenoh_io", False, False) in got  # in a function
 
 
 # --------------------------------------------------------------------------- the checker

@@ -298,7 +298,7 @@ def test_minidrive_twin_is_as_strict_as_a_drive(ex):
 
     from firmware_sim.bus_node import NodeTiming, TimeMode
     from firmware_sim.plugin import PLUGIN as SIM
-    from hil.config import load_robot
+    from hil.loaders import load_robot
 
     md = ex.minidrive
     robot = load_robot(ROBOT)
@@ -349,7 +349,7 @@ def test_minidrive_twin_is_as_strict_as_a_drive(ex):
 
 def test_satpd_keeps_its_bound_and_its_state_in_place(ex):
     """``|u_i| ≤ M_P + M_D + B_g`` whatever the measurements; declared state not rebound."""
-    from hil.config import load_robot
+    from hil.loaders import load_robot
     from hil.model import make_model
 
     robot = load_robot(ROBOT)

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from can_helpers import ROOT
 
-from hil.config import load_controller, load_robot
 from hil.errors import ConfigError
+from hil.loaders import load_controller, load_robot
 from hil.plugins import controllers, drive_profiles, robot_models
 from hil.runconfig import load_run_config
 

@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 
 from hil import batch
-from hil.config import load_experiment
 from hil.controllers import make_controller
 from hil.errors import ConfigError, TuningError
+from hil.loaders import load_experiment
 from hil.model import make_model
 from hil.plugins import load_simulator
 from hil.regulation import Timing, printed_unit, property1_findings, spsdc_ga_form, target_rho

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from test_cia402 import rig  # noqa: F401 - the fixture
 from test_cli_run import hil, write_config
 
-from hil.config import load_controller
+from hil.loaders import load_controller
 from hil.protocols.default import Codec, WireConfig
 
 INT32_MAX = 2**31 - 1

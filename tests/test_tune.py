@@ -12,9 +12,9 @@ import pytest
 pytest.importorskip("pinocchio", reason="the shipped n-DOF robots need pin (pip install pin)")
 
 from hil.cli import main
-from hil.config import load_controller
 from hil.controllers import make_controller
 from hil.experiment import closed_loop
+from hil.loaders import load_controller
 from hil.model import make_model
 from hil.plugins import load_simulator
 from hil.runconfig import load_run_config
@@ -156,7 +156,7 @@ def test_tune_says_which_limit_stops_it(monkeypatch):
     tune tries Gamma scaled to M_a, then that parameter's M_a raised, then refuses in one
     line naming what held (each trial here: the elbow's estimate held, 1.3 deg off)."""
     import hil.tune as tune
-    from hil.config import load_robot
+    from hil.loaders import load_robot
     from hil.regulation import Timing
 
     seen = []

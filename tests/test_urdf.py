@@ -12,7 +12,7 @@ import pytest
 pin = pytest.importorskip("pinocchio", reason="robots from a URDF need pin (pip install pin)")
 
 from firmware_sim.plant import Arm2DofPlant  # noqa: E402
-from hil.config import load_robot  # noqa: E402
+from hil.loaders import load_robot  # noqa: E402
 from hil.model import make_model  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"

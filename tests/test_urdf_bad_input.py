@@ -152,8 +152,8 @@ def test_tune_refuses_torque_bounds_that_cannot_cover_the_gravity_bound(tmp_path
 def test_a_theta_bound_beside_the_links_uncertainty_is_refused_unless_it_is_the_computed_one():
     """A completed table (a log's recorded config) states the bound the uncertainty gives:
     loading it again is the same robot; any other stated bound is refused."""
-    from hil.config import load_robot, load_robot_table
     from hil.errors import ConfigError
+    from hil.loaders import load_robot, load_robot_table
     from hil.runconfig import _jsonable
 
     path = CONFIG / "robots" / "ur5e.toml"

@@ -13,7 +13,7 @@ pytest.importorskip("pinocchio", reason="robots from a URDF need pin (pip instal
 
 from firmware_sim.plant import Arm2DofPlant
 from hil.cli import main
-from hil.config import load_robot
+from hil.loaders import load_robot
 from hil.plugins import load_simulator
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"

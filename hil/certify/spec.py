@@ -18,8 +18,9 @@ from typing import Literal
 
 import numpy as np
 
-from ..config import Experiment, Mat, RigLimits, Vec, load_experiment, read_toml, require
+from ..config import Experiment, Mat, RigLimits, Vec, read_toml, require
 from ..errors import ConfigError
+from ..loaders import load_experiment
 from ..sample_faults import SampleFaults
 
 Range = tuple[float, ...]

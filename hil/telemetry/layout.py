@@ -101,7 +101,7 @@ def build(joints: Sequence[str], torque_bounds: Sequence[float], p: int) -> str:
 
 
 def main(argv: Sequence[str]) -> int:
-    from ..config import load_robot
+    from ..loaders import load_robot
 
     robot_path, out = (Path(a) for a in argv)
     robot = load_robot(robot_path)

@@ -17,13 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from ..cliargs import finite, plot_path, port_number, positive, rig_name, seconds
-from ..config import (
-    MAX_DURATION_S,
-    check_dimensions,
-    load_controller_table,
-    load_robot_table,
-)
+from ..config import MAX_DURATION_S, check_dimensions
 from ..errors import ConfigError, LogError
+from ..loaders import load_controller_table, load_robot_table
 from ..settling import settling_lines
 from ..trajectory import Trajectory, format_table, summarize, trajectory_settling
 from .config import KEY_SEGMENT, TelemetryConfig

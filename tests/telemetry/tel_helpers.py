@@ -11,9 +11,9 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from hil.config import load_controller, load_robot
 from hil.controllers import make_controller
 from hil.controllers.base import adaptive_state
+from hil.loaders import load_controller, load_robot
 from hil.model import make_model
 from hil.record import LoopState, RecordLayout, RecordRing
 from hil.telemetry.config import LogConfig, TelemetryConfig

@@ -10,7 +10,7 @@ from pathlib import Path
 import jsonschema
 from mcap.reader import make_reader
 
-from hil.config import load_robot
+from hil.loaders import load_robot
 from hil.telemetry.foxglove import SCHEMA_DIR
 
 ROOT = Path(__file__).resolve().parents[2]

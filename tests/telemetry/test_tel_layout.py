@@ -7,7 +7,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from hil.config import load_robot
+from hil.loaders import load_robot
 from hil.telemetry.foxglove import FOXGLOVE_TOPICS
 from hil.telemetry.layout import build
 from hil.telemetry.messages import FIELDS

@@ -222,7 +222,7 @@ def test_csv_columns_are_the_runs_own(
         cmd += ["--controller", controller]
         from dataclasses import replace
 
-        from hil.config import load_controller
+        from hil.loaders import load_controller
 
         cfg = replace(cfg, gains=load_controller(root / "config" / f"{controller}.toml"))
     subprocess.run(cmd, check=True, capture_output=True, cwd=tmp_path)
