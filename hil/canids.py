@@ -13,23 +13,38 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+import can
+
 from .errors import ConfigError
 
 STD_MASK = 0x7FF
 EXT_MASK = 0x1FFFFFFF
+#: What a frame is for, whatever the protocol: the cycle's clock, a drive's position
+#: (state), a set-point (torque), a poll for the position (request), a state-machine
+#: command, the drive's life sign, its emergency, and set-up (SDO, limits).
+ROLES = ("sync", "state", "torque", "request", "command", "heartbeat", "emcy", "config")
 
 
 @dataclass(frozen=True)
 class CanId:
     """Ids ``x`` with ``x & mask == value & mask`` (``mask`` None: every bit of the id's
     width), 29-bit where ``extended``. ``service`` names a broadcast with one meaning for
-    every group that uses it (CiA 301's NMT and SYNC): equal services do not clash."""
+    every group that uses it (CiA 301's NMT and SYNC): equal services do not clash.
+    ``role`` (one of :data:`ROLES`, or "" for ids the protocol reserves but this host does
+    not use) is what fault injection's ``frames`` name; ``remote``: the role of a remote
+    frame (RTR) on the id, as ODrive's poll of the position it then answers there."""
 
     value: int
     what: str
     extended: bool = False
     mask: int | None = None
     service: str = ""
+    role: str = ""
+    remote: bool = False
+
+    def __post_init__(self) -> None:
+        if self.role and self.role not in ROLES:
+            raise ConfigError(f"CAN id {self.what!r}: role {self.role!r} is not one of {ROLES}")
 
     @property
     def bits(self) -> int:
@@ -81,3 +96,34 @@ def check_ids(where: str, groups: Iterable[tuple[str, str, Sequence[CanId]]]) ->
                         f"({a.owner(name)}); move one group's ids or put it on a bus of its own"
                     )
         seen.extend((bus, name, a) for a in ids)
+
+
+class RoleMap:
+    """Each frame's role from the declared ids: the most specific one that matches it (a
+    remote frame only those declared ``remote``) and has a role; None: none declared."""
+
+    def __init__(self, ids: Iterable[CanId]) -> None:
+        with_role = [c for c in ids if c.role]
+        self.roles = frozenset(c.role for c in with_role)
+        full = {False: STD_MASK, True: EXT_MASK}
+        self._exact = {
+            (c.value & full[c.extended], c.extended, c.remote): c.role
+            for c in with_role
+            if c.bits == full[c.extended]
+        }
+        self._masked = sorted(
+            (c for c in with_role if c.bits != full[c.extended]),
+            key=lambda c: -bin(c.bits).count("1"),
+        )
+
+    def role(self, msg: can.Message) -> str | None:
+        if msg.is_error_frame:
+            return None
+        arb, ext, rtr = msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame
+        got = self._exact.get((arb, ext, rtr))
+        if got is not None:
+            return got
+        for c in self._masked:
+            if c.extended == ext and c.remote == rtr and (arb ^ c.value) & c.bits == 0:
+                return c.role
+        return None

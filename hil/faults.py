@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import can
 
 from .bus import open_bus
+from .canids import RoleMap
 from .config import MAX_DURATION_S, load_section, require, tomllib
 from .errors import ConfigError, ProtocolError
 from .protocols.default import Codec, FrameKind
@@ -53,7 +54,7 @@ if TYPE_CHECKING:
 
 #: Frame kinds a ``frames`` list may name; ``foreign`` is an id outside the protocol.
 FRAME_KINDS = ("sync", "state", "torque", "heartbeat", "emcy", "command", "limit", "limit_ack",
-               "foreign", "all")  # fmt: skip
+               "request", "config", "foreign", "all")  # fmt: skip
 #: CAN_ERR_BUSOFF in the class (id) of a SocketCAN error frame (linux/can/error.h).
 CAN_ERR_BUSOFF = 0x40
 _INT32_MAX = (1 << 31) - 1
@@ -69,9 +70,11 @@ class FaultConfig:
     Frame faults act on the frames the wrapped ``side`` sends ("host": SYNC, TORQUE,
     COMMAND, LIMIT; "sim": STATE, HEARTBEAT, EMCY, LIMIT_ACK) whose kind is in ``frames``,
     with the rates per such frame inside cycles ``[from_cycle, until_cycle]`` (-1: to the
-    end). Every ``*_at_cycle`` trigger is -1 (off) or a cycle >= 1. On a drive profile
-    other than the default protocol's the frames have no kinds here: ``frames = ["all"]``,
-    each frame of that side, in the loop's cycle; the rest is the default protocol's.
+    end). Every ``*_at_cycle`` trigger is -1 (off) or a cycle >= 1. On another drive
+    profile ``frames`` names the roles its declared CAN ids carry (:data:`hil.canids.ROLES`:
+    MIT's command is a torque, its reply a state; ODrive's RTR poll a request; CiA 402's
+    SDOs config, …), by the loop's cycle; the second node's attacks and the payload
+    corruptions other than ``length`` are the default protocol's.
     """
 
     seed: int = 0
@@ -327,11 +330,13 @@ class FaultyBus(can.BusABC):
         side: str = "host",
         on_event: InjectEvent | None = None,
         cycle_of: Callable[[], int] | None = None,
+        roles: RoleMap | None = None,
     ) -> None:
         self.inner = bus
         self._cycle_of = None if codec is not None else cycle_of
         self.cfg = cfg
         self.codec = codec
+        self.roles = roles
         self.side = side
         self.on_event = on_event
         self.counters = FaultCounters()
@@ -339,7 +344,7 @@ class FaultyBus(can.BusABC):
         self._rng = random.Random(f"{cfg.seed}/{side}")
         kinds = set(cfg.frames)
         self._all = "all" in kinds
-        self._kinds = {k for k in FrameKind if k.value in kinds}
+        self._kinds = kinds - {"all", "foreign"}
         self._foreign = "foreign" in kinds
         self._sync_id = codec.cfg.sync_id if codec is not None else None
         self._burst_at = cfg.burst_cycle(period_s)
@@ -370,15 +375,18 @@ class FaultyBus(can.BusABC):
         if self.on_event is not None:
             self.on_event(self.cycle, f"inject_{code}", f"{self.side} bus: {text}")
 
-    def _kind(self, msg: can.Message) -> FrameKind | None:
+    def _kind(self, msg: can.Message) -> str | None:
+        """The frame's kind (the default protocol's) or role (another profile's)."""
+        if self.roles is not None:
+            return self.roles.role(msg)
         if self.codec is None or msg.is_error_frame:
             return None
         try:
-            return self.codec.node_of(msg.arbitration_id)[0]
+            return self.codec.node_of(msg.arbitration_id)[0].value
         except ProtocolError:
             return None
 
-    def _affected(self, kind: FrameKind | None) -> bool:
+    def _affected(self, kind: str | None) -> bool:
         if self._all:
             return True
         return self._foreign if kind is None else kind in self._kinds
@@ -495,7 +503,7 @@ class FaultyBus(can.BusABC):
             out.append(held)  # the swapped frame goes right after the one that overtook it
         return out
 
-    def _faulty(self, msg: can.Message, kind: FrameKind | None) -> list[can.Message]:
+    def _faulty(self, msg: can.Message, kind: str | None) -> list[can.Message]:
         cfg, c, rng = self.cfg, self.counters, self._rng
         if self._burst_at != -1 and self.cycle >= self._burst_at and self._burst_left > 0:
             self._burst_left -= 1
@@ -537,12 +545,12 @@ class FaultyBus(can.BusABC):
             return []
         return out
 
-    def _corrupt(self, msg: can.Message, kind: FrameKind | None) -> can.Message | None:
+    def _corrupt(self, msg: can.Message, kind: str | None) -> can.Message | None:
         mode = self.cfg.corrupt
         data = bytearray(msg.data)
         if mode == "length":
             data = data[:-1] if len(data) > 1 else data + b"\x00"
-        elif kind is FrameKind.STATE and self.codec is not None and len(data) == 8:
+        elif kind == FrameKind.STATE.value and self.codec is not None and len(data) == 8:
             counts = int.from_bytes(data[0:4], "little", signed=True)
             if mode == "range":
                 counts = _INT32_MAX
@@ -726,6 +734,7 @@ class FaultInjector:
         self._pending: list[tuple[int, str, str]] = []
         single_hil = len(cfg.groups) == 1 and cfg.groups[0].profile == "hil"
         self._codec = Codec(cfg.protocol) if f.active and single_hil else None
+        self._roles = _roles(cfg) if f.active and not single_hil else None
         #: Frame faults on a profile without SYNC follow the loop's cycle (FaultyIO).
         self._loop_cycle = f.frame_faults and not single_hil
         self._fired: set[str] = set()
@@ -743,7 +752,7 @@ class FaultInjector:
         if len(cfg.groups) != 1:
             raise ConfigError(f"{where}: fault injection needs one drive group (run.profile)")
         if not single_hil:
-            _refuse_beyond_frames(f, where, cfg.groups[0].profile)
+            _refuse_beyond_frames(f, where, cfg.groups[0].profile, self._roles)
         if f.drive_joint > cfg.robot.n:
             raise ConfigError(f"{where}.drive_joint: the rig has {cfg.robot.n} joints")
         host = f.frame_faults and f.side in ("host", "both")
@@ -792,7 +801,9 @@ class FaultInjector:
         if not f.frame_faults or f.side not in (side, "both"):
             return bus
         cycle_of = (lambda: self.slot) if self._loop_cycle else None
-        fb = FaultyBus(bus, f, self._codec, self.period_s, side, self._announce, cycle_of)
+        fb = FaultyBus(
+            bus, f, self._codec, self.period_s, side, self._announce, cycle_of, self._roles
+        )
         self.buses.append(fb)
         return fb
 
@@ -886,17 +897,35 @@ class FaultInjector:
         return [f"{b.side} bus: {b.counters.summary()}" for b in self.buses]
 
 
-def _refuse_beyond_frames(f: FaultConfig, where: str, profile: str) -> None:
-    """On a profile other than the default protocol's, the frame faults act on every frame
-    (no kinds to tell apart), by the loop's cycle; the rest need the default protocol."""
+def _roles(cfg: RunConfig) -> RoleMap | None:
+    """The roles of the drive group's declared CAN ids; None where it declares none."""
+    contexts = cfg.contexts()
+    if len(contexts) != 1 or contexts[0][0].can_ids is None:
+        return None
+    prof, ctx = contexts[0]
+    assert prof.can_ids is not None
+    roles = RoleMap(prof.can_ids(ctx))
+    return roles if roles.roles else None
+
+
+def _refuse_beyond_frames(f: FaultConfig, where: str, profile: str, roles: RoleMap | None) -> None:
+    """On a profile other than the default protocol's, the frame faults act on the roles
+    its declared ids carry (every frame where it declares none: ``frames = ["all"]``), by
+    the loop's cycle; the rest need the default protocol."""
     need = "needs the default protocol's frames (run.profile = 'hil')"
     if f.rogue_faults:
         raise ConfigError(f"{where}: the second node on the bus (impersonate, foreign_*, rtr, "
                           f"conflict) {need}")  # fmt: skip
-    if f.frame_faults and tuple(f.frames) != ("all",):
+    named = set(f.frames) - {"all", "foreign"}
+    if f.frame_faults and roles is None and tuple(f.frames) != ("all",):
         raise ConfigError(
-            f"{where}.frames: the {profile} profile's frames have no kinds here: "
-            "frames = ['all'] (the frame faults then act on every frame of that side)"
+            f"{where}.frames: the {profile} profile declares no frame roles (DriveProfile."
+            "can_ids): frames = ['all'] (the frame faults then act on every frame of that side)"
+        )
+    if f.frame_faults and roles is not None and named and not named & roles.roles:
+        raise ConfigError(
+            f"{where}.frames: the {profile} profile has no {', '.join(sorted(named))} frames "
+            f"(its frames: {', '.join(sorted(roles.roles))}, or 'all')"
         )
     if f.corrupt_rate and f.corrupt != "length":
         raise ConfigError(f"{where}.corrupt = {f.corrupt!r} acts on STATE frames: it {need}")

@@ -19,7 +19,7 @@ import can
 import pytest
 from can_helpers import ROOT, rig_config
 
-from hil.canids import CanId
+from hil.canids import CanId, RoleMap
 from hil.errors import ConfigError
 from hil.rig import run
 from hil.runconfig import RunConfig, load_run_config
@@ -151,7 +151,8 @@ def _covered(ids: list[CanId], m: can.Message) -> bool:
 @pytest.mark.parametrize("name", sorted(PROFILES))
 def test_every_frame_on_the_wire_is_one_its_profile_declares(name: str) -> None:
     """A lockstep run from start-up to shutdown, the twins in the same process on a
-    virtual bus, every frame either side sent tapped."""
+    virtual bus, every frame either side sent tapped: each is among the declared ids,
+    and has a role there (fault injection's ``frames``)."""
     cfg = rig_config(PROFILES[name], run={"duration_s": 0.2, "inline_sim": False})
     ids = _declared(cfg)
     tap = can.Bus(interface="virtual", channel=cfg.bus.channel, fd=True)
@@ -166,3 +167,6 @@ def test_every_frame_on_the_wire_is_one_its_profile_declares(name: str) -> None:
     assert len(frames) > 50
     stray = {(m.arbitration_id, m.is_extended_id) for m in frames if not _covered(ids, m)}
     assert not stray, [f"{a:#x}{' (29-bit)' if e else ''}" for a, e in sorted(stray)]
+    roles = RoleMap(ids)
+    unnamed = {(m.arbitration_id, m.is_remote_frame) for m in frames if roles.role(m) is None}
+    assert not unnamed, [f"{a:#x}{' RTR' if r else ''}" for a, r in sorted(unnamed)]

@@ -230,7 +230,8 @@ def test_faults_are_refused_against_real_drives_and_where_they_cannot_work():
     ("config", "faults", "expected"),
     [
         ("config/sim_mit.toml", {"impersonate_at_cycle": 10}, "needs the default protocol's"),
-        ("config/sim_odrive.toml", {"drop_rate": 0.1}, "frames = ['all']"),
+        ("config/sim_odrive.toml", {"drop_rate": 0.1, "frames": ["config"]},
+         "the odrive profile has no config frames"),
         ("config/sim_moteus.toml", {"frames": ["all"], "corrupt_rate": 0.1, "corrupt": "jump"},
          "acts on STATE frames"),
         ("config/sim_mixed.toml", {"node_dies_at_cycle": 10}, "one drive group"),
@@ -240,9 +241,10 @@ def test_faults_are_refused_against_real_drives_and_where_they_cannot_work():
     ],
 )  # fmt: skip
 def test_a_profile_without_the_default_protocol_takes_only_frame_faults(config, faults, expected):
-    """MIT, ODrive, moteus, Robstride, CiA 402 frames have no kinds the fault injection
-    knows: frame faults act on all of them (by the loop's cycle); what needs the default
-    protocol's frames is refused before anything starts, and so is a copy of the host's
+    """MIT, ODrive, moteus, Robstride, CiA 402 frames are told apart by the roles of their
+    declared ids (tests/test_fault_roles.py), by the loop's cycle; a role the profile has
+    not, and what needs the default protocol's frames, are refused before anything
+    starts, and so is a copy of the host's
     frames in lockstep, where those twins count time in them (each copy advanced the
     arm a period: the default protocol's SYNC carries its cycle, a copy advances nothing)."""
     cfg = rig_config(config, faults=faults)

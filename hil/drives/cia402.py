@@ -866,12 +866,14 @@ def torque_limit(ctx: DriveContext) -> tuple[float | None, ...]:
     )
 
 
-#: CiA 301's predefined connection set (v4.2): each node's ids, base + node id.
+#: CiA 301's predefined connection set (v4.2): each node's ids (base + node id), and the
+#: role of those this host uses (TPDO1 the position, RPDO1 the torque).
 PREDEFINED = (
-    (0x080, "EMCY"), (0x180, "TPDO1"), (0x200, "RPDO1"), (0x280, "TPDO2"), (0x300, "RPDO2"),
-    (0x380, "TPDO3"), (0x400, "RPDO3"), (0x480, "TPDO4"), (0x500, "RPDO4"),
-    (0x580, "SDO server to client"), (0x600, "SDO client to server"),
-    (0x700, "NMT error control (heartbeat)"),
+    (0x080, "EMCY", "emcy"), (0x180, "TPDO1", "state"), (0x200, "RPDO1", "torque"),
+    (0x280, "TPDO2", ""), (0x300, "RPDO2", ""), (0x380, "TPDO3", ""), (0x400, "RPDO3", ""),
+    (0x480, "TPDO4", ""), (0x500, "RPDO4", ""),
+    (0x580, "SDO server to client", "config"), (0x600, "SDO client to server", "config"),
+    (0x700, "NMT error control (heartbeat)", "heartbeat"),
 )  # fmt: skip
 
 
@@ -880,11 +882,14 @@ def can_ids(ctx: DriveContext) -> list[CanId]:
     connection set: a CANopen device may use any of its ids, whether this host maps them
     or not."""
     out = [
-        CanId(0x000, "CANopen NMT", service="CiA 301 NMT"),
-        CanId(SYNC_ID, "CANopen SYNC", service="CiA 301 SYNC"),
+        CanId(0x000, "CANopen NMT", service="CiA 301 NMT", role="command"),
+        CanId(SYNC_ID, "CANopen SYNC", service="CiA 301 SYNC", role="sync"),
     ]
     for n in ctx.section.node_ids:
-        out += [CanId(base + n, f"CiA 402 node {n}'s {what}") for base, what in PREDEFINED]
+        out += [
+            CanId(base + n, f"CiA 402 node {n}'s {what}", role=role)
+            for base, what, role in PREDEFINED
+        ]
     return out
 
 

@@ -387,9 +387,13 @@ def timing(ctx: DriveContext) -> LoopTiming:
 def can_ids(ctx: DriveContext) -> list[CanId]:
     """Every frame of the layout, per node where it is per node (:func:`frame_ids`)."""
     return [
-        CanId(arb, f"the default protocol's {LAYOUTS[kind].frame_name(node)}")
+        CanId(arb, f"the default protocol's {LAYOUTS[kind].frame_name(node)}", role=_ROLE[kind])
         for (kind, node), arb in frame_ids(ctx.section).items()
     ]
+
+
+#: Each frame kind's role (:data:`hil.canids.ROLES`): DRIVE_LIMIT and its answer set up.
+_ROLE = {k: k.value for k in FrameKind} | {FrameKind.LIMIT: "config", FrameKind.LIMIT_ACK: "config"}
 
 
 def torque_limit(ctx: DriveContext) -> tuple[float, ...]:

@@ -242,8 +242,12 @@ def can_ids(ctx: DriveContext) -> list[CanId]:
     for n in ctx.section.node_ids:
         out.append(CanId(n, f"every moteus frame to servo {n}", mask=0x07F))
         out.append(CanId(n, f"every moteus frame to servo {n}", extended=True, mask=0x1FFF007F))
+        ours = arbitration_id(host, n, True)
+        out.append(CanId(ours, f"the moteus command to servo {n}", extended=True, role="torque"))
         reply = arbitration_id(n, host, False)
-        out.append(CanId(reply, f"moteus servo {n}'s replies", extended=reply > 0x7FF))
+        out.append(
+            CanId(reply, f"moteus servo {n}'s replies", extended=reply > 0x7FF, role="state")
+        )
     return out
 
 

@@ -245,11 +245,23 @@ def measures(ctx: DriveContext) -> tuple[str, ...]:
 
 def can_ids(ctx: DriveContext) -> list[CanId]:
     """Each axis' block of 32 ids, ``node << 5 | cmd``: CANSimple gives every command
-    number of a node its meaning, in both directions, whether this host uses it or not."""
-    return [
-        CanId(frame_id(n, 0), f"ODrive axis {n}'s CANSimple commands", mask=0x7E0)
-        for n in ctx.section.node_ids
-    ]
+    number of a node its meaning, in both directions, whether this host uses it or not;
+    the commands this host and the axis use, each with its role (the RTR poll of
+    Get_Encoder_Estimates is a request, its answer the state)."""
+    out = []
+    for n in ctx.section.node_ids:
+        out.append(CanId(frame_id(n, 0), f"ODrive axis {n}'s CANSimple commands", mask=0x7E0))
+        out += [CanId(frame_id(n, c), f"ODrive axis {n}'s {c.name}", role=r) for c, r in _ROLE]
+        poll = frame_id(n, Cmd.GET_ENCODER_ESTIMATES)
+        out.append(CanId(poll, f"the poll of axis {n}'s estimates", role="request", remote=True))
+    return out
+
+
+_ROLE = (
+    (Cmd.HEARTBEAT, "heartbeat"), (Cmd.GET_ENCODER_ESTIMATES, "state"),
+    (Cmd.SET_INPUT_TORQUE, "torque"), (Cmd.SET_AXIS_STATE, "command"),
+    (Cmd.SET_CONTROLLER_MODE, "command"), (Cmd.CLEAR_ERRORS, "command"),
+)  # fmt: skip
 
 
 PROFILE = DriveProfile(

@@ -236,7 +236,18 @@ def can_ids(ctx: DriveContext) -> list[CanId]:
             CanId(n << 8 | host, f"Robstride motor {n}'s frames to the host", extended=True,
                   mask=0xFFFF)
         )  # fmt: skip
+        for kind, role in _TO_MOTOR:
+            out.append(CanId(kind << 24 | n, f"Robstride type {kind} to motor {n}",
+                             extended=True, mask=0x1F0000FF, role=role))  # fmt: skip
+        for kind, role in _TO_HOST:
+            out.append(CanId(kind << 24 | n << 8 | host, f"Robstride motor {n}'s type {kind}",
+                             extended=True, mask=0x1F00FFFF, role=role))  # fmt: skip
     return out
+
+
+#: The communication types this host sends and the motors answer with, and their roles.
+_TO_MOTOR = ((CONTROL, "torque"), (ENABLE, "command"), (STOP, "command"), (SET_ZERO, "command"))
+_TO_HOST = ((FEEDBACK, "state"), (FAULT_FEEDBACK, "emcy"))
 
 
 PROFILE = DriveProfile(

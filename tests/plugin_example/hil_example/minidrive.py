@@ -488,9 +488,19 @@ def make_node(ctx: DriveContext, bus: can.BusABC, plant: Any, lockstep: bool) ->
 
 
 def can_ids(ctx: DriveContext) -> list[CanId]:
-    """The block of every kind and node under ``base_id`` (its low 10 bits free)."""
+    """The block of every kind and node under ``base_id`` (its low 10 bits free), and each
+    kind's frames with their role (what fault injection's ``frames`` name)."""
     base = ctx.section.base_id
-    return [CanId(base, "minidrive frames", extended=True, mask=~(_ID_SPAN - 1))]
+    out = [CanId(base, "minidrive frames", extended=True, mask=~(_ID_SPAN - 1))]
+    for kind, role in _ROLES.items():
+        out.append(
+            CanId(base | kind << 7, f"minidrive {kind.name}", extended=True, mask=~0x7F, role=role)
+        )
+    return out
+
+
+_ROLES = {Kind.SYNC: "sync", Kind.COMMAND: "command", Kind.SETPOINT: "torque",
+          Kind.FEEDBACK: "state", Kind.STATUS: "heartbeat"}  # fmt: skip
 
 
 PROFILE = DriveProfile(
