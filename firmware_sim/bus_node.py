@@ -4,7 +4,7 @@ A node either serves the bus from its own thread (:meth:`BusNode.run`: real time
 or lockstep across threads or processes) or is attached inline to a
 ``hil_inproc`` bus (:meth:`BusNode.attach_inline`: lockstep in one thread). Both
 call the protocol's :meth:`handle` for each frame and :meth:`timers` after it,
-told whether the frame was the host's (:meth:`_from_host`): only those show that a
+told whether the frame was the host's (:meth:`from_host`): only those show that a
 lockstep host is alive, not the frames of other devices on the bus.
 """
 
@@ -14,6 +14,7 @@ import enum
 import math
 import threading
 import time
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -57,6 +58,14 @@ class NodeTiming:
         )
 
 
+#: The hooks and services API 0.x named with an underscore: a twin that still defines
+#: or calls one gets a DeprecationWarning (they go in API 2.0).
+_RENAMED = {
+    "_integrate_to": "integrate_to", "_advance_realtime": "advance_realtime",
+    "_watchdogs": "watchdogs", "_expire": "expire", "_from_host": "from_host",
+}  # fmt: skip
+
+
 class BusNode(ABC):
     """Bus service and time base shared by the simulated drive nodes.
 
@@ -92,6 +101,36 @@ class BusNode(ABC):
         make: Callable[..., _N] = cls  # each twin's own signature, not the base's
         return make(bus, *args, plant=plant, timing=NodeTiming.from_sim(ctx, lockstep), **kw)
 
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        for old, new in _RENAMED.items():
+            fn = cls.__dict__.get(old)
+            if fn is not None and new not in cls.__dict__:
+                warnings.warn(
+                    f"{cls.__qualname__}.{old} is deprecated since hil API 1.0: name it {new}",
+                    DeprecationWarning,
+                    stacklevel=2,
+                )
+                setattr(cls, new, fn)
+
+    def __getattr__(self, name: str) -> Any:
+        new = _RENAMED.get(name)
+        if new is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        warnings.warn(
+            f"BusNode.{name} is deprecated since hil API 1.0: call {new}",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(self, new)
+
+    def step_lockstep(self, dt: float | None = None) -> None:
+        """Lockstep: the plant and the drives' time ``dt`` on (one period by default), as
+        the frame that starts a period does on the protocol's own clock."""
+        dt = self.period_s if dt is None else dt
+        self.plant.advance(dt)
+        self._sim_time += dt
+
     def share_time(self, owner: BusNode) -> None:
         """Run on ``owner``'s wall-clock base: nodes sharing a plant share its time."""
         self._wall_t0 = owner._wall_t0
@@ -103,7 +142,7 @@ class BusNode(ABC):
             return self._sim_time
         return time.monotonic() - self._wall_t0
 
-    def _integrate_to(self, t: float) -> None:
+    def integrate_to(self, t: float) -> None:
         """Advance the plant to node time ``t`` with the held torque.
 
         The step is at most ``period / substeps``, as in lockstep; the short spans between
@@ -135,27 +174,27 @@ class BusNode(ABC):
             return True
         return False
 
-    def _watchdogs(self) -> Iterable[tuple[float, Any]]:
+    def watchdogs(self) -> Iterable[tuple[float, Any]]:
         """``(deadline, drive)`` of each drive whose watchdog runs (node time; NaN: none)."""
         return ()
 
-    def _expire(self, drive: Any, deadline: float) -> None:
+    def expire(self, drive: Any, deadline: float) -> None:
         """``drive``'s watchdog expired at ``deadline``: what its firmware then does."""
         raise NotImplementedError(f"{type(self).__name__} reports watchdogs: it must expire them")
 
-    def _advance_realtime(self) -> None:
+    def advance_realtime(self) -> None:
         """Integrate up to now; a watchdog that expired meanwhile cuts its torque at its
         deadline, as a drive checking on its own clock would have, not when we look."""
         now = self.now()
         while True:
-            live = [(t, d) for t, d in self._watchdogs() if t == t]
+            live = [(t, d) for t, d in self.watchdogs() if t == t]
             deadline = min((t for t, _ in live), default=now)
-            self._integrate_to(min(now, deadline))
+            self.integrate_to(min(now, deadline))
             if deadline >= now:
                 return
             for t, d in live:
                 if t <= deadline:
-                    self._expire(d, deadline)
+                    self.expire(d, deadline)
 
     @abstractmethod
     def boot(self) -> None:
@@ -165,7 +204,7 @@ class BusNode(ABC):
     def handle(self, msg: can.Message) -> None:
         """One received frame."""
 
-    def _from_host(self, msg: can.Message) -> bool:
+    def from_host(self, msg: can.Message) -> bool:
         """Whether ``msg`` is one the host sends to these drives: another twin's heartbeats
         or replies on a shared bus go on when the host is gone. Without this a twin takes
         every frame for the host's."""
@@ -174,7 +213,7 @@ class BusNode(ABC):
     @abstractmethod
     def timers(self, wall: float, received: bool) -> None:
         """Watchdogs and heartbeats, after each frame or receive timeout; ``received``: the
-        frame was the host's (:meth:`_from_host`)."""
+        frame was the host's (:meth:`from_host`)."""
 
     @abstractmethod
     def poll_s(self) -> float:
@@ -200,7 +239,7 @@ class BusNode(ABC):
                 continue
             if msg is not None:
                 self.handle(msg)
-            self.timers(time.monotonic(), msg is not None and self._from_host(msg))
+            self.timers(time.monotonic(), msg is not None and self.from_host(msg))
 
     def attach_inline(self) -> None:
         """Serve frames in the sender's thread (lockstep on ``hil_inproc``): no thread at all."""
@@ -209,7 +248,7 @@ class BusNode(ABC):
 
         def on_frame(msg: can.Message) -> None:
             self.handle(msg)
-            self.timers(time.monotonic(), self._from_host(msg))
+            self.timers(time.monotonic(), self.from_host(msg))
 
         bus.handler = on_frame
 

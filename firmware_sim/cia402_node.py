@@ -386,8 +386,8 @@ class Cia402SimNode(BusNode):
             self._compile(d)
 
     # ---------------------------------------------------------------- time
-    def _advance_realtime(self) -> None:
-        self._integrate_to(self.now())
+    def advance_realtime(self) -> None:
+        self.integrate_to(self.now())
 
     # ---------------------------------------------------------------- frames out
     def _send(self, arb: int, data: bytes) -> None:
@@ -829,7 +829,7 @@ class Cia402SimNode(BusNode):
                 self._sim_time = self._steps * self.period_s
             self._synced = True
         else:
-            self._advance_realtime()
+            self.advance_realtime()
         now = self.now()
         self._cycle += 1
         cycle = self._cycle
@@ -928,7 +928,7 @@ class Cia402SimNode(BusNode):
             pdo.pending = bytes(data)  # actuated at the next SYNC, the last one wins
             return
         if self.mode is TimeMode.REALTIME:
-            self._advance_realtime()
+            self.advance_realtime()
         self._process(d, pdo, bytes(data), now)
         if self._actuate(d):
             self._apply()
@@ -1014,7 +1014,7 @@ class Cia402SimNode(BusNode):
         d.max_permille = 1000
         d.abort_option, d.quick_stop_option = 1, 2
 
-    def _from_host(self, msg: can.Message) -> bool:
+    def from_host(self, msg: can.Message) -> bool:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             return False
         arb = msg.arbitration_id

@@ -45,10 +45,10 @@ class CommandedNode(BusNode):
         for m in self.motors:
             m.last_rx = self.now()
 
-    def _watchdogs(self) -> Iterable[tuple[float, Any]]:
+    def watchdogs(self) -> Iterable[tuple[float, Any]]:
         return ((m.last_rx + self.watchdog_s, m) for m in self.motors if self._armed(m))
 
-    def _expire(self, drive: Any, deadline: float) -> None:
+    def expire(self, drive: Any, deadline: float) -> None:
         self._time_out(drive)
         self._apply()
 
@@ -59,7 +59,7 @@ class CommandedNode(BusNode):
                     self._time_out(m)
             self._apply()
         if self.mode is TimeMode.REALTIME and not received:
-            self._advance_realtime()
+            self.advance_realtime()
 
     def poll_s(self) -> float:
         return min(0.05, self.watchdog_s / 4)

@@ -130,7 +130,7 @@ class MitNode(CommandedNode):
             m.motor_mode = False
             self._apply()
 
-    def _from_host(self, msg: can.Message) -> bool:
+    def from_host(self, msg: can.Message) -> bool:
         own = msg.arbitration_id in self._joint_of
         return own and not (msg.is_extended_id or msg.is_error_frame)
 
@@ -146,10 +146,9 @@ class MitNode(CommandedNode):
         data = bytes(msg.data)
         special = SPECIAL.get(data)
         if self.mode is TimeMode.REALTIME:
-            self._advance_realtime()
+            self.advance_realtime()
         elif special is None and node == self._first:
-            self.plant.advance(self.period_s)
-            self._sim_time += self.period_s
+            self.step_lockstep()
         i = self._joint_of[node]
         m = self.motors[i]
         m.last_rx = self.now()

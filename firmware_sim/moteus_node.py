@@ -171,10 +171,10 @@ class MoteusNode(BusNode):
         t = s.cmd.timeout
         return s.last_cmd + (self.watchdog_s if t == 0 else t)  # NaN: never
 
-    def _watchdogs(self) -> Iterable[tuple[float, Servo]]:
+    def watchdogs(self) -> Iterable[tuple[float, Servo]]:
         return ((self._deadline(s), s) for s in self.servos if s.mode == Mode.POSITION)
 
-    def _expire(self, drive: Servo, deadline: float) -> None:
+    def expire(self, drive: Servo, deadline: float) -> None:
         self._time_out(drive)
         self._apply()
 
@@ -197,7 +197,7 @@ class MoteusNode(BusNode):
         for s in self.servos:
             s.last_cmd = self.now()
 
-    def _from_host(self, msg: can.Message) -> bool:
+    def from_host(self, msg: can.Message) -> bool:
         src, dst, _ = split_id(msg.arbitration_id)
         return (
             src == self.cfg.source_id and dst in self._joint_of and not msg.arbitration_id >> 16
@@ -221,14 +221,13 @@ class MoteusNode(BusNode):
             self.counters.malformed += 1
         new_mode = next((v for k, r, _, v in subframes if k == "write" and r == Reg.MODE), None)
         if self.mode is TimeMode.REALTIME:
-            self._advance_realtime()
+            self.advance_realtime()
         elif dst == self._first and (
             (new_mode == Mode.POSITION and s.mode == Mode.POSITION)
             or (new_mode is None and s.mode != Mode.POSITION and complete
                 and any(k == "read" for k, *_ in subframes))
         ):  # fmt: skip
-            self.plant.advance(self.period_s)
-            self._sim_time += self.period_s
+            self.step_lockstep()
             self._check_watchdogs()
         response = bytearray()
         command: Command | None = None
@@ -325,7 +324,7 @@ class MoteusNode(BusNode):
                     self._time_out(s)
             self._apply()
         if self.mode is TimeMode.REALTIME and not received:
-            self._advance_realtime()
+            self.advance_realtime()
 
     def poll_s(self) -> float:
         return min(0.05, self.watchdog_s / 4)

@@ -99,8 +99,8 @@ class SimNode(BusNode):
         self._pending: list[float] | None = [0.0] * len(nodes) if actuation_delay else None
 
     # ---------------------------------------------------------------- time
-    def _advance_realtime(self) -> None:
-        """:meth:`BusNode._advance_realtime` without its per-call list: this one runs on
+    def advance_realtime(self) -> None:
+        """:meth:`BusNode.advance_realtime` without its per-call list: this one runs on
         every frame."""
         now = self.now()
         drives = self.drives
@@ -109,7 +109,7 @@ class SimNode(BusNode):
             for d in drives:
                 if d.state is _ENABLED and d.deadline < deadline:
                     deadline = d.deadline
-            self._integrate_to(deadline)
+            self.integrate_to(deadline)
             if deadline >= now:
                 return
             for d in drives:  # faulting one drive changes no other's state or deadline
@@ -190,7 +190,7 @@ class SimNode(BusNode):
                         self.plant.advance(self._late_prev)
             self._last_cycle = cycle
         else:
-            self._advance_realtime()
+            self.advance_realtime()
         if self._pending is not None:  # the set-points of the cycle that just ended
             self.plant.apply(self._pending)
         now = self.now()
@@ -231,7 +231,7 @@ class SimNode(BusNode):
     def _on_torque(self, node: int, data: bytes | bytearray) -> None:
         raw, cycle16 = self.codec.decode_torque_fast(data)
         if self.mode is TimeMode.REALTIME:
-            self._advance_realtime()
+            self.advance_realtime()
         d = self._by_node[node]
         now = self.now()
         result = d.setpoint(self.codec.raw_to_torque(raw), cycle16, now)
@@ -276,7 +276,7 @@ class SimNode(BusNode):
             self._apply_torques()
         self.send_heartbeats()  # always answer a command, so the host sees the outcome
 
-    def _from_host(self, msg: can.Message) -> bool:
+    def from_host(self, msg: can.Message) -> bool:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             return False
         try:
@@ -319,7 +319,7 @@ class SimNode(BusNode):
         if self.mode is TimeMode.REALTIME and (not received or self._watchdog_due()):
             # A watchdog fires at its own deadline. After a SYNC or torque frame the plant
             # is already at now; integrating the few µs since is left to the next frame.
-            self._advance_realtime()
+            self.advance_realtime()
         if self.heartbeat_due(wall):
             self.send_heartbeats()
 

@@ -126,11 +126,11 @@ class OdriveNode(BusNode):
         a.state = AxisState.IDLE
         self.counters.watchdog_trips += 1
 
-    def _watchdogs(self) -> Iterable[tuple[float, Axis]]:
+    def watchdogs(self) -> Iterable[tuple[float, Axis]]:
         return ((a.fed + self.watchdog_s, a) for a in self.axes
                 if a.state == AxisState.CLOSED_LOOP_CONTROL)  # fmt: skip
 
-    def _expire(self, drive: Axis, deadline: float) -> None:
+    def expire(self, drive: Axis, deadline: float) -> None:
         self._trip(drive)
         self._apply()
 
@@ -146,7 +146,7 @@ class OdriveNode(BusNode):
     def boot(self) -> None:
         self._heartbeats()
 
-    def _from_host(self, msg: can.Message) -> bool:
+    def from_host(self, msg: can.Message) -> bool:
         if msg.is_extended_id or msg.is_error_frame:
             return False
         node, cmd = split_id(msg.arbitration_id)
@@ -162,15 +162,14 @@ class OdriveNode(BusNode):
             self.counters.foreign_frames += 1
             return
         if self.mode is TimeMode.REALTIME:
-            self._advance_realtime()
+            self.advance_realtime()
         a = self.axes[i]
         try:
             if msg.is_remote_frame:
                 if cmd == Cmd.GET_ENCODER_ESTIMATES:
                     if self.mode is TimeMode.LOCKSTEP and a.node == self._first:
                         if self._sampled:  # the host's poll: a period (the first: t = 0)
-                            self.plant.advance(self.period_s)
-                            self._sim_time += self.period_s
+                            self.step_lockstep()
                             self._check_watchdogs()
                         self._sampled = True
                     self._estimate(i)
@@ -229,7 +228,7 @@ class OdriveNode(BusNode):
             self._apply()
         if self.mode is TimeMode.REALTIME:
             if not received:
-                self._advance_realtime()
+                self.advance_realtime()
             self._check_watchdogs()
         if self.heartbeat_due(wall):
             self._heartbeats()

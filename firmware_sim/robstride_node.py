@@ -166,7 +166,7 @@ class RobstrideNode(CommandedNode):
             self.inject_fault(joint, FAULT_OVER_TEMPERATURE)
 
     # ------------------------------------------------------------------ frames
-    def _from_host(self, msg: can.Message) -> bool:
+    def from_host(self, msg: can.Message) -> bool:
         if msg.is_error_frame or not msg.is_extended_id:
             return False
         kind, _, target = split_id(msg.arbitration_id)
@@ -190,10 +190,9 @@ class RobstrideNode(CommandedNode):
         self.counters.frames += 1
         data = bytes(msg.data)
         if self.mode is TimeMode.REALTIME:
-            self._advance_realtime()
+            self.advance_realtime()
         elif kind == CONTROL and target == self._first:
-            self.plant.advance(self.period_s)
-            self._sim_time += self.period_s
+            self.step_lockstep()
         m = self.motors[i]
         m.last_rx = self.now()
         m.timed_out = False

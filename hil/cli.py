@@ -383,7 +383,7 @@ def _sim_report(node: Any) -> str:
         for d in node.drives
     ]
     if node.mode.value == "realtime":
-        node._advance_realtime()  # the arm kept moving since the last frame: bring it to now
+        node.advance_realtime()  # the arm kept moving since the last frame: bring it to now
     plant = node.plant
     counters = dataclasses.asdict(node.counters) | {"bad_rx": node.bad_rx}
     return json.dumps(

@@ -28,6 +28,9 @@ from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
 
 from .errors import ConfigError, HilError
 
+#: The plug-in API's version, ``(major, minor)`` (:mod:`hil.extend`, :mod:`firmware_sim.extend`).
+API_VERSION = (1, 0)
+
 if TYPE_CHECKING:
     import can
 

@@ -73,7 +73,7 @@ class Pairing:
         io = getattr(loop.io, "_inner", loop.io)  # behind the fault injection's proxy
         io = io.members[0][0] if hasattr(io, "members") else io  # the transmission's
         requested, current = [-1], [None]
-        frames_sent, dispatch, take = io.frames_sent, io._dispatch, io.take_position
+        frames_sent, dispatch, take = io.frames_sent, io.on_frame, io.take_position
 
         def sent(*request: bool) -> None:  # request=False: torques only (ODrive)
             frames_sent(*request)
@@ -90,7 +90,7 @@ class Pairing:
                 self.taken.append((j, requested[0], m.arbitration_id, bytes(m.data)))
             take(j, q)
 
-        io.frames_sent, io._dispatch, io.take_position = sent, dispatched, took
+        io.frames_sent, io.on_frame, io.take_position = sent, dispatched, took
 
     def stale(self) -> list[str]:
         """Each position taken that is not its drive's first reply after the request."""

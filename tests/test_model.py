@@ -133,7 +133,7 @@ def test_encoder_quantization(robot):
 def test_real_time_spans_integrate_like_whole_periods(robot):
     # A real-time node integrates the spans between frames (SYNC, then each torque a few
     # tens of µs later) with at most period/substeps per RK4 step, as
-    # BusNode._integrate_to does. With torque held, splitting a period must not change the
+    # BusNode.integrate_to does. With torque held, splitting a period must not change the
     # trajectory beyond RK4's own error: compare against 8 fine steps per period. (One step
     # per period, twice the allowed size, already misses these bounds: 9e-10 rad, 3e-9 rad/s.)
     from firmware_sim.bus_node import BusNode
@@ -145,7 +145,7 @@ def test_real_time_spans_integrate_like_whole_periods(robot):
         p.reset((1.0, -0.5), (0.5, 2.0))
         p.apply([20.0, -3.0])
 
-    class Node:  # only the time base _integrate_to reads
+    class Node:  # only the time base integrate_to reads
         plant = split
         period_s = period
 
@@ -154,7 +154,7 @@ def test_real_time_spans_integrate_like_whole_periods(robot):
         fine.advance(period)
         for span in (4e-5, 1.3e-5, period - 5.3e-5):
             t += span
-            BusNode._integrate_to(Node, t)  # type: ignore[arg-type]
+            BusNode.integrate_to(Node, t)  # type: ignore[arg-type]
     assert split.time == pytest.approx(1.0, abs=1e-9)
     assert split.q == pytest.approx(fine.q, abs=3e-10)
     assert split.dq == pytest.approx(fine.dq, abs=1e-9)

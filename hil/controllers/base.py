@@ -57,8 +57,10 @@ class Controller(ABC):
         self.q_d = [float(v) for v in q_d]
         self.u = [0.0] * self.n
         self.q_err = [0.0] * self.n
-        self._G = [[0.0] * self.p for _ in range(self.n)]
-        self._Y = [0.0] * self.p
+        #: Preallocated for each step: the regressor ``G(q)`` and the potential's ``ϒ(q)``
+        #: (``model.regressor_into(q, self.G_q)``), so a step allocates nothing.
+        self.G_q = [[0.0] * self.p for _ in range(self.n)]
+        self.Y_q = [0.0] * self.p
         self.steps = 0
         self._lists: list[list[float]] | None = None
 

@@ -60,7 +60,7 @@ class Sk97(PaperController):
 
     def step(self, q: Sequence[float]) -> list[float]:
         g = self.gains
-        n, p, G, Ts = self.n, self.p, self._G, self.period_s
+        n, p, G, Ts = self.n, self.p, self.G_q, self.period_s
         self._take_up_state()
         self.model.regressor_into(q, G)
         th = self.theta_e

@@ -101,7 +101,7 @@ class SpsdcGa(PaperController):
         if self.vectorized:
             return self._step_vectorized(q)
         n, p = self.n, self.p
-        G, Y, sp, u = self._G, self._Y, self._sp, self.u
+        G, Y, sp, u = self.G_q, self.Y_q, self._sp, self.u
         self._take_up_state()
         q_c, phi_c, q_c_next, phi_c_next = self.q_c, self.phi_c, self._q_c_next, self._phi_c_next
         self.model.regressor_into(q, G)
@@ -133,7 +133,7 @@ class SpsdcGa(PaperController):
 
     def _step_vectorized(self, q: Sequence[float]) -> list[float]:
         """:meth:`step` with the two n×p products in numpy (equal to rounding)."""
-        Y, sp, u = self._Y, self._sp, self.u
+        Y, sp, u = self.Y_q, self._sp, self.u
         self._take_up_state()
         q_c, phi_c, q_c_next, phi_c_next = self.q_c, self.phi_c, self._q_c_next, self._phi_c_next
         G = self.model.regressor_array(q)

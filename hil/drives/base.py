@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Sequence
@@ -106,6 +107,39 @@ class JointIO(ABC):
         self.bus_off = False
         self._send_fail_run = 0
         self._n_fresh = 0  # joints with a position answering the current cycle
+
+    def __init_subclass__(cls, **kw: object) -> None:
+        """A profile written against API 0.x named its frame hook ``_dispatch``: still
+        served, with a DeprecationWarning (it goes in API 2.0)."""
+        super().__init_subclass__(**kw)
+        old = cls.__dict__.get("_dispatch")
+        if old is not None and "on_frame" not in cls.__dict__:
+            warnings.warn(
+                f"{cls.__qualname__}._dispatch is deprecated since hil API 1.0: name the "
+                "frame hook on_frame",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            cls.on_frame = old  # type: ignore[method-assign]
+
+    # ---------------------------------------------------------------- freshness
+    @property
+    def n_fresh(self) -> int:
+        """Joints with a position answering the current cycle."""
+        return self._n_fresh
+
+    def mark_fresh(self, j: int) -> None:
+        """Joint ``j``'s position answers the current cycle (:meth:`collect` waits for all)."""
+        if not self.fresh[j]:
+            self.fresh[j] = True
+            self._n_fresh += 1
+
+    def mark_stale(self) -> None:
+        """A new cycle: no position answers it yet (a profile's :meth:`begin_cycle`)."""
+        fresh = self.fresh
+        for j in range(self.n):
+            fresh[j] = False
+        self._n_fresh = 0
 
     # ---------------------------------------------------------------- shared helpers
     def event(self, level: str, code: str, text: str) -> None:
@@ -222,7 +256,7 @@ class JointIO(ABC):
         msg = self.bus.recv(timeout=timeout_s)
         if msg is None:
             return False
-        self._dispatch(msg)
+        self.on_frame(msg)
         return True
 
     @abstractmethod
@@ -240,7 +274,7 @@ class JointIO(ABC):
         """Receive until every joint has a position answering ``cycle``; False at the deadline."""
         perf = time.perf_counter
         end = perf() + timeout_s
-        recv, dispatch, n = self.bus.recv, self._dispatch, self.n
+        recv, dispatch, n = self.bus.recv, self.on_frame, self.n
         while self._n_fresh < n:
             # Past the deadline, frames already queued still count: a late wake-up of the
             # loop must not turn positions that did arrive in time into stale ones.
@@ -252,8 +286,9 @@ class JointIO(ABC):
         return True
 
     @abstractmethod
-    def _dispatch(self, msg: can.Message) -> None:
-        """Decode one received frame into the shared bookkeeping (counts fresh positions)."""
+    def on_frame(self, msg: can.Message) -> None:
+        """Decode one received frame into the shared bookkeeping (a position answering the
+        current cycle: :meth:`mark_fresh`)."""
 
     @abstractmethod
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:

@@ -227,7 +227,7 @@ class Cia402IO(JointIO):
         return self._t_cycle if self.lockstep else time.monotonic()
 
     # ---------------------------------------------------------------- receive
-    def _dispatch(self, msg: can.Message) -> None:
+    def on_frame(self, msg: can.Message) -> None:
         self.counters.rx_frames += 1
         if msg.is_error_frame:
             self.error_frame(msg)
@@ -385,7 +385,7 @@ class Cia402IO(JointIO):
         recv = self.bus.recv
         msg = recv(0.0)
         while msg is not None:  # what is still queued answers an older SYNC
-            self._dispatch(msg)
+            self.on_frame(msg)
             msg = recv(0.0)
         self._own_sync = False
         fresh = self.fresh
@@ -466,7 +466,7 @@ class Cia402IO(JointIO):
 
         def listener(msg: can.Message) -> None:
             try:
-                self._dispatch(msg)
+                self.on_frame(msg)
             except Exception as exc:  # never kill the reader thread
                 self.event("warning", "dispatch_error", f"{type(exc).__name__}: {exc}")
 

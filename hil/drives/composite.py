@@ -122,7 +122,7 @@ class CompositeIO(JointIO):
         self._gather()
         return got
 
-    def _dispatch(self, msg: can.Message) -> None:  # pragma: no cover - members dispatch
+    def on_frame(self, msg: can.Message) -> None:  # pragma: no cover - members dispatch
         raise TypeError("CompositeIO has no bus of its own")
 
     def startup(self, timeout_s: float, enable: bool) -> None:

@@ -97,7 +97,7 @@ class HilProtocolIO(JointIO):
         self._torque_data = [m.data for m in self._torque]
 
     # ---------------------------------------------------------------- receive
-    def _dispatch(self, msg: can.Message) -> None:
+    def on_frame(self, msg: can.Message) -> None:
         self.counters.rx_frames += 1
         node = self._state_node.get(msg.arbitration_id)
         if node is None or msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:

@@ -119,7 +119,7 @@ class MitIO(RequestIO[bytes]):
             self._frame(j, self._held[j], _CMD)
 
     # ---------------------------------------------------------------- receive
-    def _dispatch(self, msg: can.Message) -> None:
+    def on_frame(self, msg: can.Message) -> None:
         self.counters.rx_frames += 1
         if msg.is_error_frame:
             self.error_frame(msg)

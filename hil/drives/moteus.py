@@ -139,7 +139,7 @@ class MoteusIO(RequestIO[bytes]):
         self._all(self._query, supersede=True)
 
     # ---------------------------------------------------------------- receive
-    def _dispatch(self, msg: can.Message) -> None:
+    def on_frame(self, msg: can.Message) -> None:
         self.counters.rx_frames += 1
         if msg.is_error_frame:
             self.error_frame(msg)

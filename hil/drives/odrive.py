@@ -118,7 +118,7 @@ class OdriveIO(PolledIO):
         super().begin_cycle(cycle)
 
     # ---------------------------------------------------------------- receive
-    def _dispatch(self, msg: can.Message) -> None:
+    def on_frame(self, msg: can.Message) -> None:
         self.counters.rx_frames += 1
         if msg.is_error_frame:
             self.error_frame(msg)

@@ -131,7 +131,7 @@ class PolledIO(JointIO):
     def _drain(self) -> None:
         """Read everything queued: the answers of earlier requests, which none of the next
         request's may be taken for (the next collect would otherwise start with them)."""
-        recv, dispatch = self.bus.recv, self._dispatch
+        recv, dispatch = self.bus.recv, self.on_frame
         self._draining = True
         try:
             for _ in range(_DRAIN_MAX):

@@ -126,7 +126,7 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
             self._frame(j, mode_frame(STOP, self.cfg.host_id, node), True)
 
     # ---------------------------------------------------------------- receive
-    def _dispatch(self, msg: can.Message) -> None:
+    def on_frame(self, msg: can.Message) -> None:
         self.counters.rx_frames += 1
         if msg.is_error_frame:
             self.error_frame(msg)

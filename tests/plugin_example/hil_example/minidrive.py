@@ -37,16 +37,18 @@ from typing import Any
 
 import can
 
-from firmware_sim.bus_node import BusNode, NodeTiming, TimeMode
-from firmware_sim.drive import Drive, Event, Setpoint
-from firmware_sim.node import NodeCounters
-from hil.canids import CanId
-from hil.config import require
-from hil.drives.base import JointIO
-from hil.errors import ProtocolError, StartupError
-from hil.plugins import DriveContext, DriveProfile
-from hil.protocols.default import FaultCode
-from hil.protocols.state import DriveState
+from firmware_sim.extend import BusNode, Drive, Event, NodeCounters, NodeTiming, Setpoint, TimeMode
+from hil.extend import (
+    CanId,
+    DriveContext,
+    DriveProfile,
+    DriveState,
+    FaultCode,
+    JointIO,
+    ProtocolError,
+    StartupError,
+    require,
+)
 
 # --------------------------------------------------------------------------- protocol
 
@@ -235,7 +237,7 @@ class MiniDriveIO(JointIO):
             for n in self.nodes
         ]
 
-    def _dispatch(self, msg: can.Message) -> None:
+    def on_frame(self, msg: can.Message) -> None:
         self.counters.rx_frames += 1
         if msg.is_error_frame:
             self.error_frame(msg)
@@ -258,9 +260,7 @@ class MiniDriveIO(JointIO):
                 if cycle16 != self._cycle16:
                     self.counters.stale_frames += 1
                     return
-                if not self.fresh[j]:
-                    self.fresh[j] = True
-                    self._n_fresh += 1
+                self.mark_fresh(j)
                 self.q[j] = q
             else:
                 st = self.codec.decode_status(node, msg.data)
@@ -270,10 +270,7 @@ class MiniDriveIO(JointIO):
             self.event("warning", "bad_frame", str(exc))
 
     def begin_cycle(self, cycle: int) -> None:
-        fresh = self.fresh
-        for i in range(self.n):
-            fresh[i] = False
-        self._n_fresh = 0
+        self.mark_stale()
         self._cycle16 = cycle & 0xFFFF
         self._sync.data = bytearray(self.codec.encode_sync(cycle))
         self.send(self._sync)
@@ -311,7 +308,7 @@ class MiniDriveIO(JointIO):
         ):
             raise StartupError(f"drives not ready: {self._states()}; run 'hil reset' first")
         self.begin_cycle(0)
-        if not self.wait_until(lambda: self._n_fresh == self.n, timeout_s):
+        if not self.wait_until(lambda: self.n_fresh == self.n, timeout_s):
             raise StartupError(f"no position from {self.missing_joints()} within {timeout_s:g} s")
         if enable:
             self.enable(timeout_s)
@@ -380,13 +377,13 @@ class MiniDriveNode(BusNode):
             self.plant.apply_joint(self._joint_of[d.node], d.torque)
             self._status()
 
-    def _advance_realtime(self) -> None:
+    def advance_realtime(self) -> None:
         """Integrate to now, cutting each expired watchdog's torque at its own deadline."""
         now = self.now()
         while True:
             enabled = [d for d in self.drives if d.state is DriveState.ENABLED]
             deadline = min((d.deadline for d in enabled), default=now)
-            self._integrate_to(min(now, deadline))
+            self.integrate_to(min(now, deadline))
             if deadline >= now:
                 return
             for d in enabled:
@@ -408,11 +405,10 @@ class MiniDriveNode(BusNode):
             if self._last_cycle is not None:
                 periods = (cycle16 - self._last_cycle) & 0xFFFF
                 if periods:
-                    self.plant.advance(periods * self.period_s)
-                    self._sim_time += periods * self.period_s
+                    self.step_lockstep(periods * self.period_s)
             self._last_cycle = cycle16
         else:
-            self._advance_realtime()
+            self.advance_realtime()
         now = self.now()
         for d in self.drives:
             if d.watchdog_expired(now):
@@ -427,7 +423,7 @@ class MiniDriveNode(BusNode):
     def _on_setpoint(self, node: int, data: bytearray) -> None:
         torque, cycle16 = self.codec.decode_setpoint(node, data)
         if self.mode is TimeMode.REALTIME:
-            self._advance_realtime()
+            self.advance_realtime()
         d = self.drives[self._joint_of[node]]
         if d.setpoint(torque, cycle16, self.now()) is Setpoint.APPLIED:
             self.plant.apply_joint(self._joint_of[node], d.torque)
@@ -459,14 +455,12 @@ class MiniDriveNode(BusNode):
             self.counters.bad_frames += 1
 
     def timers(self, wall: float, received: bool) -> None:
-        if received:
-            self._wall_last_rx = wall
-        elif self.mode is TimeMode.LOCKSTEP and wall - self._wall_last_rx > self.silence_timeout_s:
+        if self.host_silent(wall, received):
             for d in self.drives:  # the host vanished: lockstep time stands still, wall time not
                 if d.state is DriveState.ENABLED:
                     self._event(d, Event.WATCHDOG, self.now())
         if self.mode is TimeMode.REALTIME and not received:
-            self._advance_realtime()
+            self.advance_realtime()
         if self.now() >= self._status_due or wall >= self._status_wall:
             self._status()
 

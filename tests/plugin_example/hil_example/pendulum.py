@@ -12,9 +12,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from hil.config import RobotConfig, require
-from hil.model import RobotModel
-from hil.plugins import RobotModelPlugin
+from hil.extend import RobotConfig, RobotModel, RobotModelPlugin, require
 
 
 @dataclass(frozen=True)

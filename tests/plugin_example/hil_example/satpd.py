@@ -16,13 +16,21 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
-from hil.config import RobotConfig, Vec, all_positive, same_length
-from hil.controllers.base import Controller, Gains
-from hil.errors import ConfigError, TuningError
-from hil.model import RobotModel, make_model
-from hil.plugins import ControllerPlugin
-from hil.saturation import Sat
-from hil.tuning import TuningReport
+from hil.extend import (
+    ConfigError,
+    Controller,
+    ControllerPlugin,
+    Gains,
+    RobotConfig,
+    RobotModel,
+    Sat,
+    TuningError,
+    TuningReport,
+    Vec,
+    all_positive,
+    make_model,
+    same_length,
+)
 
 
 @dataclass(frozen=True)
@@ -71,7 +79,7 @@ class SatPd(Controller):
 
     def step(self, q: Sequence[float]) -> list[float]:
         g = self.gains
-        n, p, G, Ts, th = self.n, self.p, self._G, self.period_s, self.model.theta
+        n, p, G, Ts, th = self.n, self.p, self.G_q, self.period_s, self.model.theta
         x, v, x_next = self.q_c, self.vartheta, self._x_next
         self.model.regressor_into(q, G)
         first = self.steps == 0
