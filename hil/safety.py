@@ -362,6 +362,7 @@ class Safety:
         self._q_prev: list[float] | None = None
         self._slot_prev = 0
         self._t_prev = 0.0
+        self._asked_prev = math.inf  # the last fresh sample's span start (inf: none known)
         self._fault_cycles = 0
         self.energy: EnergyCheck | None = None  # set by the rig (not in a dry run)
         #: Cycles of the reaction, the trip's first: its torques act for reaction_time_s.
@@ -402,11 +403,15 @@ class Safety:
         out to its replies in; None: at ``t_sync``, as in lockstep), ``dq`` with it where
         they measure velocities (for :class:`EnergyCheck`).
 
-        A jump is judged against the time since the last fresh sample, not one period: the
-        slots since then (skipped ones included), or the time between the two SYNCs the
-        drives sampled on (``t_sync``, on the loop's clock), whichever is longer. A loop
-        stalled after choosing its slot sends that slot's SYNC late, and the arm has moved
-        on meanwhile.
+        A jump is judged against the longest this sample and the last fresh one can be
+        apart, not one period: the slots between them (skipped ones included), the time
+        between their SYNCs (``t_sync``, on the loop's clock: a loop stalled after choosing
+        its slot sends that slot's SYNC late, and the arm has moved on meanwhile), and in
+        real time this one's ``sampled`` end minus the last one's start (one clock): a
+        polled drive samples when its request reaches it, so the last one taken early in
+        its span and this one late are more than a period apart. Judged by the SYNCs
+        alone, a fast arm latched POSITION_JUMP when one cycle's requests were held up
+        8 ms (tests/test_late_samples.py).
         """
         if not all_fresh:
             if self.energy is not None:
@@ -419,7 +424,10 @@ class Safety:
                     f"(limit {self.cfg.stale_limit})",
                 )
             return
-        span = self.max_speed * max((slot - self._slot_prev) * self.period_s, t_sync - self._t_prev)
+        apart = max((slot - self._slot_prev) * self.period_s, t_sync - self._t_prev)
+        if sampled is not None and sampled[1] - self._asked_prev > apart:
+            apart = sampled[1] - self._asked_prev
+        span = self.max_speed * apart
         self.stale_run = 0
         prev, lo, hi, finite = self._q_prev, self.lo, self.hi, math.isfinite
         for i in range(self.n):
@@ -430,8 +438,8 @@ class Safety:
             if prev is not None and abs(v - prev[i]) > span:
                 self.trip(
                     FaultReason.POSITION_JUMP,
-                    f"joint {i + 1} jumped {math.degrees(v - prev[i]):+.2f} deg in one cycle "
-                    f"(limit {math.degrees(span):.2f} deg)",
+                    f"joint {i + 1} jumped {math.degrees(v - prev[i]):+.2f} deg between samples "
+                    f"at most {apart * 1e3:.2f} ms apart (limit {math.degrees(span):.2f} deg)",
                 )
                 return
             if not lo[i] <= v <= hi[i]:
@@ -452,6 +460,7 @@ class Safety:
             prev[:] = q
         self._slot_prev = slot
         self._t_prev = t_sync
+        self._asked_prev = math.inf if sampled is None else sampled[0]
 
     def _limit_trip(self, i: int, v: float) -> None:
         a, b = self.cfg.soft_limits_deg[i]
