@@ -55,10 +55,12 @@ def _logged_run(tmp_path, config, **overrides):
     return rep, read_log(out)
 
 
-def test_joint_state_carries_the_measured_feedback(tmp_path):
-    """A Robstride run records velocity, torque and temperature in /joint_state (the
-    log's schema says so); the joint velocity follows the recorded positions."""
-    rep, log = _logged_run(tmp_path, "config/sim_robstride.toml", run={"duration_s": 0.5})
+@pytest.mark.parametrize("profile", ["robstride", "moteus"])
+def test_joint_state_carries_the_measured_feedback(tmp_path, profile):
+    """A Robstride or moteus run records velocity, torque and temperature in /joint_state
+    (the log's schema says so; moteus' query reads them, registers 0x002, 0x003, 0x00e);
+    the joint velocity follows the recorded positions."""
+    rep, log = _logged_run(tmp_path, f"config/sim_{profile}.toml", run={"duration_s": 0.5})
     assert not rep.stats.fault
     msgs = log.messages("/joint_state")
     assert len(msgs) == 200
@@ -73,6 +75,23 @@ def test_joint_state_carries_the_measured_feedback(tmp_path):
         mean_dq = sum(m["dq"][j] for m in msgs[k0:k1]) / (k1 - k0)
         dq_pos = (msgs[k1]["q"][j] - msgs[k0]["q"][j]) / dt
         assert abs(mean_dq - dq_pos) < 0.05 * abs(dq_pos) + 0.01
+
+
+@pytest.mark.parametrize(
+    ("profile", "fields"),
+    [("mit", ("dq", "tau_meas", "temp_c")), ("odrive", ("dq",)),
+     ("moteus", ("dq", "tau_meas", "temp_c")), ("robstride", ("dq", "tau_meas", "temp_c"))],
+)  # fmt: skip
+def test_every_polled_profile_declares_the_feedback_its_replies_carry(profile, fields):
+    """What each profile's replies carry beside the position (its vendor's reference: MIT
+    velocity, torque and, in CubeMars' 8 bytes, temperature; ODrive's encoder estimates,
+    velocity; moteus' query, velocity, torque and temperature; Robstride's all three): the
+    record's optional fields."""
+    from can_helpers import rig_config
+
+    from hil.rig import feedback_fields
+
+    assert feedback_fields(rig_config(f"config/sim_{profile}.toml")) == fields
 
 
 def test_joint_state_keeps_its_contract_without_feedback(tmp_path):

@@ -227,6 +227,11 @@ def check(ctx: DriveContext) -> None:
             raise ConfigError(f"{cfg.path}: {name}: moteus servos need CAN-FD: set fd = true")
 
 
+def measures(ctx: DriveContext) -> tuple[str, ...]:
+    """Every reply's query: velocity (0x002), torque (0x003), the board's temperature (0x00e)."""
+    return ("dq", "tau_meas", "temp_c")
+
+
 def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     """Every position command carries ``maximum_torque = tau_max``."""
     return ctx.tau_max
@@ -241,6 +246,7 @@ PROFILE = DriveProfile(
     "moteus (mjbots) over CAN-FD: position mode with kp = kd = 0, feed-forward torque",
     frames,
     check,
+    measures=measures,
     timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
 )
