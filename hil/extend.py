@@ -12,7 +12,9 @@ using it warns (:class:`DeprecationWarning`, naming what replaces it), as python
 ``deprecated_args_alias`` does. 1.0 renamed the hooks 0.x spelled with an underscore:
 :meth:`JointIO.on_frame` (was ``_dispatch``); the twin's ``integrate_to``,
 ``advance_realtime``, ``watchdogs``, ``expire`` and ``from_host``; 0.x's names still work
-and warn, until 2.0.
+and warn, until 2.0. 1.0 also opened :class:`RequestIO` (a drive that answers each frame
+of ours) and :class:`PolledIO` (replies paired with requests by time), their hooks named
+without the underscore they had inside the package.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from .drives.base import (
     check_position_range,
     check_torque_range,
 )
+from .drives.polled import REQUEST_RESPONSE, PolledIO, RequestIO
 from .errors import (
     BusError,
     ConfigError,
@@ -52,6 +55,7 @@ from .tuning import TuningReport
 
 __all__ = [
     "API_VERSION",
+    "REQUEST_RESPONSE",
     "ROLES",
     "BusError",
     "CanId",
@@ -68,7 +72,9 @@ __all__ = [
     "IOCounters",
     "JointIO",
     "LoopTiming",
+    "PolledIO",
     "ProtocolError",
+    "RequestIO",
     "RobotConfig",
     "RobotModel",
     "RobotModelPlugin",

@@ -78,28 +78,38 @@ def test_the_example_imports_only_the_plugin_api(module: str) -> None:
     assert not bad, f"{module} imports internal modules: {bad}"
 
 
-def base_privates() -> set[str]:
-    """The private names (``_x``) of every class the two API modules export and of its
-    bases in the project: methods, and attributes their methods assign."""
+def privates_of(cls: type) -> set[str]:
+    """The private names (``_x``) of ``cls`` and its bases in the project: methods, and
+    attributes their methods assign."""
     names: set[str] = set()
-    for mod in (hil.extend, firmware_sim.extend):
-        for name in mod.__all__:
-            obj = getattr(mod, name)
-            if not inspect.isclass(obj):
-                continue
-            for cls in obj.__mro__:
-                if cls.__module__.split(".")[0] not in ("hil", "firmware_sim"):
-                    continue
-                tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-                names |= {n for n in _own_names(tree) if n.startswith("_")}
+    for c in cls.__mro__:
+        if c.__module__.split(".")[0] in ("hil", "firmware_sim"):
+            tree = ast.parse(textwrap.dedent(inspect.getsource(c)))
+            names |= {n for n in _own_names(tree) if n.startswith("_")}
     return {n for n in names if not n.startswith("__")}
 
 
+def _api_class(name: str) -> type | None:
+    for mod in (hil.extend, firmware_sim.extend):
+        obj = getattr(mod, name, None)
+        if inspect.isclass(obj):
+            return obj
+    return None
+
+
 def private_touches(source: str) -> list[str]:
-    """Private members of the API's classes the module reads, overrides or assigns."""
-    tree = ast.parse(source)
-    mine = _own_names(tree) | {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)}
-    return sorted(n for n in mine & base_privates())
+    """Private members of an API base class that a class of the module (deriving from
+    it) reads, overrides or assigns."""
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if not isinstance(node, ast.ClassDef):
+            continue
+        bases = [b.id for b in node.bases if isinstance(b, ast.Name)]
+        theirs = set().union(*(privates_of(c) for b in bases if (c := _api_class(b))))
+        body = ast.Module(body=node.body, type_ignores=[])
+        mine = _own_names(body) | {n.attr for n in ast.walk(body) if isinstance(n, ast.Attribute)}
+        out |= mine & theirs
+    return sorted(out)
 
 
 @pytest.mark.parametrize("module", sorted(p.name for p in EXAMPLE.glob("*.py")))
@@ -115,7 +125,7 @@ def test_the_scan_sees_a_private_member() -> None:
     assert private_uses(src) == ["_sim_time"]
     src = "class IO(JointIO):\n    def _dispatch(self, m):\n        self._n_fresh = 0\n"
     assert private_touches(src) == ["_n_fresh"]
-    assert "_sim_time" in base_privates() and "_n_fresh" in base_privates()
+    assert "_sim_time" in privates_of(BusNode) and "_n_fresh" in privates_of(JointIO)
     assert private_uses("class N:\n    def f(self):\n        self._x = 1\n        self._x\n") == []
 
 

@@ -57,10 +57,10 @@ _KIND = {ENTER_MOTOR_MODE: _ENTER, EXIT_MOTOR_MODE: _EXIT, SET_ZERO: _ZERO}
 class MitIO(RequestIO[bytes]):
     """Host side of one group of MIT motors (see the module docstring for the cycle)."""
 
-    _unit, _reply_name, _enabled_mode, _fault_word = "motor", "MIT reply", "motor mode", "an error"
-    _rest_frame = _reset_frame = EXIT_MOTOR_MODE  # the protocol has no fault reset
-    _enable_frame = ENTER_MOTOR_MODE
-    _hint = (
+    unit, reply_name, enabled_mode, fault_word = "motor", "MIT reply", "motor mode", "an error"
+    rest_frame = reset_frame = EXIT_MOTOR_MODE  # the protocol has no fault reset
+    enable_frame = ENTER_MOTOR_MODE
+    hint = (
         "is each motor powered, on this bus at the bitrate, with this CAN id, answering on "
         "master id {cfg.master_id}?"
     )
@@ -93,13 +93,13 @@ class MitIO(RequestIO[bytes]):
         self.requested(j, kind, supersede=kind == _CMD)  # a mode change is answered in turn
         self.send(m)
 
-    def _all(self, data: bytes) -> None:
+    def to_every_drive(self, data: bytes) -> None:
         kind = _KIND[data]
         self.frames_sent()
         for j in range(self.n):
             self._frame(j, data, kind)
 
-    def _send_torques(self, tau: Sequence[float]) -> None:
+    def send_torque_frames(self, tau: Sequence[float]) -> None:
         self.frames_sent()
         for j in range(self.n):
             try:
@@ -173,12 +173,12 @@ class MitIO(RequestIO[bytes]):
         self.take_position(j, r.p)
 
     # ---------------------------------------------------------------- start-up and modes
-    def _state_text(self, j: int) -> str:
+    def state_text(self, j: int) -> str:
         return self.drive_state[j].name
 
     def set_zero(self, timeout_s: float) -> bool:
         """The present positions become zero (``FF…FE``; only while disabled)."""
-        return self._set_zero(SET_ZERO, timeout_s)
+        return self.set_zero_all(SET_ZERO, timeout_s)
 
 
 # --------------------------------------------------------------------------- the plug-in

@@ -74,10 +74,10 @@ def fault_text(mode: int, code: int) -> str:
 class MoteusIO(RequestIO[bytes]):
     """Host side of one group of moteus servos (see the module docstring for the cycle)."""
 
-    _unit, _reply_name, _enabled_mode = "servo", "moteus reply", "position mode"
-    _rest_frame = _reset_frame = encode_stop()  # with the query; clears a fault whose cause went
+    unit, reply_name, enabled_mode = "servo", "moteus reply", "position mode"
+    rest_frame = reset_frame = encode_stop()  # with the query; clears a fault whose cause went
     _query = encode_query()
-    _hint = "is each servo powered, on this CAN-FD bus at the bitrates, with this id?"
+    hint = "is each servo powered, on this CAN-FD bus at the bitrates, with this id?"
 
     def __init__(
         self,
@@ -116,14 +116,14 @@ class MoteusIO(RequestIO[bytes]):
         self.requested(j, supersede=supersede)
         self.send(m)
 
-    def _all(self, data: bytes, supersede: bool = False) -> None:
+    def to_every_drive(self, data: bytes, supersede: bool = False) -> None:
         """``data`` to every servo; a start-up, enable or disable frame is answered in turn
         (the exchange waits for its own reply), a poll gives up the last cycle's."""
         self.frames_sent()
         for j in range(self.n):
             self._frame(j, data, supersede)
 
-    def _send_torques(self, tau: Sequence[float]) -> None:
+    def send_torque_frames(self, tau: Sequence[float]) -> None:
         self.frames_sent()
         lim = self.max_torque
         for j in range(self.n):
@@ -136,7 +136,7 @@ class MoteusIO(RequestIO[bytes]):
 
     def poll(self) -> None:
         """A query-only frame: the servo's mode and command stand."""
-        self._all(self._query, supersede=True)
+        self.to_every_drive(self._query, supersede=True)
 
     # ---------------------------------------------------------------- receive
     def on_frame(self, msg: can.Message) -> None:
@@ -187,16 +187,16 @@ class MoteusIO(RequestIO[bytes]):
         self.take_position(j, r.position * _TURN)
 
     # ---------------------------------------------------------------- start-up and modes
-    def _state_text(self, j: int) -> str:
+    def state_text(self, j: int) -> str:
         return fault_text(self.mode[j], self.fault_code[j])
 
-    def _enter(self, timeout_s: float) -> bool:
+    def enter_mode(self, timeout_s: float) -> bool:
         """Position mode with zero torque, then a query: a reply reports the mode before
         its frame's command took effect. A servo in fault stays there (refused)."""
         self.frames_sent()
         for j in range(self.n):
             self._frame(j, encode_position(0.0, self.max_torque[j]), supersede=False)
-        return self.wait_until(self._answered_all, timeout_s) and self._exchange(
+        return self.wait_until(self._answered_all, timeout_s) and self.exchange(
             self._query, timeout_s
         )
 

@@ -51,7 +51,7 @@ _TURN = 2.0 * math.pi
 
 
 class OdriveIO(PolledIO):
-    _unit, _reply_name = "axis", "Get_Encoder_Estimates (encoder_msg_rate_ms must be 0)"
+    unit, reply_name = "axis", "Get_Encoder_Estimates (encoder_msg_rate_ms must be 0)"
 
     def __init__(
         self, bus: can.BusABC, cfg: OdriveConfig, joints: Sequence[int] | None = None
@@ -171,7 +171,7 @@ class OdriveIO(PolledIO):
             self.report_drive_state(j, node, state, hb.error)
 
     # ---------------------------------------------------------------- start-up and states
-    def _state_text(self, j: int) -> str:
+    def state_text(self, j: int) -> str:
         error = self.axis_error[j]
         return self.axis_state[j].name + (f", error {errors_text(error)}" if error else "")
 

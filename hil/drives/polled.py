@@ -75,8 +75,8 @@ REQUEST_RESPONSE = LoopTiming(1, 0, "request/response: command k's reply is cycl
 
 class PolledIO(JointIO):
     nodes: Sequence[int]  # each joint's drive, by its node id
-    _unit = "drive"  # what start-up errors call a drive: motor, servo, axis
-    _reply_name = "reply"  # what a drive answers with, as errors name it: "MIT reply"
+    unit = "drive"  # what start-up errors call a drive: motor, servo, axis
+    reply_name = "reply"  # what a drive answers with, as errors name it: "MIT reply"
 
     def __init__(self, bus: can.BusABC, n: int, joints: Sequence[int] | None = None) -> None:
         super().__init__(bus, n, joints)
@@ -102,14 +102,14 @@ class PolledIO(JointIO):
         """Ask every drive for a reading without changing what it does."""
 
     @abstractmethod
-    def _state_text(self, j: int) -> str:
+    def state_text(self, j: int) -> str:
         """Drive ``j``'s state, once heard, as start-up errors name it."""
 
     def _states(self) -> str:
         """Each drive's state as start-up errors name it."""
         return ", ".join(
-            f"{self.label(i)} ({self._unit} {n}): "
-            + (self._state_text(i) if self.heard[i] else "silent")
+            f"{self.label(i)} ({self.unit} {n}): "
+            + (self.state_text(i) if self.heard[i] else "silent")
             for i, n in enumerate(self.nodes)
         )
 
@@ -175,8 +175,8 @@ class PolledIO(JointIO):
         elif self._answered[j] != reply:
             self.spoofed(
                 j,
-                f"{self.label(j)}: a second, different {self._reply_name} from "
-                f"{self._unit} {self.nodes[j]} for one request",
+                f"{self.label(j)}: a second, different {self.reply_name} from "
+                f"{self.unit} {self.nodes[j]} for one request",
             )
         else:
             self.duplicate(j)
@@ -203,7 +203,7 @@ class PolledIO(JointIO):
                     FaultReason.DUPLICATE_FEEDBACK,
                     j,
                     "duplicate_feedback",
-                    f"{self.label(j)} ({self._unit} {self.nodes[j]}): every reply came twice, "
+                    f"{self.label(j)} ({self.unit} {self.nodes[j]}): every reply came twice, "
                     f"{DUPLICATE_LIMIT} requests in a row: another node repeats the drive's "
                     "frames (a CAN bridge looping them, a second interface on the wire)",
                 )
@@ -246,26 +246,26 @@ class RequestIO(PolledIO, Generic[_F]):
     the profile's frame (of type ``_F``) to every drive and wait for all the answers.
 
     The profile names its frames and the words of its errors in the class attributes
-    below, and sends a frame to every drive in :meth:`_all`.
+    below, and sends a frame to every drive in :meth:`to_every_drive`.
     """
 
-    _rest_frame: _F  # no torque, answered like any frame: start-up's first, disable's
-    _enable_frame: _F  # into the mode that obeys commands
-    _reset_frame: _F  # out of a fault (where the protocol can), without torque
-    _enabled_mode: str  # the mode the enable frame asks for: "motor mode"
-    _fault_word = "a fault"  # what a drive that stays faulted after a reset reports
-    _hint: str  # what to check when none answers at start-up; ``{cfg}`` is the profile's table
+    rest_frame: _F  # no torque, answered like any frame: start-up's first, disable's
+    enable_frame: _F  # into the mode that obeys commands
+    reset_frame: _F  # out of a fault (where the protocol can), without torque
+    enabled_mode: str  # the mode the enable frame asks for: "motor mode"
+    fault_word = "a fault"  # what a drive that stays faulted after a reset reports
+    hint: str  # what to check when none answers at start-up; ``{cfg}`` is the profile's table
     cfg: Any  # the profile's table
 
     #: This host enabled the drives and has not disabled them since: torque frames go out.
     _host_enabled = False
 
     @abstractmethod
-    def _all(self, frame: _F) -> None:
+    def to_every_drive(self, frame: _F) -> None:
         """``frame`` to every drive (this cycle's frames: :meth:`frames_sent`)."""
 
     @abstractmethod
-    def _send_torques(self, tau: Sequence[float]) -> None:
+    def send_torque_frames(self, tau: Sequence[float]) -> None:
         """One torque frame per drive."""
 
     def send_torques(self, tau: Sequence[float], cycle: int) -> None:
@@ -273,60 +273,60 @@ class RequestIO(PolledIO, Generic[_F]):
         fault reaction over) the loop's zero torques go out as :meth:`poll`. A torque frame
         may itself enable a drive that is at rest (moteus: a position-mode command)."""
         if self._host_enabled:
-            self._send_torques(tau)
+            self.send_torque_frames(tau)
         else:
             self.poll()
 
     def _answered_all(self) -> bool:
         return not any(self._pending)
 
-    def _exchange(self, frame: _F, timeout_s: float) -> bool:
-        self._all(frame)
+    def exchange(self, frame: _F, timeout_s: float) -> bool:
+        self.to_every_drive(frame)
         return self.wait_until(self._answered_all, timeout_s)
 
-    def _enter(self, timeout_s: float) -> bool:
+    def enter_mode(self, timeout_s: float) -> bool:
         """The enable exchange; whether every drive answered."""
-        return self._exchange(self._enable_frame, timeout_s)
+        return self.exchange(self.enable_frame, timeout_s)
 
     def startup(self, timeout_s: float, enable: bool) -> None:
         """The rest frame first: every drive heard and its position read without any
         torque, none in fault."""
         self._host_enabled = False
-        if not self._exchange(self._rest_frame, timeout_s):
-            hint = self._hint.format(cfg=self.cfg)
+        if not self.exchange(self.rest_frame, timeout_s):
+            hint = self.hint.format(cfg=self.cfg)
             raise StartupError(
-                f"no {self._reply_name} within {timeout_s:g} s: {self._states()}; {hint}"
+                f"no {self.reply_name} within {timeout_s:g} s: {self._states()}; {hint}"
             )
         if self.drive_fault is not None:
-            raise StartupError(f"{self._unit}s not ready: {self.drive_fault.text}")
+            raise StartupError(f"{self.unit}s not ready: {self.drive_fault.text}")
         if enable:
             self.enable(timeout_s)
 
     def enable(self, timeout_s: float) -> None:
         """Every drive answered, ENABLED, none in fault; otherwise refused."""
         if (
-            not self._enter(timeout_s)
+            not self.enter_mode(timeout_s)
             or self.drive_fault is not None
             or any(s is not DriveState.ENABLED for s in self.drive_state)
         ):
             why = self.drive_fault.text if self.drive_fault else self._states()
-            raise StartupError(f"{self._unit}s did not enter {self._enabled_mode}: {why}")
+            raise StartupError(f"{self.unit}s did not enter {self.enabled_mode}: {why}")
         self._host_enabled = True
 
     def disable(self, timeout_s: float) -> None:
         self._host_enabled = False
-        self._exchange(self._rest_frame, timeout_s)
+        self.exchange(self.rest_frame, timeout_s)
 
     def reset(self, timeout_s: float) -> None:
         """The host forgets its fault; a drive whose fault persists reports it again."""
         self.clear_fault()
-        self._exchange(self._reset_frame, timeout_s)
+        self.exchange(self.reset_frame, timeout_s)
         if self.drive_fault is not None:
             text = self.drive_fault.text
-            raise StartupError(f"{self._unit}s still report {self._fault_word}: {text}")
+            raise StartupError(f"{self.unit}s still report {self.fault_word}: {text}")
 
-    def _set_zero(self, frame: _F, timeout_s: float) -> bool:
+    def set_zero_all(self, frame: _F, timeout_s: float) -> bool:
         """The profile's set-zero ``frame`` to every drive; refused while one is enabled."""
         if any(s is DriveState.ENABLED for s in self.drive_state):
-            raise StartupError(f"set zero refused: {self._unit}s are in {self._enabled_mode}")
-        return self._exchange(frame, timeout_s)
+            raise StartupError(f"set zero refused: {self.unit}s are in {self.enabled_mode}")
+        return self.exchange(frame, timeout_s)

@@ -68,10 +68,10 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
     Its mode frames are ``(type, data byte 0)``.
     """
 
-    _unit, _reply_name, _enabled_mode = "motor", "Robstride feedback", "run mode"
-    _rest_frame, _enable_frame = (STOP, 0), (ENABLE, 0)
-    _reset_frame = (STOP, 1)  # stop with the fault-clear byte
-    _hint = (
+    unit, reply_name, enabled_mode = "motor", "Robstride feedback", "run mode"
+    rest_frame, enable_frame = (STOP, 0), (ENABLE, 0)
+    reset_frame = (STOP, 1)  # stop with the fault-clear byte
+    hint = (
         "is each motor powered, on this bus at 1 Mbit/s, with this id, in the private "
         "protocol, answering host id {cfg.host_id}?"
     )
@@ -101,13 +101,13 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
         self.requested(j, supersede=command)  # a mode change is answered in turn
         self.send(m)
 
-    def _all(self, frame: tuple[int, int]) -> None:
+    def to_every_drive(self, frame: tuple[int, int]) -> None:
         kind, byte0 = frame
         self.frames_sent()
         for j, node in enumerate(self.nodes):
             self._frame(j, mode_frame(kind, self.cfg.host_id, node, byte0), False)
 
-    def _send_torques(self, tau: Sequence[float]) -> None:
+    def send_torque_frames(self, tau: Sequence[float]) -> None:
         self.frames_sent()
         for j, node in enumerate(self.nodes):
             try:
@@ -185,12 +185,12 @@ class RobstrideIO(RequestIO[tuple[int, int]]):
         self.take_position(j, fb.p)
 
     # ---------------------------------------------------------------- start-up and modes
-    def _state_text(self, j: int) -> str:
+    def state_text(self, j: int) -> str:
         return f"{MODES.get(self.mode[j], self.mode[j])} mode"
 
     def set_zero(self, timeout_s: float) -> bool:
         """The present positions become the mechanical zero (type 6; only while stopped)."""
-        return self._set_zero((SET_ZERO, 1), timeout_s)
+        return self.set_zero_all((SET_ZERO, 1), timeout_s)
 
 
 # --------------------------------------------------------------------------- the plug-in
