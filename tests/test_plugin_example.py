@@ -126,6 +126,49 @@ def test_demo_on_the_example_plugins_regulates(site, tmp_path):
         assert all(abs(u) <= b for u, b in zip(msg["u"], bound)), msg
 
 
+MITVARIANT = EXAMPLE / "config" / "mitvariant.toml"
+
+
+@pytest.mark.slow
+def test_a_request_response_plugin_regulates_and_gets_faults_and_the_id_check(site, tmp_path):
+    """mitvariant (hil_example/mitvariant.py), written against hil.extend and
+    firmware_sim.extend alone: its lockstep demo settles; dropping its replies by role
+    (``frames=state``, declared in its CAN ids) makes stale cycles and nothing else; a
+    role it has not is refused; its reply id over CiA 402 node 1's TPDO1 is refused by
+    hil check. None of that is code of its own: only its ids, declared."""
+    cfg = str(MITVARIANT.relative_to(ROOT))
+    r = hil("demo", "--config", cfg, "--lockstep", "--duration", "3", "--no-telemetry",
+            "--no-log", site=site)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "settled within 1 deg" in r.stdout and "stale cycles 0" in r.stdout, r.stdout
+    quiet = ("--lockstep", "--no-telemetry", "--no-log", "--inject", "drop_rate=0.05")
+    r = hil("demo", "--config", cfg, *quiet, "--duration", "2", "--inject", "frames=state",
+            site=site)  # fmt: skip
+    assert "inject_drop: sim bus" in r.stdout, r.stdout + r.stderr
+    stale = int(r.stdout.split("stale cycles ")[1].split(",")[0])
+    assert stale > 0 and "bad 0" in r.stdout, r.stdout
+    r = hil("demo", "--config", cfg, *quiet, "--inject", "frames=heartbeat", site=site)
+    assert r.returncode != 0 and "mitvariant profile has no heartbeat frames" in r.stderr
+    # Joint 2 on mitvariant motor 2 answering on 0x17F + 2 = 0x181: CiA 402 node 1's TPDO1
+    # (CiA 301: 0x180 + node) on the same bus.
+    text = (EXAMPLE / "config" / "mixed.toml").read_text()
+    text = text.replace(
+        '{ profile = "minidrive", joints = [2] }', '{ profile = "mitvariant", joints = [2] }'
+    )
+    start, end = text.index("[minidrive]"), text.index("[safety]")
+    text = text[:start] + "[mitvariant]\nnode_ids = [2]\nreply_base = 0x17F\n\n" + text[end:]
+    text = text.replace('controller = "satpd.toml"', 'controller = "../../../config/spsdc_ga.toml"')
+    clash = EXAMPLE / "config" / "clash.tmp.toml"
+    clash.write_text(text)
+    try:
+        r = hil("check", str(clash.relative_to(ROOT)), site=site)
+    finally:
+        clash.unlink()
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "0x181" in r.stderr and "TPDO1" in r.stderr and "mitvariant" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
 def _assert_at_rest(samples: list, torque_lsb: tuple[float, ...]) -> None:
     """Each ``(q, q_err)`` at the satpd equilibrium ``ē = −K_P⁻¹ G(q)(θ_p − θ)`` on the
     paper's arm, within two encoder counts (2^20 a turn) and a torque LSB through ``K_P``."""
@@ -198,7 +241,7 @@ def test_an_unknown_profile_lists_the_installed_ones(site, tmp_path):
     text = text.replace('"satpd.toml"', f'"{SATPD.as_posix()}"')
     cfg.write_text(text.replace('profile = "minidrive"', 'profile = "minidirve"'))
     r = hil("check", str(cfg), site=site)
-    names = ", ".join(repr(n) for n in sorted({*built_in, "minidrive"}))
+    names = ", ".join(repr(n) for n in sorted({*built_in, "minidrive", "mitvariant"}))
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
     assert f"run.profile: unknown drive profile 'minidirve' (installed: {names})" in r.stderr
 
