@@ -170,3 +170,12 @@ def test_every_frame_on_the_wire_is_one_its_profile_declares(name: str) -> None:
     roles = RoleMap(ids)
     unnamed = {(m.arbitration_id, m.is_remote_frame) for m in frames if roles.role(m) is None}
     assert not unnamed, [f"{a:#x}{' RTR' if r else ''}" for a, r in sorted(unnamed)]
+
+
+def test_the_id_reference_is_generated_from_the_declarations() -> None:
+    from hil.ids_doc import generated
+
+    doc = ROOT / "docs" / "can_ids.md"
+    assert doc.read_text() == generated(), (
+        "docs/can_ids.md is stale: run `python -m hil.ids_doc docs/can_ids.md`"
+    )

@@ -212,7 +212,7 @@ def can_ids(ctx: DriveContext) -> list[CanId]:
     """Each motor's command id (its node id) and the master id every motor answers on."""
     cfg = ctx.section
     out = [CanId(n, f"the MIT command to motor {n}", role="torque") for n in cfg.node_ids]
-    reply = f"the MIT motors' replies (master id {cfg.master_id:#x})"
+    reply = f"the MIT motors' replies (master id {cfg.master_id:#05x})"
     return [*out, CanId(cfg.master_id, reply, role="state")]
 
 
