@@ -123,7 +123,21 @@ class RoleMap:
         got = self._exact.get((arb, ext, rtr))
         if got is not None:
             return got
+        c = self._masked_match(arb, ext, rtr)
+        return None if c is None else c.role
+
+    def key(self, msg: can.Message) -> int:
+        """The bits of the frame's id that say what it is (its most specific declared id
+        with a role): the whole id, or less where the id carries data (a Robstride
+        torque between its type and its motor)."""
+        arb, ext = msg.arbitration_id, msg.is_extended_id
+        if (arb, ext, msg.is_remote_frame) in self._exact:
+            return arb
+        c = self._masked_match(arb, ext, msg.is_remote_frame)
+        return arb if c is None else arb & c.bits
+
+    def _masked_match(self, arb: int, ext: bool, rtr: bool) -> CanId | None:
         for c in self._masked:
             if c.extended == ext and c.remote == rtr and (arb ^ c.value) & c.bits == 0:
-                return c.role
+                return c
         return None

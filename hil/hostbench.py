@@ -25,11 +25,12 @@ import struct
 import threading
 import time
 from array import array
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar, cast
 
 from .budget import cycle_time_s
 from .bus import open_bus
+from .canids import RoleMap
 from .clock import MonotonicClock
 from .controllers.base import Controller
 from .drives.base import JointIO
@@ -122,10 +123,6 @@ class BenchPd(Controller):
 #: Each profile's models and ids for the synthetic rig: motors whose torque field carries
 #: :data:`TAU_MAX` (an AK80-9's ±18 N m, an RS01's ±17 N m), ids from 1 (ODrive's from 0).
 _MODEL = {"mit": "AK80-9", "robstride": "RS01"}
-_ALL_ID_BITS = 0x1FFFFFFF  # a 29-bit id whole: the answer is the id's own
-#: The id bits that name what a frame asks, where the rest carries data: a Robstride
-#: operation-control id holds the torque between its type and its motor.
-_ANSWER_MASK = {"robstride": 0x1F0000FF}
 #: Profiles whose twins need a CAN FD bus (moteus: 5 Mbit/s data phase for the wire time).
 _FD_DATA_BITRATE = {"moteus": 5_000_000}
 
@@ -200,14 +197,16 @@ class ReplayStub:
     path still excludes it, and the bench reports it as the drives' share.
     """
 
-    def __init__(self, bus: Any, patch: Any, mask: int = _ALL_ID_BITS) -> None:
+    def __init__(self, bus: Any, patch: Any, key: Callable[[Any], int]) -> None:
         self.bus = bus
         self.patch = patch
-        self.mask = mask  # the bits of a frame's id that say which answer it draws
+        #: The bits of a frame's id that say which answer it draws (the profile's declared
+        #: ids, :meth:`hil.canids.RoleMap.key`: a Robstride torque rides in its id).
+        self.key = key
         self.seen: dict[int, list[list[Any]]] = {}  # per frame id: what each one drew
         self._send = bus.send
         inner = bus.handler
-        mask = self.mask
+        key = self.key
 
         def recording(msg: Any) -> None:
             sent: list[Any] = []
@@ -221,7 +220,7 @@ class ReplayStub:
                 inner(msg)
             finally:
                 bus.send = self._send
-            self.seen.setdefault(msg.arbitration_id & mask, []).append(sent)
+            self.seen.setdefault(key(msg), []).append(sent)
             patch(msg, [])  # the patch follows the frames' sequence from the start
 
         bus.handler = recording
@@ -242,10 +241,10 @@ class ReplayStub:
         due = [time.monotonic()]
         none: list[Any] = []
 
-        mask = self.mask
+        key = self.key
 
         def on_frame(msg: Any) -> None:
-            replies = answers.get(msg.arbitration_id & mask, none)
+            replies = answers.get(key(msg), none)
             if replies:
                 patch(msg, replies)
                 for m in replies:
@@ -257,6 +256,13 @@ class ReplayStub:
                     send(m)
 
         self.bus.handler = on_frame
+
+
+def _answer_key(prof: Any, ctx: DriveContext) -> Callable[[Any], int]:
+    """What a frame asks, from the profile's declared ids; its whole id where none."""
+    if prof.can_ids is None:
+        return lambda msg: msg.arbitration_id
+    return RoleMap(prof.can_ids(ctx)).key
 
 
 def cycle_patch(profile: str, ctx: DriveContext) -> Any:
@@ -356,7 +362,7 @@ def run_host(
         io.startup(cfg.run.startup_timeout_s, enable=False)
         io.enable(cfg.run.startup_timeout_s)
         stubs = [
-            ReplayStub(sb, cycle_patch(profile, ctx), _ANSWER_MASK.get(profile, _ALL_ID_BITS))
+            ReplayStub(sb, cycle_patch(profile, ctx), _answer_key(prof, ctx))
             for sb, (ctx, _) in zip(sim_buses, contexts)
         ]
         # Long enough for every periodic frame (heartbeats) to be seen at least once.
