@@ -17,6 +17,11 @@ accepted run that did not settle. Exits 1 when a bound is broken.
 
     python bench/regulation_campaign.py [--sets 200] [--seed 1] [--periods 2.5,5,10]
                                         [--delays 0,1] [--duration 12] [--arm arm3dof]
+                                        [--held]
+
+``--held`` runs the accepted cases again on the scalar loop and follows their estimates:
+how many that settle still hold one at its bound at the end, how many that do not had
+one leave its bound late in the run.
 """
 
 from __future__ import annotations
@@ -71,6 +76,7 @@ class Case:
     settled: bool
     final_deg: float
     swing_deg: float
+    set_index: int = -1  # which drawn set (campaign order)
 
 
 def verdict(exp: Experiment, g: object, period_s: float, delay: int) -> tuple[bool, str, float]:
@@ -197,7 +203,7 @@ def campaign(
                 ok, v, rho = verdict(exp, g, T, d)
                 fin, sw = float(final[s, k].max()), float(swing[s, k].max())
                 settled = fin <= SETTLE_DEG and sw <= SWING_DEG
-                out.append(Case(T, d, ok, v, rho, settled, fin, sw))
+                out.append(Case(T, d, ok, v, rho, settled, fin, sw, s))
     return out
 
 
@@ -272,6 +278,49 @@ HEAD = (
 )
 
 
+def _tail_times(args: tuple[Experiment, object, float, int, float]) -> tuple[bool, float]:
+    """Whether an estimate ends the run at its bound (in ``σ_a``'s tail, past halfway from
+    ``L_a`` to ``M_a``), and the last time before the end one was there (-1: never)."""
+    from hil.experiment import closed_loop
+
+    exp, g, period_s, delay, dur = args
+    ctrl = make_controller(make_model(exp.robot), g, period_s, exp.q_d)
+    plant = load_simulator().make_plant(exp.robot)
+    tr = closed_loop(
+        ctrl, plant, exp.q0, round(dur / period_s), exp.robot.torque_bounds, actuation_delay=delay
+    )
+    M = np.asarray(g.M_a)  # type: ignore[attr-defined]
+    L = M * g.L_a_fraction  # type: ignore[attr-defined]
+    tail = np.abs(np.asarray(tr.theta_hat)) > L + 0.5 * (M - L)
+    held_at_end = bool(tail[-1].any())
+    left = [k for k in range(len(tail) - 1) if tail[k].any() and not tail[k + 1].any()]
+    return held_at_end, (left[-1] + 1) * period_s if left else -1.0
+
+
+def held(exp: Experiment, sets: Sequence[object], cases: Sequence[Case], dur: float) -> list[str]:
+    """The accepted cases run again on the scalar loop, their estimates followed: how many
+    that settle still hold one at its bound at the end (settled only in that the offset it
+    holds is inside the band), and how many that do not had one leave its bound late."""
+    from multiprocessing import get_context
+
+    acc = [c for c in cases if c.torque_ok and c.verdict in ("accept", "warn")]
+    jobs = [(exp, sets[c.set_index], c.period_s, c.delay, dur) for c in acc]
+    with get_context("spawn").Pool() as pool:
+        got = pool.map(_tail_times, jobs, chunksize=4)
+    ok = [(c, g) for c, g in zip(acc, got) if c.settled]
+    bad = [(c, g) for c, g in zip(acc, got) if not c.settled]
+    held_ok = [c for c, (h, _) in ok if h]
+    fin = sorted(c.final_deg for c in held_ok)
+    late = [c for c, (_, t) in bad if t >= dur / 3]
+    return [
+        f"accepted and settled: {len(ok)}, of which {len(held_ok)} end with an estimate at its"
+        f" bound (final error median {fin[len(fin) // 2] if fin else 0:.2f} deg, max"
+        f" {fin[-1] if fin else 0:.2f} deg)",
+        f"accepted, not settled: {len(bad)}, of which {len(late)} had an estimate leave its bound"
+        f" after {dur / 3:g} s",
+    ]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sets", type=int, default=200)
@@ -280,6 +329,9 @@ def main() -> int:
     ap.add_argument("--delays", default="0,1", help="periods, comma-separated")
     ap.add_argument("--duration", type=float, default=12.0)
     ap.add_argument("--arm", choices=("arm2dof", "arm3dof"), default="arm2dof")
+    ap.add_argument(
+        "--held", action="store_true", help="follow the accepted runs' estimates (their bounds)"
+    )
     a = ap.parse_args()
     periods = [float(v) / 1e3 for v in a.periods.split(",")]
     delays = [int(v) for v in a.delays.split(",")]
@@ -304,6 +356,12 @@ def main() -> int:
     ok_rhos = sorted(c.rho for c in cases if c.settled and not math.isnan(c.rho))
     if ok_rhos:
         print(f"settled runs: largest rho {ok_rhos[-1]:.5f}")
+    if a.held:
+        exp = load_arm(a.arm)
+        rng = np.random.default_rng(a.seed)
+        sets = [draw(exp.controllers["spsdc-ga"], rng) for _ in range(a.sets)]
+        for line in held(exp, sets, cases, a.duration):
+            print(line)
     print(f"{time.perf_counter() - t0:.0f} s")
     broken = total.unsettled_among_accepted > 0.05 or total.refused_among_settled > 0.15
     return 1 if broken else 0
