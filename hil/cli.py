@@ -137,7 +137,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.delay is not None:
         timing = Timing.uniform(robot.n, args.delay, 0, "--delay")
     prop = propose(robot, period_s, q_d, strict=args.strict, timing=timing, rig=rig)
-    text = prop.toml(robot_path.name)
+    text = prop.toml(robot_path.name, tune_command(args))
     if args.out is None:
         print(text, end="")
     else:
@@ -148,6 +148,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}")
     print("\n".join(prop.report.lines()), file=sys.stderr if args.out is None else sys.stdout)
     return 0
+
+
+def tune_command(args: argparse.Namespace) -> str:
+    """The ``hil tune`` command line that produced a proposal, for its file's header."""
+    out = ["hil tune", args.config.as_posix()]
+    out += [f"--period {args.period:g}"] if args.period is not None else []
+    out += [f"--delay {args.delay}"] if args.delay is not None else []
+    out += ["--strict"] if args.strict else []
+    return " ".join(out)
 
 
 def placeholder_gains(robot: Any) -> Any:

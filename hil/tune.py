@@ -27,12 +27,16 @@ for :data:`TRIAL_S` from the rig's start: it must settle within :data:`TRIAL_BAN
 below :data:`SPEED_USE` of ``safety.max_speed_deg_s``. Where none does, the joints step
 down their ladders together; where every candidate is too fast, ``M_P`` and ``M_D`` of
 the joints that are are lowered (:func:`search`). The comments say what bounded each
-gain, or the proposal is refused naming the limit that stops it.
+gain, or the proposal is refused naming the limit that stops it. Where no candidate
+settles, the search runs once more with the filter's corner up to half Euler's edge and
+``M_a`` :data:`SLOW_M_A_FACTOR` × the θ bound (:func:`search_stages`): at a slow period
+the corner caps a light joint's stiffness.
 """
 
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -61,6 +65,16 @@ BANDWIDTHS = (1.0, 0.8, 0.64, 0.5, 0.4, 0.3, 0.2, 0.14, 0.1, 0.07, 0.05)
 FILTER_RATIOS = (2.0, 3.0, 5.0, 8.0)
 DAMPINGS = (0.7, 1.0, 1.4)
 FILTER_USE = 0.25  # T_s A σ'_D as a fraction of Euler's edge 2, at most
+#: Where no candidate settles, tune searches again once with these: the filter's corner up
+#: to half Euler's edge (its pole ``1 − T_s A`` still positive; at a slow period the corner
+#: is what caps a light joint's stiffness: the UR5e's wrists' K_P at 10 ms go from 43,
+#: 12.5, 6.6 to 168, 78, 30 N m/rad, and behind a period to 42, 50, 30, so the estimates
+#: still held at their bounds move them less) and ``M_a`` = this x the θ bound, whose
+#: larger ``B^Ma_g`` leaves a gravity-loaded joint a smaller M_P by (5) (the UR5e's
+#: shoulder 25 N m for 30: its saturated s_P winds the other estimates up through ``G_2j``
+#: as its arm tips over; measured: ``L_a`` 0.98 M_a instead of 0.9 changes nothing there).
+SLOW_FILTER_USE = 0.5
+SLOW_M_A_FACTOR = 1.25
 GAIN_MARGIN = 1.5  # each joint loop stays stable with K_P, K_D × and ÷ this
 ADAPT_USE = 0.2  # T_s λ_max of the adaptation loop as a fraction of the edge
 #: The adaptation rates tried (the paper's 3 among them), below the discrete-time edge.
@@ -92,12 +106,22 @@ class Proposal:
     gains: SpsdcGaGains
     why: dict[str, str]  # per gain: the condition that bounded it
     report: TuningReport
+    at: str = ""  # the rig's period and loop timing it was tuned for
 
-    def toml(self, robot_name: str) -> str:
+    def toml(self, robot_name: str, command: str = "hil tune") -> str:
+        """The controller file; its header names ``command`` (what produced it) and the
+        period and timing it was tuned for."""
         g = self.gains
+        head = (
+            f"SP-SDc-ga for {robot_name}, proposed by `{command}` for {self.at}. Each gain's"
+            " comment names the condition that bounded it. Checked by the same certificate as"
+            " hil check."
+        )
         out = [
-            f"# SP-SDc-ga for {robot_name}, proposed by hil tune; each gain's comment names the",
-            "# condition that bounded it. Checked by the same certificate as hil check.",
+            *(
+                f"# {ln}"
+                for ln in textwrap.wrap(head, 88, break_long_words=False, break_on_hyphens=False)
+            ),
             "[controller]",
             'kind = "spsdc-ga"',
         ]
@@ -129,19 +153,25 @@ class JointDesign:
 
 
 def joint_design(
-    omega: float, inertia: tuple[float, float], f: float, period_s: float, timing: Timing
+    omega: float,
+    inertia: tuple[float, float],
+    f: float,
+    period_s: float,
+    timing: Timing,
+    filter_use: float = FILTER_USE,
 ) -> JointDesign | None:
     """The joint loop of bandwidth ``omega`` on the joint's largest inertia (``K_P = h
     ω²``, ``K_D B/A = 2 ζ sqrt(K_P h)``) whose worst ρ over the inertia range is least
-    among :data:`FILTER_RATIOS` × :data:`DAMPINGS`, and that stays stable with its gains
-    × and ÷ :data:`GAIN_MARGIN` there (None: no such loop at this bandwidth)."""
+    among :data:`FILTER_RATIOS` × :data:`DAMPINGS` (``T_s A`` at most ``filter_use`` ×
+    Euler's edge), and that stays stable with its gains × and ÷ :data:`GAIN_MARGIN` there
+    (None: no such loop at this bandwidth)."""
     lo, hi = inertia
     grid = np.geomspace(lo, hi, INERTIA_POINTS) if hi > lo else np.array([lo])
     k_p = hi * omega * omega
     best: JointDesign | None = None
     for ratio in FILTER_RATIOS:
         a = ratio * omega
-        if period_s * a > FILTER_USE * EDGE:
+        if period_s * a > filter_use * EDGE:
             continue
         for zeta in DAMPINGS:
             k_d = 2.0 * zeta * math.sqrt(k_p * hi) * 4.0
@@ -176,6 +206,7 @@ class TuneTarget:
     q_d: Sequence[float] | None
     timing: Timing
     rig: RigRun | None = None
+    filter_use: float = FILTER_USE  # T_s A at most this x Euler's edge
 
     @property
     def at(self) -> str:
@@ -252,6 +283,8 @@ class Found:
     shares: tuple[float, ...] = ()  # per joint, of M_P, M_D's share of (5); () all 1
     gamma_scaled: bool = False  # Γ by :func:`scaled_gamma`, not 1 per parameter
     raised: tuple[int, ...] = ()  # the parameters whose M_a is raised M_A_RAISE times
+    m_a_factor: float = M_A_FACTOR  # M_a over the θ bound, (3a)
+    filter_use: float = FILTER_USE  # T_s A at most this x Euler's edge
 
 
 def propose(
@@ -270,22 +303,49 @@ def propose(
     # strict: (8)'s slow adaptation does not settle in a trial's 10 s, so none is run
     sim = rig if rig is not None and q_d is not None and robot.plant is not None else None
     target = TuneTarget(robot, period_s, q_d, timing, None if strict else sim)
-    found = search_adaptation(target, model, adaptive_bound(robot, model), strict)
+    found = search_stages(target, model, strict)
     report = check(robot, found.gains, period_s, q_d, timing)
-    return Proposal(found.gains, _why(target, model, found), report)
+    return Proposal(found.gains, _why(target, model, found), report, target.at)
 
 
-def adaptive_bound(robot: RobotConfig, model: RobotModel) -> tuple[float, ...]:
-    """``M_a`` by (3a), refused where (3b) cannot hold: ``T_i`` below the gravity bound."""
+def search_stages(target: TuneTarget, model: RobotModel, strict: bool) -> Found:
+    """:func:`search_adaptation`; where none settles, once more with
+    :data:`SLOW_FILTER_USE` and :data:`SLOW_M_A_FACTOR` (where (3b) allows them)."""
+    robot = target.robot
+    try:
+        return search_adaptation(target, model, adaptive_bound(robot, model), strict)
+    except NotSettling as exc:
+        first = exc
+    slow = replace(target, filter_use=SLOW_FILTER_USE)
+    tried = (
+        f"nor with the filter's corner up to {SLOW_FILTER_USE:g} x Euler's edge and M_a ="
+        f" {SLOW_M_A_FACTOR:g} x the theta bound"
+    )
+    try:
+        M_a = adaptive_bound(robot, model, SLOW_M_A_FACTOR)
+    except TuningError:
+        raise NotSettling(f"{first}; not {tried[4:]}: (3b) fails with it", first.best) from None
+    try:
+        found = search_adaptation(slow, model, M_a, strict)
+    except NotSettling as exc:
+        raise NotSettling(f"{first}; {tried}: {exc}", exc.best) from None
+    return replace(found, m_a_factor=SLOW_M_A_FACTOR, filter_use=SLOW_FILTER_USE)
+
+
+def adaptive_bound(
+    robot: RobotConfig, model: RobotModel, factor: float = M_A_FACTOR
+) -> tuple[float, ...]:
+    """``M_a`` by (3a), ``factor`` x the θ bound, refused where (3b) cannot hold: ``T_i``
+    below the gravity bound."""
     bound = robot.theta_bound
     floor = M_A_FLOOR * max(bound)
-    M_a = tuple(max(M_A_FACTOR * b, floor) for b in bound)
+    M_a = tuple(max(factor * b, floor) for b in bound)
     bg = model.gravity_bound(M_a)
     for i, (name, b, t) in enumerate(zip(robot.joints, bg, robot.torque_bounds)):
         if not b < t:
             raise TuningError(
                 f"joint {i + 1} ({name}): T_{i + 1} = {t:g} N m cannot cover the gravity bound"
-                f" B^Ma_g{i + 1} = {b:.4g} N m ((3b), with M_a = {M_A_FACTOR:g} x the theta"
+                f" B^Ma_g{i + 1} = {b:.4g} N m ((3b), with M_a = {factor:g} x the theta"
                 f" bound, {robot.theta_bound_source}): no SP-SDc-ga gains exist; stronger"
                 " actuators or a tighter bound of theta"
             )
@@ -456,7 +516,10 @@ def joint_ladders(
         top = max(BANDWIDTH, math.sqrt(m / (lin * hi)))
         rungs = []
         for factor in BANDWIDTHS:
-            d = joint_design(factor * top, (lo, hi), f, target.period_s, target.timing.joint(i))
+            d = joint_design(
+                factor * top, (lo, hi), f, target.period_s, target.timing.joint(i),
+                target.filter_use,
+            )  # fmt: skip
             if d is not None:
                 rungs.append((factor * top, d))
         out.append(rungs)
@@ -587,6 +650,12 @@ def _why(target: TuneTarget, model: RobotModel, found: Found) -> dict[str, str]:
         f" whole loop is refused or does not settle{trial_note}"
     )
     ratios = ", ".join(f"{d.ratio:g}" for d in found.designs)
+    slow = ""
+    if found.filter_use != FILTER_USE:
+        slow = (
+            f"; {found.filter_use:g}, not {FILTER_USE:g}, and M_a {found.m_a_factor:g}, not"
+            f" {M_A_FACTOR:g} x the theta bound: no candidate settled with those"
+        )
     damp = ", ".join(f"{d.damping:g}" for d in found.designs)
     eps_why = found.eps_why
     share = f"(5): M_P + M_D = {SHARE_5:g} (T - B^Ma_g), split evenly{speed_note}"
@@ -598,14 +667,14 @@ def _why(target: TuneTarget, model: RobotModel, found: Found) -> dict[str, str]:
             " phi_c held at the bound (more room below it, a faster unwinding)"
         )
     return {
-        "M_a": f"(3a): {M_A_FACTOR:g} x the theta bound ({target.robot.theta_bound_source}), at"
-        f" least {M_A_FLOOR:g} x its largest entry{raised}",
+        "M_a": f"(3a): {found.m_a_factor:g} x the theta bound"
+        f" ({target.robot.theta_bound_source}), at least {M_A_FLOOR:g} x its largest entry{raised}",
         "M_P": share,
         "M_D": share,
         "K_P": bw,
         "A": f"the filter's corner at ({ratios}) x the bandwidth: of {FILTER_RATIOS}, the"
-        f" fastest joint loop over its inertia range (T_s A at most {FILTER_USE:g} x Euler's"
-        f" edge {EDGE:g})",
+        f" fastest joint loop over its inertia range (T_s A at most {found.filter_use:g} x"
+        f" Euler's edge {EDGE:g}{slow})",
         "B": "A/4, the paper's ratio (section 5)",
         "K_D": f"damping ratio ({damp}) of the P loop through the dirty derivative, K_D B/A ="
         f" 2 zeta sqrt(K_P h): of {DAMPINGS}, the fastest joint loop over its inertia range",

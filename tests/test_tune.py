@@ -151,10 +151,50 @@ def test_tuned_where_an_estimate_winds_up_to_its_bound_the_lockstep_run_settles(
     assert (np.abs(rec["tau"]) < np.array(cfg.robot.torque_bounds)).all()
 
 
+@pytest.mark.slow
+def test_the_ur5e_at_10_ms_behind_a_period_tuned_settles_first_time(tmp_path, capsys):
+    """The UR5e at 10 ms with a period of actuation delay (hil tune refused it before:
+    its wrists' filter corner T_s A capped at 0.25 x Euler's edge held their K_P to 43, 12.5
+    and 6.6 N m/rad, and the estimates the shoulder's tipping winds up to their bounds moved
+    them over 1 deg; up to half the edge, 42, 50, 30): the proposal, from tune's second
+    stage with M_a 1.25 x the theta bound, passes hil check at that
+    delay, and its first lockstep run through the CAN stack settles within 1 deg in 10 s,
+    no fault, every measured step under the speed limit, |tau| below T."""
+    from can_helpers import run_recorded
+
+    import hil.tune as tune
+
+    out, rig = _slow_rig(tmp_path, "ur5e.toml", 0.01, 1)
+    assert main(["tune", str(rig), "--out", str(out)]) == 0, capsys.readouterr().err
+    gains, text = load_controller(out), out.read_text()
+    robot = load_run_config(rig).robot
+    floor = tune.M_A_FLOOR * max(robot.theta_bound)
+    assert gains.M_a == pytest.approx([max(1.25 * b, floor) for b in robot.theta_bound], rel=1e-5)
+    # the wrists' corners beyond the first stage's 0.25 x Euler's edge 2, within half of it
+    assert max(0.01 * a for a in gains.A[3:]) > 0.25 * 2.0
+    assert max(0.01 * a for a in gains.A) <= 0.5 * 2.0 + 1e-9
+    assert "actuation delay 1" in text and "no candidate settled with those" in text
+    capsys.readouterr()
+    assert main(["check", str(rig)]) == 0
+    assert "actuation delay 1" in capsys.readouterr().out
+    cfg = load_run_config(rig).with_overrides(run={"lockstep": True, "duration_s": 10.0})
+    rep, rec = run_recorded(cfg)
+    assert not rep.faulted, rep.stats.fault
+    err = np.degrees(rec["q"] - np.asarray(cfg.q_d))
+    assert np.abs(err[-1]).max() < 1.0
+    tail = err[-round(2.0 / 0.01) :]
+    assert (tail.max(axis=0) - tail.min(axis=0)).max() < 0.2
+    speed = np.degrees(np.abs(np.diff(rec["q"], axis=0))).max() / 0.01
+    assert speed < cfg.safety.max_speed_deg_s
+    assert (np.abs(rec["tau"]) < np.array(cfg.robot.torque_bounds)).all()
+
+
 def test_tune_says_which_limit_stops_it(monkeypatch):
     """Where no candidate settles and the best ends with an estimate held at its bound,
-    tune tries Gamma scaled to M_a, then that parameter's M_a raised, then refuses in one
-    line naming what held (each trial here: the elbow's estimate held, 1.3 deg off)."""
+    tune tries Gamma scaled to M_a, then that parameter's M_a raised, then all of it again
+    with the filter's corner up to half Euler's edge and M_a 1.25 x the theta bound, then
+    refuses in one line naming what held (each trial here: the elbow's estimate held, 1.3
+    deg off)."""
     import hil.tune as tune
     from hil.config import load_robot
     from hil.regulation import Timing
@@ -173,11 +213,16 @@ def test_tune_says_which_limit_stops_it(monkeypatch):
     msg = str(exc.value)
     assert "\n" not in msg and "theta_hat_2 held at the bound M_a" in msg
     assert "nor with Gamma_j = M_aj / max M_a, nor with M_a of theta_2 raised 2x" in msg
+    stage = "nor with the filter's corner up to 0.5 x Euler's edge and M_a = 1.25 x the theta"
+    assert stage in msg  # the second stage, tried and named
     M_a = tune.adaptive_bound(robot, make_model(robot))
     gammas = {g for g, _ in seen}
     assert (1.0, 1.0) in gammas and (1.0, M_a[1] / M_a[0]) in gammas
     raised = (M_a[0], 2 * M_a[1])
     assert (1.0, raised[1] / raised[0]) in gammas and raised in {m for _, m in seen}
+    floor = 0.02 * max(robot.theta_bound)
+    slow = [max(1.25 * b, floor) for b in robot.theta_bound]
+    assert any(m == pytest.approx(slow, rel=1e-12) for _, m in seen)
 
 
 def _joint_decays(h, f, k_p, k_d, a, b, period_s, delay, seconds=20.0):
@@ -226,6 +271,12 @@ def test_tune_reads_the_rig_timing_before_its_controller_file_exists(tmp_path, c
     code, out, _ = _tuned_rig(tmp_path, "demo.toml", ["--period", "0.005"])
     assert code == 0, capsys.readouterr().err
     assert "actuation delay 0" in out.read_text() and "torque on receipt" in out.read_text()
+    # the file's header names the command that wrote it and the rig it was tuned for
+    lines = out.read_text().splitlines()
+    header = " ".join(ln[2:] for ln in lines[: lines.index("[controller]")])
+    assert all(ln.startswith("# ") for ln in lines[: lines.index("[controller]")])
+    command = f"hil tune {(CONFIG / 'demo.toml').as_posix()} --period 0.005"
+    assert f"proposed by `{command}` for T_s = 5 ms, actuation delay 0" in header
 
 
 def test_a_light_arm_on_mit_motors_tuned_checked_certified_settles_first_time(tmp_path, capsys):
