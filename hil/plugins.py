@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 
     from .budget import FrameSpec
     from .canids import CanId
+    from .catalogue import FrameLayout
     from .config import RobotConfig
     from .controllers.base import Controller
     from .drives.base import JointIO
@@ -105,6 +106,10 @@ class DriveProfile:
     #: Every CAN id the group's frames use, host's and drives' (:mod:`hil.canids`): two
     #: groups on one bus may not share one. None: not declared, not checked.
     can_ids: Callable[[DriveContext], Sequence[CanId]] | None = None
+    #: The layouts of the frames the group and its host exchange, per configured node and
+    #: in the config's scales (:mod:`hil.catalogue`): ``hil dbc --config`` writes them as
+    #: one DBC. None: not declared, and ``hil dbc`` says so.
+    layouts: Callable[[DriveContext], Sequence[FrameLayout]] | None = None
 
     def loop_timing(self, ctx: DriveContext) -> LoopTiming:
         t = self.timing

@@ -49,7 +49,23 @@ def test_the_dbc_follows_the_configs_node_ids_and_resolution(tmp_path: Path) -> 
     assert comments["DRIVE_5"] == "drive of joint 1" and comments["DRIVE_9"] == "drive of joint 2"
 
 
-def test_a_config_without_default_protocol_drives_is_one_line(tmp_path: Path) -> None:
-    r = _hil("dbc", "--config", str(ROOT / "config" / "sim_cia402.toml"), cwd=tmp_path)
-    assert r.returncode == 2 and len(r.stderr.splitlines()) == 1
-    assert "[protocol]" in r.stderr and not list(tmp_path.iterdir())
+def test_a_bus_with_no_group_is_one_line(tmp_path: Path) -> None:
+    r = _hil("dbc", "--config", str(ROOT / "config" / "sim_cia402.toml"), "--bus", "can9",
+             cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 2 and len(r.stderr.splitlines()) == 1, r.stderr
+    assert "can9" in r.stderr and not list(tmp_path.iterdir())
+
+
+def test_each_bus_of_a_two_bus_rig_is_its_own_dbc(tmp_path: Path) -> None:
+    """config/sim_two_buses.toml: the ODrive axis on [bus], the MIT motor on can1."""
+    cfg = str(ROOT / "config" / "sim_two_buses.toml")
+    names = {}
+    for bus, out in (("", "can0.dbc"), ("can1", "can1.dbc"), (None, "both.dbc")):
+        extra = () if bus is None else ("--bus", bus)
+        r = _hil("dbc", "--config", cfg, *extra, "--out", out, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        db = cantools.database.load_file(tmp_path / out, strict=True)
+        names[bus] = {m.name for m in db.messages}
+    assert names[""] and all(n.startswith("Axis0_") for n in names[""])
+    assert names["can1"] == {"MIT_CMD_2", "MIT_REPLY"}
+    assert names[None] == names[""] | names["can1"]

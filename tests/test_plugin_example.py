@@ -126,6 +126,18 @@ def test_demo_on_the_example_plugins_regulates(site, tmp_path):
         assert all(abs(u) <= b for u, b in zip(msg["u"], bound)), msg
 
 
+@pytest.mark.slow
+def test_hil_dbc_names_a_profile_that_declares_no_layouts(site, tmp_path):
+    """minidrive declares its CAN ids but no frame layouts: ``hil dbc`` says so in one
+    line naming it, and writes nothing."""
+    out = tmp_path / "x.dbc"
+    r = hil("dbc", "--config", str(DEMO.relative_to(ROOT)), "--out", str(out), site=site)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "'minidrive'" in lines[0] and "layouts" in lines[0], lines
+    assert not out.exists()
+
+
 def _assert_at_rest(samples: list, torque_lsb: tuple[float, ...]) -> None:
     """Each ``(q, q_err)`` at the satpd equilibrium ``ē = −K_P⁻¹ G(q)(θ_p − θ)`` on the
     paper's arm, within two encoder counts (2^20 a turn) and a torque LSB through ``K_P``."""

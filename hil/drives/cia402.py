@@ -56,6 +56,7 @@ from canopen.nmt import NMT_STATES
 
 from ..budget import FrameSpec
 from ..canids import CanId
+from ..catalogue import HOST, BusNode, FrameLayout, SignalLayout
 from ..errors import ConfigError, StartupError
 from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.cia402 import (
@@ -77,6 +78,7 @@ from ..protocols.cia402 import (
     NMT_OPERATIONAL,
     NMT_PRE_OPERATIONAL,
     NMT_START,
+    NMT_STOPPED,
     OD_ABORT_CONNECTION,
     OD_CONTROLWORD,
     OD_CYCLE_PERIOD,
@@ -893,6 +895,62 @@ def can_ids(ctx: DriveContext) -> list[CanId]:
     return out
 
 
+def layouts(ctx: DriveContext) -> list[FrameLayout]:
+    """NMT, SYNC and each node's frames as this host maps and uses them: TPDO1 (0x6064
+    position in rad by ``counts_per_rev``, 0x6041), RPDO1 (0x6071 in N m by
+    ``rated_torque_nm``, per mille where the config leaves it to the drive, 0x6040),
+    EMCY, heartbeat, and the default SDO channels (expedited: a segmented transfer's
+    bytes 1-7 are data)."""
+    c = ctx.section
+    nodes = [BusNode(f"CIA402_{n}", f"CiA 402 drive {n}, joint {j + 1}")
+             for n, j in zip(c.node_ids, ctx.joints)]  # fmt: skip
+    out = [
+        FrameLayout("NMT", 0x000, 2, (
+            SignalLayout("command", 0, 8, choices=_NMT_COMMANDS),
+            SignalLayout("node", 8, 8, comment="0: every node"),
+        ), (HOST,), tuple(nodes)),
+        FrameLayout("CANOPEN_SYNC", SYNC_ID, 0, (), (HOST,), tuple(nodes),
+                    comment="no counter byte: each drive samples 0x6064 and applies RPDO1"),
+    ]  # fmt: skip
+    rated = c.rated_torque_nm or (None,) * len(c.node_ids)
+    for n, node, r in zip(c.node_ids, nodes, rated):
+        torque = SignalLayout(
+            "target_torque", 0, 16, signed=True, scale=1 if r is None else r / 1000.0,
+            unit="permille" if r is None else "Nm", comment="0x6071, per mille of 0x6076",
+        )  # fmt: skip
+        to_host, to_drive = ((node,), (HOST,)), ((HOST,), (node,))
+        out += [
+            FrameLayout(f"TPDO1_{n}", TPDO1_BASE + n, 6, (
+                SignalLayout("position", 0, 32, signed=True, scale=2 * math.pi / c.counts_per_rev,
+                             unit="rad", comment="0x6064 position actual value"),
+                SignalLayout("statusword", 32, 16, comment="0x6041"),
+            ), *to_host),
+            FrameLayout(f"RPDO1_{n}", RPDO1_BASE + n, 4, (
+                torque, SignalLayout("controlword", 16, 16, comment="0x6040"),
+            ), *to_drive),
+            FrameLayout(f"CANOPEN_EMCY_{n}", EMCY_BASE + n, 8, (
+                SignalLayout("error_code", 0, 16), SignalLayout("error_register", 16, 8),
+                SignalLayout("manufacturer", 24, 40),
+            ), *to_host),
+            FrameLayout(f"CANOPEN_HEARTBEAT_{n}", HEARTBEAT_BASE + n, 1, (
+                SignalLayout("nmt_state", 0, 7, choices=_NMT_STATES),
+            ), *to_host),
+            FrameLayout(f"SDO_TX_{n}", SDO_TX_BASE + n, 8, _SDO_FIELDS, *to_host),
+            FrameLayout(f"SDO_RX_{n}", SDO_RX_BASE + n, 8, _SDO_FIELDS, *to_drive),
+        ]  # fmt: skip
+    return out
+
+
+_NMT_COMMANDS = {NMT_START: "START", 0x02: "STOP", NMT_PRE_OPERATIONAL: "PRE_OPERATIONAL",
+                 0x81: "RESET_NODE", 0x82: "RESET_COMMUNICATION"}  # fmt: skip
+_NMT_STATES = {NMT_BOOTUP: "BOOTUP", NMT_STOPPED: "STOPPED", NMT_OPERATIONAL: "OPERATIONAL",
+               0x7F: "PRE_OPERATIONAL"}  # fmt: skip
+_SDO_FIELDS = (
+    SignalLayout("command_specifier", 0, 8), SignalLayout("index", 8, 16),
+    SignalLayout("subindex", 24, 8), SignalLayout("data", 32, 32),
+)  # fmt: skip
+
+
 PROFILE = DriveProfile(
     "cia402",
     "cia402",
@@ -905,4 +963,5 @@ PROFILE = DriveProfile(
     timing=timing,
     torque_limit=torque_limit,
     can_ids=can_ids,
+    layouts=layouts,
 )

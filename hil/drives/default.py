@@ -20,6 +20,7 @@ import can
 
 from ..budget import FrameSpec
 from ..canids import CanId
+from ..catalogue import FrameLayout
 from ..errors import ProtocolError, StartupError
 from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.default import (
@@ -39,6 +40,7 @@ from ..protocols.default import (
     WireConfig,
     encode_ack,
     frame_ids,
+    frame_layouts,
 )
 from ..safety import FaultReason
 from .base import JointIO, check_position_range, check_torque_range
@@ -396,6 +398,11 @@ def can_ids(ctx: DriveContext) -> list[CanId]:
 _ROLE = {k: k.value for k in FrameKind} | {FrameKind.LIMIT: "config", FrameKind.LIMIT_ACK: "config"}
 
 
+def layouts(ctx: DriveContext) -> list[FrameLayout]:
+    """Every frame of the codec's own table, in the group's ids and scales."""
+    return frame_layouts(ctx.section, ctx.joints)
+
+
 def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     """DRIVE_LIMIT: each drive is given ``tau_max`` before ENABLE and must acknowledge it."""
     return ctx.tau_max
@@ -413,4 +420,5 @@ PROFILE = DriveProfile(
     timing=timing,
     torque_limit=torque_limit,
     can_ids=can_ids,
+    layouts=layouts,
 )

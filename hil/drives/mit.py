@@ -29,11 +29,13 @@ copy of a reply is counted and never a position (:mod:`hil.drives.polled`).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import can
 
 from ..budget import FrameSpec
 from ..canids import CanId
+from ..catalogue import HOST, BusNode, FrameLayout, SignalLayout, be_start, ranged
 from ..errors import ProtocolError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.mit import (
@@ -221,6 +223,50 @@ def torque_limit(ctx: DriveContext) -> tuple[float, ...]:
     return tuple(Codec(MODELS[m]).field.t_max for m in ctx.section.models)
 
 
+def layouts(ctx: DriveContext) -> list[FrameLayout]:
+    """Each motor's command on its id and every reply on the master id (multiplexed by
+    byte 0, the motor's id), big-endian bit fields over each model's ranges as the
+    firmware scales them: ``x = raw · (max − min) / (2^bits − 1) + min`` (rad, rad/s, N m
+    at the motor). The special commands (``FF…FC`` enter, ``FD`` exit, ``FE`` zero) are
+    commands too to a DBC: every field at its top code."""
+    cfg = ctx.section
+    motors = [
+        (n, MODELS[m], BusNode(f"MIT_{n}", f"MIT motor {n} ({m}), joint {j + 1}"))
+        for n, m, j in zip(cfg.node_ids, cfg.models, ctx.joints)
+    ]
+    out = [
+        FrameLayout(f"MIT_CMD_{n}", n, 8, (
+            ranged("p_des", be_start(0), 16, -m.p_max, m.p_max, "rad"),
+            ranged("v_des", be_start(2), 12, -m.v_max, m.v_max, "rad/s"),
+            ranged("kp", be_start(3, 3), 12, 0.0, m.kp_max, "Nm/rad"),
+            ranged("kd", be_start(5), 12, 0.0, m.kd_max, "Nm*s/rad"),
+            ranged("t_ff", be_start(6, 3), 12, -m.t_max, m.t_max, "Nm"),
+        ), (HOST,), (node,), comment="tau = kp (p_des - p) + kd (v_des - v) + t_ff; FF FF FF "
+           "FF FF FF FF FC enters motor mode, ...FD exits it, ...FE sets the zero")
+        for n, m, node in motors
+    ]  # fmt: skip
+    reply: list[SignalLayout] = [
+        SignalLayout("motor", 0, 8, multiplexer=True,
+                     choices={n: node.name for n, _, node in motors}),
+    ]  # fmt: skip
+    for n, m, _ in motors:
+        fields = [
+            ranged(f"p_{n}", be_start(1), 16, -m.p_max, m.p_max, "rad"),
+            ranged(f"v_{n}", be_start(3), 12, -m.v_max, m.v_max, "rad/s"),
+            ranged(f"t_{n}", be_start(4, 3), 12, -m.t_max, m.t_max, "Nm"),
+        ]
+        if cfg.reply_bytes == 8:
+            fields += [
+                SignalLayout(f"temperature_{n}", 48, 8, unit="degC"),
+                SignalLayout(f"error_{n}", 56, 8, choices=ERRORS),
+            ]
+        reply += [replace(f, mux_ids=(n,)) for f in fields]
+    out.append(FrameLayout("MIT_REPLY", cfg.master_id, cfg.reply_bytes, tuple(reply),
+                           tuple(node for *_, node in motors), (HOST,),
+                           comment="every motor's answer, byte 0 its id"))  # fmt: skip
+    return out
+
+
 PROFILE = DriveProfile(
     "mit",
     "mit",
@@ -234,4 +280,5 @@ PROFILE = DriveProfile(
     timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
     can_ids=can_ids,
+    layouts=layouts,
 )

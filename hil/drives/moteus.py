@@ -33,12 +33,18 @@ import can
 
 from ..budget import FrameSpec
 from ..canids import CanId
+from ..catalogue import HOST, BusNode, FrameLayout, SignalLayout
 from ..errors import ConfigError, ProtocolError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.moteus import (
     FAULTS,
+    INT8,
+    NOP,
+    QUERY,
+    SCALES,
     Mode,
     MoteusConfig,
+    Reg,
     Reply,
     arbitration_id,
     decode_reply,
@@ -251,6 +257,75 @@ def can_ids(ctx: DriveContext) -> list[CanId]:
     return out
 
 
+def layouts(ctx: DriveContext) -> list[FrameLayout]:
+    """The host's fixed frames (CAN-FD) and the servos' replies, per servo. All three of
+    the host's frames go to one id, so the command is multiplexed by its first three
+    bytes: the position command (32 bytes: τ_ff, kp and kd scale 0, the torque limit, as
+    floats, then the query and NOP padding), the stop (12) and the query alone (6); the
+    two short ones decode as truncated frames. Units at the servo: rev, rev/s, N m."""
+    host = ctx.section.source_id
+    out = []
+    for n, j in zip(ctx.section.node_ids, ctx.joints):
+        servo = BusNode(f"MOTEUS_{n}", f"moteus servo {n}, joint {j + 1}")
+        reply = arbitration_id(n, host, False)
+        out += [
+            FrameLayout(f"MOTEUS_CMD_{n}", arbitration_id(host, n, True), COMMAND_BYTES,
+                        _COMMAND, (HOST,), (servo,), extended=True, fd=True,
+                        comment="position mode with the default query, a stop, or the query"),
+            FrameLayout(f"MOTEUS_REPLY_{n}", reply, REPLY_BYTES, _REPLY, (servo,), (HOST,),
+                        extended=reply > 0x7FF, fd=True, comment="the answer to the query"),
+        ]  # fmt: skip
+    return out
+
+
+def _head(frame: bytes) -> int:
+    return int.from_bytes(frame[:3], "little")
+
+
+_POSITION, _STOP, _QUERY = _head(encode_position(0.0, 1.0)), _head(encode_stop()), _head(QUERY)
+_QUERY_NAME = {int.from_bytes(QUERY, "little"): "MODE_POS_VEL_TORQUE_VOLT_TEMP_FAULT"}
+_WRITE_F4 = int.from_bytes(encode_position(0.0, 1.0)[3:6], "little")
+_NOPS = int.from_bytes(bytes((NOP,)) * 4, "little")
+
+
+def _float(name: str, start: int, unit: str, mux: int | None = None) -> SignalLayout:
+    return SignalLayout(name, start, 32, is_float=True, unit=unit,
+                        mux_ids=() if mux is None else (mux,))  # fmt: skip
+
+
+def _int8(name: str, start: int, reg: Reg, unit: str) -> SignalLayout:
+    return SignalLayout(name, start, 8, signed=True, scale=SCALES[reg][INT8], unit=unit,
+                        comment="-128: NaN")  # fmt: skip
+
+
+_COMMAND = (
+    SignalLayout("head", 0, 24, multiplexer=True,
+                 choices={_POSITION: "POSITION", _STOP: "STOP", _QUERY: "QUERY"},
+                 comment="write int8 x1 to 0x000 (mode 10 or 0), or the query's first read"),
+    SignalLayout("registers", 24, 24, choices={_WRITE_F4: "WRITE_F32_X4_FROM_0x022"},
+                 mux_ids=(_POSITION,)),
+    _float("feedforward_torque", 48, "Nm", _POSITION),
+    _float("kp_scale", 80, "", _POSITION),
+    _float("kd_scale", 112, "", _POSITION),
+    _float("maximum_torque", 144, "Nm", _POSITION),
+    SignalLayout("query", 176, 48, choices=_QUERY_NAME, mux_ids=(_POSITION,)),
+    SignalLayout("padding", 224, 32, choices={_NOPS: "NOP"}, mux_ids=(_POSITION,)),
+    SignalLayout("stop_query", 24, 48, choices=_QUERY_NAME, mux_ids=(_STOP,)),
+    SignalLayout("stop_padding", 72, 24, choices={_NOPS & 0xFFFFFF: "NOP"}, mux_ids=(_STOP,)),
+    SignalLayout("query_rest", 24, 24, mux_ids=(_QUERY,),
+                 comment="float x3 from 0x001, int8 x3 from 0x00d"),
+)  # fmt: skip
+_REPLY = (
+    SignalLayout("mode", 16, 8, signed=True, choices={int(m): m.name for m in Mode}),
+    _float("position", 40, "rev"),
+    _float("velocity", 72, "rev/s"),
+    _float("torque", 104, "Nm"),
+    _int8("voltage", 152, Reg.VOLTAGE, "V"),
+    _int8("temperature", 160, Reg.TEMPERATURE, "degC"),
+    SignalLayout("fault", 168, 8, choices=FAULTS),
+)  # fmt: skip
+
+
 PROFILE = DriveProfile(
     "moteus",
     "moteus",
@@ -263,4 +338,5 @@ PROFILE = DriveProfile(
     timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
     can_ids=can_ids,
+    layouts=layouts,
 )

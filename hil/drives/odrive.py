@@ -20,14 +20,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from enum import IntEnum
 
 import can
 
 from ..budget import FrameSpec
 from ..canids import CanId
+from ..catalogue import HOST, BusNode, FrameLayout, SignalLayout
 from ..errors import ProtocolError, StartupError
 from ..plugins import DriveContext, DriveProfile, LoopTiming
 from ..protocols.odrive import (
+    ERRORS,
     HOST_CMDS,
     WATCHDOG_TIMER_EXPIRED,
     AxisState,
@@ -264,6 +267,56 @@ _ROLE = (
 )  # fmt: skip
 
 
+def layouts(ctx: DriveContext) -> list[FrameLayout]:
+    """Each axis' frames with the message, node and signal names of ODrive's own DBC
+    (odriverobotics/ODrive ``tools/odrive-cansimple.dbc``, ``VERSION "0.5.6"``:
+    ``Axis<k>_<message>``, ``ODrive_Axis<k>``; floats IEEE), k the node id, lengths as
+    this host sends them (ODrive takes a frame shorter than that DBC's 8 bytes). Where
+    firmware 0.6 differs from that file, the layout is 0.6's, as the codec: the
+    heartbeat's byte 5 is the procedure result and bit 48 the trajectory-done flag
+    (0.5.6 had error flags there), the axis errors are 0.6's ODriveError bits, and
+    Clear_Errors carries one byte (identify). Positions in turns of the motor."""
+    out = []
+    for k, j in zip(ctx.section.node_ids, ctx.joints):
+        axis = BusNode(f"ODrive_Axis{k}", f"ODrive axis {k}, joint {j + 1}")
+        for cmd, length, signals in _FRAMES:
+            to_host = cmd in (Cmd.HEARTBEAT, Cmd.GET_ENCODER_ESTIMATES)
+            senders, receivers = ((axis,), (HOST,)) if to_host else ((HOST,), (axis,))
+            out.append(FrameLayout(f"Axis{k}_{_NAMES[cmd]}", frame_id(k, cmd), length, signals,
+                                   senders, receivers))  # fmt: skip
+    return out
+
+
+def _f32(name: str, start: int, unit: str) -> SignalLayout:
+    return SignalLayout(name, start, 32, is_float=True, unit=unit)
+
+
+def _enum(name: str, start: int, bits: int, values: type[IntEnum] | dict[int, str]) -> SignalLayout:
+    choices = {int(v): v.name for v in values} if isinstance(values, type) else values
+    return SignalLayout(name, start, bits, choices=choices)
+
+
+_NAMES = {
+    Cmd.HEARTBEAT: "Heartbeat", Cmd.SET_AXIS_STATE: "Set_Axis_State",
+    Cmd.GET_ENCODER_ESTIMATES: "Get_Encoder_Estimates",
+    Cmd.SET_CONTROLLER_MODE: "Set_Controller_Mode", Cmd.SET_INPUT_TORQUE: "Set_Input_Torque",
+    Cmd.CLEAR_ERRORS: "Clear_Errors",
+}  # fmt: skip
+_FRAMES: tuple[tuple[Cmd, int, tuple[SignalLayout, ...]], ...] = (
+    (Cmd.HEARTBEAT, 8, (
+        _enum("Axis_Error", 0, 32, {0: "NONE"} | ERRORS), _enum("Axis_State", 32, 8, AxisState),
+        SignalLayout("Procedure_Result", 40, 8), SignalLayout("Trajectory_Done_Flag", 48, 1),
+    )),
+    (Cmd.SET_AXIS_STATE, 4, (_enum("Axis_Requested_State", 0, 32, AxisState),)),
+    (Cmd.GET_ENCODER_ESTIMATES, 8, (_f32("Pos_Estimate", 0, "rev"),
+                                    _f32("Vel_Estimate", 32, "rev/s"))),
+    (Cmd.SET_CONTROLLER_MODE, 8, (_enum("Control_Mode", 0, 32, ControlMode),
+                                  _enum("Input_Mode", 32, 32, InputMode))),
+    (Cmd.SET_INPUT_TORQUE, 4, (_f32("Input_Torque", 0, "Nm"),)),
+    (Cmd.CLEAR_ERRORS, 1, (SignalLayout("Identify", 0, 8),)),
+)  # fmt: skip
+
+
 PROFILE = DriveProfile(
     "odrive",
     "odrive",
@@ -275,4 +328,5 @@ PROFILE = DriveProfile(
     measures=measures,
     timing=LoopTiming(0, 0, "estimates polled by RTR as the cycle starts; torque on receipt"),
     can_ids=can_ids,
+    layouts=layouts,
 )

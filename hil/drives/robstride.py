@@ -28,6 +28,7 @@ import can
 
 from ..budget import FrameSpec
 from ..canids import CanId
+from ..catalogue import BIG, HOST, BusNode, FrameLayout, SignalLayout, be_start, ranged
 from ..errors import ProtocolError
 from ..plugins import DriveContext, DriveProfile
 from ..protocols.robstride import (
@@ -37,6 +38,7 @@ from ..protocols.robstride import (
     FAULT_WORD_BITS,
     FEEDBACK,
     GET_ID,
+    MODE_RESET,
     MODE_RUN,
     MODELS,
     MODES,
@@ -47,6 +49,7 @@ from ..protocols.robstride import (
     RobstrideConfig,
     decode_fault_frame,
     fault_text,
+    make_id,
     mode_frame,
     split_id,
 )
@@ -245,6 +248,54 @@ def can_ids(ctx: DriveContext) -> list[CanId]:
     return out
 
 
+def layouts(ctx: DriveContext) -> list[FrameLayout]:
+    """What a DBC can describe of the private protocol: the frames whose id is fixed.
+    Each motor's feedback (type 2) in run and in reset mode without faults (angle,
+    velocity, torque over its model's ranges, big-endian; temperature), its fault frame
+    (type 21), and the host's enable, stop and set-zero (types 3, 4, 6). A DBC matches
+    exact ids, and this protocol carries data in the id: the operation-control frame
+    (type 1) has the torque in data area 2, so each torque is an id of its own and no
+    DBC message describes it; a feedback frame with a fault bit set, or in calibration
+    mode, has an id of its own too and is not described either."""
+    cfg = ctx.section
+    out = []
+    for n, name, j in zip(cfg.node_ids, cfg.models, ctx.joints):
+        m = MODELS[name]
+        motor = BusNode(f"ROBSTRIDE_{n}", f"Robstride motor {n} ({name}), joint {j + 1}")
+        to_motor, to_host = ((HOST,), (motor,)), ((motor,), (HOST,))
+        feedback = (
+            ranged("angle", be_start(0), 16, -m.p_max, m.p_max, "rad"),
+            ranged("velocity", be_start(2), 16, -m.v_max, m.v_max, "rad/s"),
+            ranged("torque", be_start(4), 16, -m.t_max, m.t_max, "Nm"),
+            SignalLayout("temperature", be_start(6), 16, BIG, scale=0.1, unit="degC"),
+        )
+        out += [
+            FrameLayout(f"RS_FEEDBACK_{mode.upper()}_{n}",
+                        make_id(FEEDBACK, code << 14 | n, cfg.host_id), 8, feedback, *to_host,
+                        extended=True, comment=f"type 2 in {mode} mode, no fault bit set")
+            for code, mode in ((MODE_RUN, "run"), (MODE_RESET, "reset"))
+        ]  # fmt: skip
+        out.append(FrameLayout(f"RS_FAULT_{n}", make_id(FAULT_FEEDBACK, n, cfg.host_id), 8, (
+            SignalLayout("fault", 0, 32, comment=_bits(FAULT_WORD_BITS)),
+            SignalLayout("warning", 32, 32),
+        ), *to_host, extended=True, comment="type 21 fault feedback"))  # fmt: skip
+        out += [
+            FrameLayout(f"RS_{what}_{n}", make_id(kind, cfg.host_id, n), 8,
+                        (SignalLayout(arg, 0, 8),), *to_motor, extended=True,
+                        comment=f"type {kind}")
+            for kind, what, arg in _MODE_FRAMES
+        ]  # fmt: skip
+    return out
+
+
+def _bits(table: dict[int, str]) -> str:
+    return ", ".join(f"bit {b} {name}" for b, name in table.items())
+
+
+_MODE_FRAMES = ((ENABLE, "ENABLE", "data0"), (STOP, "STOP", "clear_faults"),
+                (SET_ZERO, "SET_ZERO", "set_zero"))  # fmt: skip
+
+
 #: The communication types this host sends and the motors answer with, and their roles.
 _TO_MOTOR = ((CONTROL, "torque"), (ENABLE, "command"), (STOP, "command"), (SET_ZERO, "command"))
 _TO_HOST = ((FEEDBACK, "state"), (FAULT_FEEDBACK, "emcy"))
@@ -263,4 +314,5 @@ PROFILE = DriveProfile(
     timing=REQUEST_RESPONSE,
     torque_limit=torque_limit,
     can_ids=can_ids,
+    layouts=layouts,
 )

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import NoReturn
 
+from ..catalogue import HOST, BusNode, FrameLayout, SignalLayout
 from ..config import require
 from ..errors import ProtocolError
 from .cia301 import fixed_meaning
@@ -553,6 +554,45 @@ def frame_ids(cfg: WireConfig) -> dict[tuple[FrameKind, int], int]:
             owner[arb] = name
             ids[(layout.kind, node)] = arb
     return ids
+
+
+def frame_layouts(cfg: WireConfig, joints: Sequence[int] | None = None) -> list[FrameLayout]:
+    """Every frame of :data:`LAYOUTS` for ``cfg``'s nodes (the drive of ``node_ids[i]``
+    serves rig joint ``joints[i]``, 0-based; default: ``i``), by id: the DBC's source."""
+    served = range(len(cfg.node_ids)) if joints is None else joints
+    drive = {
+        n: BusNode(f"DRIVE_{n}", f"drive of joint {j + 1}") for n, j in zip(cfg.node_ids, served)
+    }
+    out = []
+    for (kind, node), arb in sorted(frame_ids(cfg).items(), key=lambda item: item[1]):
+        layout = LAYOUTS[kind]
+        if layout.from_host:
+            to = (drive[node],) if layout.per_node else tuple(drive.values())
+            senders, receivers = (HOST,), to
+        else:
+            senders, receivers = (drive[node],), (HOST,)
+        signals, start = [], 0
+        for f in layout.fields:
+            if not f.reserved:
+                signals.append(_signal(f, start, cfg))
+            start += f.bits
+        out.append(FrameLayout(layout.frame_name(node), arb, layout.packer.size, tuple(signals),
+                               senders, receivers, comment=layout.doc))  # fmt: skip
+    return out
+
+
+def _signal(f: Field, start: int, cfg: WireConfig) -> SignalLayout:
+    """A field's signal: in the config's scale, its range the raw type's (the enum's)."""
+    scale = getattr(cfg, f.scale_attr) if f.scale_attr else 1
+    lo, hi = f.lo, f.hi
+    choices = None
+    if f.choices is not None:
+        choices = {int(m): m.name for m in f.choices}
+        lo, hi = min(choices), max(choices)
+    return SignalLayout(
+        f.signal_name, start, f.bits, signed=f.signed, scale=scale, minimum=lo * scale,
+        maximum=hi * scale, unit=f.unit, choices=choices, comment=f.doc,
+    )  # fmt: skip
 
 
 # --------------------------------------------------------------------------- codec
