@@ -14,13 +14,15 @@ using it warns (:class:`DeprecationWarning`, naming what replaces it), as python
 ``advance_realtime``, ``watchdogs``, ``expire`` and ``from_host``; 0.x's names still work
 and warn, until 2.0. 1.0 also opened :class:`RequestIO` (a drive that answers each frame
 of ours) and :class:`PolledIO` (replies paired with requests by time), their hooks named
-without the underscore they had inside the package.
+without the underscore they had inside the package, and the frame layouts a profile
+declares for ``hil dbc`` (:class:`FrameLayout`, :class:`SignalLayout`, :class:`BusNode`).
 """
 
 from __future__ import annotations
 
 from .budget import FrameSpec
 from .canids import ROLES, CanId
+from .catalogue import HOST, BusNode, FrameLayout, SignalLayout
 from .config import RobotConfig, Vec, all_positive, require, same_length
 from .controllers.base import Controller, Gains
 from .drives.base import (
@@ -55,9 +57,11 @@ from .tuning import TuningReport
 
 __all__ = [
     "API_VERSION",
+    "HOST",
     "REQUEST_RESPONSE",
     "ROLES",
     "BusError",
+    "BusNode",
     "CanId",
     "ConfigError",
     "Controller",
@@ -66,6 +70,7 @@ __all__ = [
     "DriveProfile",
     "DriveState",
     "FaultCode",
+    "FrameLayout",
     "FrameSpec",
     "Gains",
     "HilError",
@@ -79,6 +84,7 @@ __all__ = [
     "RobotModel",
     "RobotModelPlugin",
     "Sat",
+    "SignalLayout",
     "StartupError",
     "TuningError",
     "TuningReport",

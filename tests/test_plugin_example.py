@@ -170,6 +170,29 @@ def test_a_request_response_plugin_regulates_and_gets_faults_and_the_id_check(si
 
 
 @pytest.mark.slow
+def test_a_request_response_plugin_gets_a_dbc_from_its_layouts(site, tmp_path, monkeypatch):
+    """``hil dbc`` of the mitvariant rig: cantools decodes the plug-in's own frames (its
+    encoder, not the DBC's) to what it put in, and encodes a torque to the plug-in's bytes."""
+    import cantools
+
+    monkeypatch.syspath_prepend(str(EXAMPLE))
+    from hil_example import mitvariant as mv
+
+    out = tmp_path / "mv.dbc"
+    r = hil("dbc", "--config", str(MITVARIANT.relative_to(ROOT)), "--out", str(out), site=site)
+    assert r.returncode == 0, r.stdout + r.stderr
+    db = cantools.database.load_file(out)
+    reply = db.get_message_by_frame_id(0x7C0 + 2)
+    got = reply.decode(mv.encode_reply(0.5, -1.25, 1, mv.COMMAND))
+    assert got["Position"] == pytest.approx(0.5) and got["Velocity"] == pytest.approx(-1.25)
+    assert str(got["State"]) == "ENABLED" and str(got["Answered"]) == "COMMAND"
+    command = db.get_message_by_frame_id(1)
+    raw = mv.encode_command(-7.3, 0.01)
+    assert command.decode(raw)["Torque"] == pytest.approx(mv.decode_command(raw, 0.01))
+    assert command.encode({"Torque": -7.3}) == raw
+
+
+@pytest.mark.slow
 def test_hil_dbc_names_a_profile_that_declares_no_layouts(site, tmp_path):
     """minidrive declares its CAN ids but no frame layouts: ``hil dbc`` says so in one
     line naming it, and writes nothing."""

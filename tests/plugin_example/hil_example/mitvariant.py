@@ -5,8 +5,9 @@ answers each frame of ours with what it measured as the frame arrived, but it ha
 frames of its own and answers on an id of its own (``reply_base + node``) instead of the
 common master id. It exercises the plug-in API's request/response base
 (:class:`hil.extend.RequestIO`) and a twin built on :class:`firmware_sim.extend.BusNode`;
-with its CAN ids declared (:func:`can_ids`), it gets the id-clash check and fault
-injection by role with no code of its own. All frames are 8 bytes, 11-bit ids:
+with its CAN ids and frame layouts declared (:func:`can_ids`, :func:`layouts`), it gets
+the id-clash check, fault injection by role and ``hil dbc`` with no code of its own. All
+frames are 8 bytes, 11-bit ids:
 
 ==========  ==================  ===========================================================
 frame       id                  data (little-endian)
@@ -35,16 +36,20 @@ import can
 
 from firmware_sim.extend import BusNode, NodeTiming, TimeMode
 from hil.extend import (
+    HOST,
     REQUEST_RESPONSE,
     CanId,
     DriveContext,
     DriveProfile,
     DriveState,
+    FrameLayout,
     ProtocolError,
     RequestIO,
+    SignalLayout,
     check_torque_range,
     require,
 )
+from hil.extend import BusNode as Node
 
 ENABLE = b"\xff" * 7 + b"\xf0"
 REST = b"\xff" * 7 + b"\xf1"
@@ -300,6 +305,29 @@ def can_ids(ctx: DriveContext) -> list[CanId]:
     return out
 
 
+_ANSWERED = {COMMAND: "COMMAND", ENABLED: "ENABLE", RESTED: "REST", RESETTING: "RESET"}
+
+
+def layouts(ctx: DriveContext) -> list[FrameLayout]:
+    """Each motor's COMMAND and REPLY for ``hil dbc`` (the mode frames share the command's id:
+    they decode as a torque of -1 LSB, as any tool reading the id alone would)."""
+    cfg, out = ctx.section, []
+    for n, j in zip(cfg.node_ids, ctx.joints):
+        motor = Node(f"MOTOR_{n}", f"mitvariant motor {n}, joint {j + 1}")
+        torque = SignalLayout("Torque", 0, 16, signed=True, scale=cfg.torque_lsb, unit="N m")
+        out.append(FrameLayout(f"COMMAND_{n}", n, 8, (torque,), (HOST,), (motor,)))
+        reply = (
+            SignalLayout("Position", 0, 32, signed=True, scale=POS_LSB, unit="rad"),
+            SignalLayout("Velocity", 32, 16, signed=True, scale=VEL_LSB, unit="rad/s"),
+            SignalLayout("State", 48, 8, choices={0: "REST", 1: "ENABLED", 2: "TIMED_OUT"}),
+            SignalLayout(
+                "Answered", 56, 8, choices={0: "COMMAND", 1: "ENABLE", 2: "REST", 3: "RESET"}
+            ),
+        )
+        out.append(FrameLayout(f"REPLY_{n}", cfg.reply_base + n, 8, reply, (motor,), (HOST,)))
+    return out
+
+
 PROFILE = DriveProfile(
     "mitvariant",
     "mitvariant",
@@ -311,4 +339,5 @@ PROFILE = DriveProfile(
     measures=lambda ctx: ("dq",),
     timing=REQUEST_RESPONSE,
     can_ids=can_ids,
+    layouts=layouts,
 )
