@@ -115,13 +115,20 @@ def test_status_lists_faults_and_monitor_once_shows_them(tmp_path: Path) -> None
     th = threading.Thread(target=loop)
     th.start()
     try:
-        out = StringIO()
-        assert run_monitor(RIG, endpoint(port), once=True, timeout=20, out=out) == 0
+        # The event reaches the recorder's status some ticks after it was sent: a status
+        # published before then lists none (a race that once failed this test), so the
+        # monitor looks again until one lists it, or the deadline.
+        end = time.monotonic() + 30.0
+        while True:
+            out = StringIO()
+            assert run_monitor(RIG, endpoint(port), once=True, timeout=20, out=out) == 0
+            text = out.getvalue()
+            if "faults: 1" in text or time.monotonic() > end:
+                break
     finally:
         done.set()
         th.join()
     tp.stop()
-    text = out.getvalue()
     assert "state RUNNING" in text and "theta_hat" in text
     assert "faults: 1" in text and "E_LIMIT" in text
     assert "\x1b[" not in text  # no ANSI in a snapshot
