@@ -47,9 +47,18 @@ class CanId:
             raise ConfigError(f"CAN id {self.what!r}: role {self.role!r} is not one of {ROLES}")
 
     @property
+    def width(self) -> int:
+        """Every bit of the id's width (11 or 29)."""
+        return EXT_MASK if self.extended else STD_MASK
+
+    @property
     def bits(self) -> int:
-        width = EXT_MASK if self.extended else STD_MASK
-        return width if self.mask is None else self.mask & width
+        return self.width if self.mask is None else self.mask & self.width
+
+    @property
+    def exact(self) -> bool:
+        """One id, not a block."""
+        return self.bits == self.width
 
     def overlaps(self, other: CanId) -> bool:
         if self.extended != other.extended:
@@ -63,8 +72,7 @@ class CanId:
         return (self.value & self.bits) | (other.value & other.bits)
 
     def text(self) -> str:
-        width = EXT_MASK if self.extended else STD_MASK
-        free, v, x = width & ~self.bits, self.value & self.bits, self.extended
+        free, v, x = self.width & ~self.bits, self.value & self.bits, self.extended
         if free == 0:
             return _hex(v, x)
         if free & (free + 1) == 0:  # the low bits free: a range
@@ -73,8 +81,7 @@ class CanId:
 
     def owner(self, group: str) -> str:
         """``group``, and the ids where this is more than one."""
-        whole = EXT_MASK if self.extended else STD_MASK
-        return group if self.bits == whole else f"{group}: {self.text()}"
+        return group if self.exact else f"{group}: {self.text()}"
 
 
 def _hex(v: int, extended: bool) -> str:
@@ -105,14 +112,11 @@ class RoleMap:
     def __init__(self, ids: Iterable[CanId]) -> None:
         with_role = [c for c in ids if c.role]
         self.roles = frozenset(c.role for c in with_role)
-        full = {False: STD_MASK, True: EXT_MASK}
         self._exact = {
-            (c.value & full[c.extended], c.extended, c.remote): c.role
-            for c in with_role
-            if c.bits == full[c.extended]
+            (c.value & c.width, c.extended, c.remote): c.role for c in with_role if c.exact
         }
         self._masked = sorted(
-            (c for c in with_role if c.bits != full[c.extended]),
+            (c for c in with_role if not c.exact),
             key=lambda c: -bin(c.bits).count("1"),
         )
 

@@ -30,7 +30,7 @@ from typing import Any, ClassVar, cast
 
 from .budget import cycle_time_s
 from .bus import open_bus
-from .canids import EXT_MASK, STD_MASK, RoleMap
+from .canids import RoleMap
 from .clock import MonotonicClock
 from .controllers.base import Controller
 from .drives.base import JointIO
@@ -263,7 +263,7 @@ def _answer_key(prof: Any, ctx: DriveContext) -> Callable[[Any], int]:
     with a role is exact (the look-up is the replay's own cost, counted with the host's
     by bench/bench_host_instructions.py: kept to an attribute read there)."""
     ids = [] if prof.can_ids is None else [c for c in prof.can_ids(ctx) if c.role]
-    if all(c.bits == (EXT_MASK if c.extended else STD_MASK) for c in ids):
+    if all(c.exact for c in ids):
         return _whole_id
     return RoleMap(ids).key
 
