@@ -39,6 +39,36 @@ REALTIME: dict[str, dict[str, Any]] = {
 }  # fmt: skip
 
 
+#: Each drive profile's shipped simulated rig, and the mixed one (CiA 402 beside the
+#: default protocol on one bus).
+SIM_CONFIGS = {
+    "hil": "config/demo.toml",
+    "mit": "config/sim_mit.toml",
+    "moteus": "config/sim_moteus.toml",
+    "odrive": "config/sim_odrive.toml",
+    "robstride": "config/sim_robstride.toml",
+    "cia402": "config/sim_cia402.toml",
+    "mixed": "config/sim_mixed.toml",
+}
+
+
+def tapped_run(path: str) -> tuple[RunConfig, Any, list[can.Message]]:
+    """A short lockstep run of a shipped rig, the twins in this process on a virtual bus,
+    every frame either side sent tapped: the config, the run's report, the frames."""
+    from hil.rig import run
+
+    cfg = rig_config(path, run={"duration_s": 0.2, "inline_sim": False})
+    tap = can.Bus(interface="virtual", channel=cfg.bus.channel, fd=True)
+    try:
+        rep = run(cfg, with_sim=True, quiet=True, record=False)
+        frames = []
+        while (m := tap.recv(timeout=0.2)) is not None:
+            frames.append(m)
+    finally:
+        tap.shutdown()
+    return cfg, rep, frames
+
+
 def rig_config(path: str, **overrides: dict[str, Any]) -> RunConfig:
     """A config of ``config/`` on a private virtual channel, lockstep, no telemetry."""
     cfg = load_run_config(ROOT / path)

@@ -17,11 +17,10 @@ from pathlib import Path
 
 import can
 import pytest
-from can_helpers import ROOT, rig_config
+from can_helpers import ROOT, SIM_CONFIGS, tapped_run
 
 from hil.canids import CanId, RoleMap
 from hil.errors import ConfigError
-from hil.rig import run
 from hil.runconfig import RunConfig, load_run_config
 
 MIXED = (ROOT / "config" / "sim_mixed.toml").read_text()
@@ -124,17 +123,6 @@ def test_blocks_and_widths() -> None:
     assert nmt.overlaps(CanId(0, "an MIT reply on master id 0"))
 
 
-PROFILES = {
-    "hil": "config/demo.toml",
-    "mit": "config/sim_mit.toml",
-    "moteus": "config/sim_moteus.toml",
-    "odrive": "config/sim_odrive.toml",
-    "robstride": "config/sim_robstride.toml",
-    "cia402": "config/sim_cia402.toml",
-    "mixed": "config/sim_mixed.toml",
-}
-
-
 def _declared(cfg: RunConfig) -> list[CanId]:
     out: list[CanId] = []
     for prof, ctx in cfg.contexts():
@@ -148,21 +136,13 @@ def _covered(ids: list[CanId], m: can.Message) -> bool:
     return any(probe.overlaps(d) or (d.service and d.value == m.arbitration_id) for d in ids)
 
 
-@pytest.mark.parametrize("name", sorted(PROFILES))
+@pytest.mark.parametrize("name", sorted(SIM_CONFIGS))
 def test_every_frame_on_the_wire_is_one_its_profile_declares(name: str) -> None:
     """A lockstep run from start-up to shutdown, the twins in the same process on a
     virtual bus, every frame either side sent tapped: each is among the declared ids,
     and has a role there (fault injection's ``frames``)."""
-    cfg = rig_config(PROFILES[name], run={"duration_s": 0.2, "inline_sim": False})
+    cfg, rep, frames = tapped_run(SIM_CONFIGS[name])
     ids = _declared(cfg)
-    tap = can.Bus(interface="virtual", channel=cfg.bus.channel, fd=True)
-    try:
-        rep = run(cfg, with_sim=True, quiet=True, record=False)
-        frames = []
-        while (m := tap.recv(timeout=0.2)) is not None:
-            frames.append(m)
-    finally:
-        tap.shutdown()
     assert not rep.faulted, rep.stats.fault
     assert len(frames) > 50
     stray = {(m.arbitration_id, m.is_extended_id) for m in frames if not _covered(ids, m)}

@@ -24,19 +24,11 @@ from typing import Any
 import can
 import cantools
 import pytest
-from can_helpers import ROOT, rig_config
+from can_helpers import ROOT, SIM_CONFIGS, tapped_run
 
 from hil.protocols import default, mit, moteus, odrive, robstride
-from hil.rig import run
 
-CONFIGS = {
-    "hil": "config/demo.toml",
-    "cia402": "config/sim_cia402.toml",
-    "mit": "config/sim_mit.toml",
-    "odrive": "config/sim_odrive.toml",
-    "moteus": "config/sim_moteus.toml",
-    "robstride": "config/sim_robstride.toml",
-}
+CONFIGS = {k: v for k, v in SIM_CONFIGS.items() if k != "mixed"}
 
 #: Message and signal names of ODrive's own DBC (odriverobotics/ODrive,
 #: tools/odrive-cansimple.dbc, VERSION "0.5.6"): "BO_ 1 Axis0_Heartbeat: 8 ODrive_Axis0"
@@ -70,16 +62,8 @@ def _dbc(config: str, tmp_path: Path) -> Any:
 
 
 def _tap(config: str) -> tuple[Any, list[can.Message]]:
-    """A short lockstep run, every frame on the wire tapped (tests/test_can_ids.py)."""
-    cfg = rig_config(config, run={"duration_s": 0.2, "inline_sim": False})
-    tap = can.Bus(interface="virtual", channel=cfg.bus.channel, fd=True)
-    try:
-        rep = run(cfg, with_sim=True, quiet=True, record=False)
-        frames = []
-        while (m := tap.recv(timeout=0.2)) is not None:
-            frames.append(m)
-    finally:
-        tap.shutdown()
+    """A short lockstep run, every frame on the wire tapped (:func:`can_helpers.tapped_run`)."""
+    cfg, rep, frames = tapped_run(config)
     assert not rep.faulted, rep.stats.fault
     return cfg, frames
 

@@ -105,6 +105,27 @@ def _slow_rig(tmp_path, name, period_s, delay):
     return out, tmp_path / "rig.toml"
 
 
+def _checked_and_settles_first_run(rig, period_s, capsys):
+    """hil check passes the tuned rig behind its period of delay, and its first lockstep
+    run through the CAN stack settles within 1 deg in 10 s (at most 0.2 deg peak to peak
+    over the last 2 s), no fault, every measured step under the speed limit, |tau| below T."""
+    from can_helpers import run_recorded
+
+    capsys.readouterr()
+    assert main(["check", str(rig)]) == 0
+    assert "actuation delay 1" in capsys.readouterr().out
+    cfg = load_run_config(rig).with_overrides(run={"lockstep": True, "duration_s": 10.0})
+    rep, rec = run_recorded(cfg)
+    assert not rep.faulted, rep.stats.fault
+    err = np.degrees(rec["q"] - np.asarray(cfg.q_d))
+    assert np.abs(err[-1]).max() < 1.0
+    tail = err[-round(2.0 / period_s) :]
+    assert (tail.max(axis=0) - tail.min(axis=0)).max() < 0.2
+    speed = np.degrees(np.abs(np.diff(rec["q"], axis=0))).max() / period_s
+    assert speed < cfg.safety.max_speed_deg_s
+    assert (np.abs(rec["tau"]) < np.array(cfg.robot.torque_bounds)).all()
+
+
 @pytest.mark.parametrize(
     "name, period_s, raised",
     [
@@ -122,7 +143,6 @@ def test_tuned_where_an_estimate_winds_up_to_its_bound_the_lockstep_run_settles(
     and unwinds for tens of seconds (hil tune refused both before): the proposal passes hil
     check, and its first lockstep run through the CAN stack settles within 1 deg in 10 s,
     no fault, every measured step under the speed limit, |tau| below T."""
-    from can_helpers import run_recorded
 
     import hil.tune as tune
 
@@ -136,19 +156,7 @@ def test_tuned_where_an_estimate_winds_up_to_its_bound_the_lockstep_run_settles(
     M_a = [max(tune.M_A_FACTOR * b, floor) * r for b, r in zip(robot.theta_bound, raised)]
     assert gains.M_a == pytest.approx(M_a, rel=1e-5)  # written to 6 digits
     assert ("2x that for theta_2" in text) == (raised[-1] == 2.0)
-    capsys.readouterr()
-    assert main(["check", str(rig)]) == 0
-    assert "actuation delay 1" in capsys.readouterr().out
-    cfg = load_run_config(rig).with_overrides(run={"lockstep": True, "duration_s": 10.0})
-    rep, rec = run_recorded(cfg)
-    assert not rep.faulted, rep.stats.fault
-    err = np.degrees(rec["q"] - np.asarray(cfg.q_d))
-    assert np.abs(err[-1]).max() < 1.0
-    tail = err[-round(2.0 / period_s) :]
-    assert (tail.max(axis=0) - tail.min(axis=0)).max() < 0.2
-    speed = np.degrees(np.abs(np.diff(rec["q"], axis=0))).max() / period_s
-    assert speed < cfg.safety.max_speed_deg_s
-    assert (np.abs(rec["tau"]) < np.array(cfg.robot.torque_bounds)).all()
+    _checked_and_settles_first_run(rig, period_s, capsys)
 
 
 @pytest.mark.slow
@@ -160,7 +168,6 @@ def test_the_ur5e_at_10_ms_behind_a_period_tuned_settles_first_time(tmp_path, ca
     stage with M_a 1.25 x the theta bound, passes hil check at that
     delay, and its first lockstep run through the CAN stack settles within 1 deg in 10 s,
     no fault, every measured step under the speed limit, |tau| below T."""
-    from can_helpers import run_recorded
 
     import hil.tune as tune
 
@@ -174,19 +181,7 @@ def test_the_ur5e_at_10_ms_behind_a_period_tuned_settles_first_time(tmp_path, ca
     assert max(0.01 * a for a in gains.A[3:]) > 0.25 * 2.0
     assert max(0.01 * a for a in gains.A) <= 0.5 * 2.0 + 1e-9
     assert "actuation delay 1" in text and "no candidate settled with those" in text
-    capsys.readouterr()
-    assert main(["check", str(rig)]) == 0
-    assert "actuation delay 1" in capsys.readouterr().out
-    cfg = load_run_config(rig).with_overrides(run={"lockstep": True, "duration_s": 10.0})
-    rep, rec = run_recorded(cfg)
-    assert not rep.faulted, rep.stats.fault
-    err = np.degrees(rec["q"] - np.asarray(cfg.q_d))
-    assert np.abs(err[-1]).max() < 1.0
-    tail = err[-round(2.0 / 0.01) :]
-    assert (tail.max(axis=0) - tail.min(axis=0)).max() < 0.2
-    speed = np.degrees(np.abs(np.diff(rec["q"], axis=0))).max() / 0.01
-    assert speed < cfg.safety.max_speed_deg_s
-    assert (np.abs(rec["tau"]) < np.array(cfg.robot.torque_bounds)).all()
+    _checked_and_settles_first_run(rig, 0.01, capsys)
 
 
 def test_tune_says_which_limit_stops_it(monkeypatch):

@@ -16,7 +16,7 @@ from typing import Any
 
 import can
 import pytest
-from can_helpers import REALTIME, rig_config
+from can_helpers import REALTIME, SIM_CONFIGS, rig_config
 from fault_cases import TIMING
 
 from hil.protocols.default import Codec, Command, FrameKind
@@ -24,15 +24,7 @@ from hil.protocols.mit import EXIT_MOTOR_MODE, MODELS, SPECIAL
 from hil.protocols.mit import Codec as MitCodec
 from hil.rig import run
 
-PROFILES = {
-    "hil": "config/demo.toml",
-    "mit": "config/sim_mit.toml",
-    "moteus": "config/sim_moteus.toml",
-    "odrive": "config/sim_odrive.toml",
-    "robstride": "config/sim_robstride.toml",
-    "cia402": "config/sim_cia402.toml",
-    "mixed": "config/sim_mixed.toml",
-}
+PROFILES = SIM_CONFIGS
 AT = 60  # the cycle a signal, an exception or a fault comes at: the arm is moving by then
 EXITS = ("end", "fault-zero", "fault-damping", "signal", "exception")
 
