@@ -56,7 +56,7 @@ class _Drives:
     def __init__(self, cfg: RunConfig, buses: Sequence[Any]) -> None:
         self.cfg = cfg
         self.members = [
-            (prof.make_io(ctx, bus), ctx.joints) for (prof, ctx), bus in zip(cfg.contexts(), buses)
+            (prof.open_io(ctx, bus), ctx.joints) for (prof, ctx), bus in zip(cfg.contexts(), buses)
         ]
         self.cycle = 0
 

@@ -363,7 +363,7 @@ def run_host(
                 node.share_time(nodes[0])
             nodes.append(node)
             node.attach_inline()
-            members.append((prof.make_io(ctx, hb), ctx.joints))
+            members.append((prof.open_io(ctx, hb), ctx.joints))
         rt = cfg.realtime
         io: JointIO = members[0][0] if buses == 1 else CompositeIO(members, n)
         io.startup(cfg.run.startup_timeout_s, enable=False)

@@ -114,6 +114,12 @@ class DriveProfile:
     #: one DBC. None: not declared, and ``hil dbc`` says so.
     layouts: Callable[[DriveContext], Sequence[FrameLayout]] | None = None
 
+    def open_io(self, ctx: DriveContext, bus: can.BusABC) -> JointIO:
+        """The group's ``JointIO`` from :attr:`make_io`, told what the run's loop tolerates."""
+        io = self.make_io(ctx, bus)
+        io.expect_lag(ctx.cfg.safety.stale_limit)
+        return io
+
     def loop_timing(self, ctx: DriveContext) -> LoopTiming:
         t = self.timing
         if t is None:

@@ -45,7 +45,7 @@ def make_io(cfg: RunConfig, buses: Sequence[Any]) -> JointIO:
     """The rig's joint I/O: one profile's, or several groups' (or one through a transmission)
     behind a :class:`CompositeIO`, in joint space."""
     members = [
-        (prof.make_io(ctx, bus), ctx.joints) for (prof, ctx), bus in zip(cfg.contexts(), buses)
+        (prof.open_io(ctx, bus), ctx.joints) for (prof, ctx), bus in zip(cfg.contexts(), buses)
     ]
     if len(members) == 1 and cfg.transmission.identity:
         return members[0][0]

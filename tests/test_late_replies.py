@@ -53,21 +53,32 @@ def lags(pairing: Pairing) -> list[tuple[int, int, int | None]]:
     return out
 
 
-def held_up_run(profile: str, cycles: int) -> tuple[Any, Pairing, dict, Any]:
+def held_up_run(profile: str, cycles: int, hold_s: float) -> tuple[Any, Pairing, dict, Any]:
     ov: dict[str, dict[str, Any]] = {"run": {"duration_s": 2.0, "exit_on_fault": True}}
     for k, v in REALTIME.items():
         ov.setdefault(k, {}).update(v)
-    held = {"side": "sim", "frames": ("all",), "delay_s": HOLD_S, "from_cycle": ONSET,
+    held = {"side": "sim", "frames": ("all",), "delay_s": hold_s, "from_cycle": ONSET,
             "until_cycle": ONSET + cycles - 1}  # fmt: skip
     cfg = rig_config(f"config/sim_{profile}.toml", **ov).with_overrides(faults=held)
     return (*paired_run(cfg, profile), cfg)
 
 
-@pytest.mark.parametrize("cycles", [1, 5], ids=["one-cycle", "five-cycles"])
+#: Five periods and a half: five requests given up before the first held-up reply comes,
+#: more than polled.LATE_REQUESTS (4) and fewer than the run's stale_limit (6). A fixed
+#: four expected made the fifth reply of the backlog "a second, different one" (the vcan
+#: guest, stalled that long, latched SPOOFED_FEEDBACK on moteus).
+LONG_HOLD_S = 0.055
+
+
+@pytest.mark.parametrize(
+    ("cycles", "hold_s"),
+    [(1, HOLD_S), (5, HOLD_S), (10, LONG_HOLD_S)],
+    ids=["one-cycle", "five-cycles", "five-periods-late"],
+)
 @pytest.mark.parametrize("profile", POLLED)
-def test_replies_held_up_are_late_not_another_nodes(profile, cycles):
+def test_replies_held_up_are_late_not_another_nodes(profile, cycles, hold_s):
     for _ in range(3):
-        rep, pairing, arm, run_cfg = held_up_run(profile, cycles)
+        rep, pairing, arm, run_cfg = held_up_run(profile, cycles, hold_s)
         s = rep.stats
         # A timing fault is the machine's load (the hold leaves at most 3 cycles without a
         # position, stale_limit is 6): run again.
@@ -84,7 +95,7 @@ def test_replies_held_up_are_late_not_another_nodes(profile, cycles):
         assert f"{key} {c.extra[key]}" in line, line
     ages = lags(pairing)
     assert ages and all(lag is not None for _, _, lag in ages)
-    worst = math.ceil(HOLD_S / PERIOD_S) + 1  # replies sent during the hold, at most
+    worst = math.ceil(hold_s / PERIOD_S) + 1  # replies sent during the hold, at most
     assert max(lag for _, _, lag in ages) <= worst, ages  # type: ignore[type-var]
     cfg = rig_config(f"config/sim_{profile}.toml")
     for j, (lo, hi) in enumerate(cfg.safety.soft_limits_deg):

@@ -235,6 +235,12 @@ class JointIO(ABC):
     def missing_joints(self) -> str:
         return ", ".join(self.label(i) for i, f in enumerate(self.fresh) if not f) or "none"
 
+    def expect_lag(self, cycles: int) -> None:
+        """The loop tolerates ``cycles`` cycles in a row without a position (the run's
+        ``safety.stale_limit``): a profile that pairs replies by order expects the replies
+        of that many given-up requests, late, rather than call them another node's."""
+        del cycles  # a profile whose replies carry their cycle needs no such expectation
+
     def label(self, j: int) -> str:
         """``joint k`` as the rig numbers it (1-based), for this profile's joint ``j``."""
         return f"joint {self.joints[j] + 1}"

@@ -569,19 +569,34 @@ class Cia402IO(JointIO):
         self._running = True
 
     def _wait_alive(self, timeout_s: float) -> None:
-        wait = min(timeout_s, max(self.cfg.heartbeat_timeout_s, 0.05))
-        self.wait_until(lambda: all(self.heard), wait)
-        for j in range(self.n):
-            if self.heard[j]:
-                continue
-            try:
-                self.remote[j].sdo[OD_DEVICE_TYPE].raw  # noqa: B018 - a probe
-            except _SDO_ERRORS as exc:
-                raise StartupError(
-                    f"drive of {self._who(j)} is not answering: no heartbeat within {wait:g} s "
-                    f"and no SDO answer within {self.cfg.sdo_timeout_s:g} s ({exc}); is it "
-                    f"powered, on this bus, with node id {self.nodes[j]} and the bus's bitrate?"
-                ) from None
+        """Every drive heard (heartbeat or boot-up) or answering an SDO, within ``timeout_s``.
+
+        A drive powered on after the host starts is heard when it boots; one that produces
+        no heartbeat is probed by SDO every heartbeat timeout until it answers.
+        """
+        end = time.monotonic() + timeout_s
+        wait = max(self.cfg.heartbeat_timeout_s, 0.05)
+        answered = [False] * self.n
+        while True:
+            self.wait_until(lambda: all(self.heard), min(wait, max(end - time.monotonic(), 0.0)))
+            why = ""
+            for j in range(self.n):
+                if self.heard[j] or answered[j]:
+                    continue
+                try:
+                    self.remote[j].sdo[OD_DEVICE_TYPE].raw  # noqa: B018 - a probe
+                    answered[j] = True
+                except _SDO_ERRORS as exc:
+                    why = why or (
+                        f"drive of {self._who(j)} is not answering: no heartbeat within "
+                        f"{timeout_s:g} s and no SDO answer within {self.cfg.sdo_timeout_s:g} s "
+                        f"({exc}); is it powered, on this bus, with node id {self.nodes[j]} and "
+                        "the bus's bitrate?"
+                    )
+            if not why:
+                return
+            if time.monotonic() >= end:
+                raise StartupError(why)
 
     def _configure(self, j: int) -> None:
         """Pre-operational, refuse a drive that is not ready, then set it up for CST by SDO."""

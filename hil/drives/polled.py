@@ -23,13 +23,14 @@ A request still unanswered when the next goes out is given up (``lost_replies``)
 reply may yet come, late (a drive or a bus held up for more than a period): the first reply
 after the new request is taken for the new request's answer, and one more reply, for each
 request given up, is expected (``late_replies``: counted stale, never a position, never
-compared; :data:`LATE_REQUESTS` at most). Without that, a late reply taken for the next
-request's answer made that request's own reply "a second, different one": a slow drive
-latched SPOOFED_FEEDBACK. The replies expected stay expected until they come: a drive
-that keeps lagging answers each request before the next goes out, and the backlog comes
-only when it catches up. Another node's frames after a reply truly lost may take their
-place (as many, at most): none of them is a position, and a copy or a forgery after
-them is caught as before.
+compared), as many as the loop tolerates cycles without a position
+(:meth:`PolledIO.expect_lag`, the run's ``safety.stale_limit``). Without that, a late reply
+taken for the next request's answer made that request's own reply "a second, different
+one": a slow drive latched SPOOFED_FEEDBACK. The replies expected stay expected until they
+come: a drive that keeps lagging answers each request before the next goes out, and the
+backlog comes only when it catches up. Another node's frames after a reply truly lost may
+take their place (as many, at most): none of them is a position, and a copy or a forgery
+after them is caught as before.
 
 Request/response drives (:class:`RequestIO`: MIT, Robstride, moteus) also share their
 start-up: every mode change is one frame to each drive, done once each has answered.
@@ -62,9 +63,16 @@ DUPLICATE_LIMIT = 3
 #: The most frames one drain before a request reads: a babbling node cannot hold the loop
 #: there (what is left is read by the next collect, as before the drain).
 _DRAIN_MAX = 256
-#: The most replies of given-up requests expected at once (and requests unanswered kept):
-#: later replies than that were lost, and frames after them are another node's.
+#: The fewest replies of given-up requests expected at once (and requests unanswered kept);
+#: a run expects as many as its loop tolerates cycles without a position
+#: (:meth:`PolledIO.expect_lag`): a drive held up longer latches FEEDBACK_LOST first, and
+#: later replies than that were lost, so frames after them are another node's.
 LATE_REQUESTS = 4
+#: While an exchange of start-up, enable, disable or reset waits, its frame goes out again
+#: this often to the drives that have not answered: a drive powered on (or its twin
+#: started) after the first frame answers the next. Each frame is a mode change the drive
+#: makes once however often it hears it.
+ASK_AGAIN_S = 0.5
 
 
 #: A request/response drive's loop timing (MIT, moteus, Robstride): command k's reply is
@@ -91,9 +99,10 @@ class PolledIO(JointIO):
         self._copied = [False] * n  # a copy of the drive's reply since its last request
         self._copy_run = [0] * n  # requests in a row whose reply came twice
         #: Per drive, the kinds of our requests not yet answered, oldest first.
-        self._pending: list[deque[int]] = [deque(maxlen=LATE_REQUESTS) for _ in range(n)]
+        self._pending: list[deque[int]] = [deque() for _ in range(n)]
         self._answered: list[object] = [None] * n  # the reply taken for the newest
         self._late = [0] * n  # replies of requests given up that may still come
+        self._late_limit = LATE_REQUESTS
         for key in ("lost_replies", "late_replies", "unsolicited_replies"):
             self.counters.extra[key] = 0
 
@@ -142,18 +151,28 @@ class PolledIO(JointIO):
         finally:
             self._draining = False
 
+    def expect_lag(self, cycles: int) -> None:
+        self._late_limit = max(LATE_REQUESTS, cycles)
+
     def requested(self, j: int, kind: int = 0, supersede: bool = True) -> None:
         """A frame drive ``j`` answers goes out (``kind``: what :meth:`paired` returns for
         its reply). With ``supersede``, requests it has not answered are given up: their
         replies, if they still come, are late (a mode change does not: each is answered)."""
         pending = self._pending[j]
         if supersede and pending:
-            lost = len(pending)
-            self.counters.extra["lost_replies"] += lost
-            self._late[j] = min(self._late[j] + lost, LATE_REQUESTS)
-            pending.clear()
+            self._give_up(j)
+        elif len(pending) >= self._late_limit:
+            pending.popleft()
         pending.append(kind)
         self._answered[j] = None
+
+    def _give_up(self, j: int) -> None:
+        """Drive ``j``'s unanswered requests are lost; their replies, if they come, late."""
+        pending = self._pending[j]
+        lost = len(pending)
+        self.counters.extra["lost_replies"] += lost
+        self._late[j] = min(self._late[j] + lost, self._late_limit)
+        pending.clear()
 
     def paired(self, j: int, reply: object) -> int | None:
         """The kind of our request that ``reply`` (what identifies it: its decoded fields)
@@ -281,8 +300,19 @@ class RequestIO(PolledIO, Generic[_F]):
         return not any(self._pending)
 
     def exchange(self, frame: _F, timeout_s: float) -> bool:
-        self.to_every_drive(frame)
-        return self.wait_until(self._answered_all, timeout_s)
+        """``frame`` to every drive until each has answered it (True) or ``timeout_s`` has
+        passed; sent again every :data:`ASK_AGAIN_S` while one has not."""
+        end = time.monotonic() + timeout_s
+        while True:
+            self.to_every_drive(frame)
+            left = end - time.monotonic()
+            if self.wait_until(self._answered_all, min(ASK_AGAIN_S, max(left, 0.0))):
+                return True
+            if left <= ASK_AGAIN_S:
+                return False
+            for j in range(self.n):
+                if self._pending[j]:
+                    self._give_up(j)
 
     def enter_mode(self, timeout_s: float) -> bool:
         """The enable exchange; whether every drive answered."""
