@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil import batch
+from hil import batch, trial
 from hil.config import Experiment
 from hil.controllers import make_controller
 from hil.errors import TuningError
@@ -79,15 +79,23 @@ class Case:
     set_index: int = -1  # which drawn set (campaign order)
 
 
-def verdict(exp: Experiment, g: object, period_s: float, delay: int) -> tuple[bool, str, float]:
-    """Whether the torque-bound conditions accept ``g``, and hil check's verdict and ρ."""
+def verdict(
+    exp: Experiment, g: object, period_s: float, delay: int, move_s: float = 0.0
+) -> tuple[bool, str, float]:
+    """Whether the torque-bound conditions accept ``g``, and hil check's verdict and ρ;
+    with ``move_s``, check is given the move tried for that long on the nominal model, as
+    ``hil check`` of a run config does (binding, no ``[safety]`` limits)."""
     try:
         controllers.get("spsdc-ga").check(exp.robot, g, period_s, exp.q_d)
     except TuningError:
         return False, "refuse", math.nan
     timing = Timing.uniform(exp.robot.n, delay)
+    move = None
+    if move_s > 0:
+        t = trial.run(exp.robot, g, period_s, exp.q0, exp.q_d, delay, move_s, SETTLE_DEG)  # type: ignore[arg-type]
+        move = trial.Move(t, SETTLE_DEG, tuple(math.degrees(v) for v in exp.q0), timing.text())
     try:
-        rep = check(exp.robot, g, period_s, exp.q_d, timing)  # type: ignore[arg-type]
+        rep = check(exp.robot, g, period_s, exp.q_d, timing, move)  # type: ignore[arg-type]
     except TuningError as exc:
         rho = float(str(exc).split("rho = ")[1].split()[0]) if "rho = " in str(exc) else math.nan
         return True, "refuse", rho
@@ -99,15 +107,38 @@ def verdict(exp: Experiment, g: object, period_s: float, delay: int) -> tuple[bo
     return True, "warn" if warned else "accept", rho
 
 
+def perturbed(exp: Experiment, rng: np.random.Generator, frac: float) -> Experiment:
+    """The 2-DOF arm's ``[robot.plant]`` off its model: masses, inertias and the centres of
+    mass each × U(1 − frac, 1 + frac), viscous friction × U(1 − 2 frac, 1 + 2 frac)."""
+    pl = exp.robot.plant
+
+    def u(k: float = 1.0) -> float:
+        return float(rng.uniform(1.0 - k * frac, 1.0 + k * frac))
+
+    plant = dataclasses.replace(
+        pl, m1=pl.m1 * u(), m2=pl.m2 * u(), I1=pl.I1 * u(), I2=pl.I2 * u(), lc1=pl.lc1 * u(),
+        lc2=pl.lc2 * u(), viscous=tuple(v * u(2.0) for v in pl.viscous),
+    )  # fmt: skip
+    return dataclasses.replace(exp, robot=dataclasses.replace(exp.robot, plant=plant))
+
+
 def simulate(
-    exp: Experiment, sets: Sequence[object], period_s: float, delays: Sequence[int], dur: float
+    exp: Experiment,
+    sets: Sequence[object],
+    period_s: float,
+    delays: Sequence[int],
+    dur: float,
+    rigs: Sequence[Experiment] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Every set at every delay in one batch: final |error| and swing (deg), set × delay × joint."""
+    """Every set at every delay in one batch: final |error| and swing (deg), set × delay ×
+    joint; ``rigs``: each set's arm where it is not the model's (``--perturb``)."""
     model = make_model(exp.robot)
     cs = [make_controller(model, g, period_s, exp.q_d) for d in delays for g in sets]
     size = len(cs)
     sim = load_simulator()
-    arm = batch.ArmBatch.of([sim.make_plant(exp.robot)] * size, exp.robot.torque_bounds)
+    robots = [(rigs[s] if rigs else exp).robot for s in range(len(sets))]
+    arms = [sim.make_plant(r) for _ in delays for r in robots]
+    arm = batch.ArmBatch.of(arms, exp.robot.torque_bounds)
     bc = batch.BatchSpsdcGa(cs[0], size, cs)  # type: ignore[arg-type]
     if any(d not in (0, 1) for d in delays):
         raise SystemExit("the batched loop models a delay of 0 or 1 period")
@@ -151,11 +182,18 @@ def _one_scalar(args: tuple[Experiment, object, float, int, float]) -> tuple[flo
 
 
 def simulate_scalar(
-    exp: Experiment, sets: Sequence[object], period_s: float, delays: Sequence[int], dur: float
+    exp: Experiment,
+    sets: Sequence[object],
+    period_s: float,
+    delays: Sequence[int],
+    dur: float,
+    rigs: Sequence[Experiment] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`simulate` run by run on every core: final |error| and swing, set × delay."""
     from multiprocessing import get_context
 
+    if rigs:
+        raise SystemExit("--perturb: the 2-DOF arm's plant only")
     jobs = [(exp, g, period_s, d, dur) for g in sets for d in delays]
     with get_context("spawn").Pool() as pool:
         got = pool.map(_one_scalar, jobs, chunksize=4)
@@ -183,6 +221,10 @@ def load_arm(name: str) -> Experiment:
     )
 
 
+def _verdict_job(args: tuple[Experiment, object, float, int, float]) -> tuple[bool, str, float]:
+    return verdict(*args)
+
+
 def campaign(
     n_sets: int,
     seed: int,
@@ -190,17 +232,35 @@ def campaign(
     delays: Sequence[int],
     duration_s: float,
     arm: str = "arm2dof",
+    move: bool = True,
+    perturb: float = 0.0,
+    pool: bool = False,
 ) -> list[Case]:
+    """Every set at every period and delay: checked (with the move tried, unless not
+    ``move``) and run; with ``perturb``, each set run on an arm off its model by that much
+    (:func:`perturbed`), what check tries still the model. ``pool``: the checks on every
+    core (the script's; a module loaded by path cannot be imported by the workers)."""
+    from multiprocessing import get_context
+
     exp = load_arm(arm)
     rng = np.random.default_rng(seed)
     sets = [draw(exp.controllers["spsdc-ga"], rng) for _ in range(n_sets)]
+    rig_rng = np.random.default_rng([seed, 2])
+    rigs = [perturbed(exp, rig_rng, perturb) for _ in sets] if perturb > 0 else None
     run = simulate if arm == "arm2dof" else simulate_scalar
+    move_s = duration_s if move else 0.0
+    jobs = [(exp, g, T, d, move_s) for T in periods_s for g in sets for d in delays]
+    if pool:
+        with get_context("spawn").Pool() as workers:
+            verdicts = iter(workers.map(_verdict_job, jobs, chunksize=4))
+    else:
+        verdicts = iter(map(_verdict_job, jobs))
     out = []
     for T in periods_s:
-        final, swing = run(exp, sets, T, delays, duration_s)
-        for s, g in enumerate(sets):
+        final, swing = run(exp, sets, T, delays, duration_s, rigs)
+        for s, _g in enumerate(sets):
             for k, d in enumerate(delays):
-                ok, v, rho = verdict(exp, g, T, d)
+                ok, v, rho = next(verdicts)
                 fin, sw = float(final[s, k].max()), float(swing[s, k].max())
                 settled = fin <= SETTLE_DEG and sw <= SWING_DEG
                 out.append(Case(T, d, ok, v, rho, settled, fin, sw, s))
@@ -332,13 +392,23 @@ def main() -> int:
     ap.add_argument(
         "--held", action="store_true", help="follow the accepted runs' estimates (their bounds)"
     )
+    ap.add_argument(
+        "--no-move", action="store_true", help="check without the move tried (the conditions alone)"
+    )
+    ap.add_argument(
+        "--perturb", type=float, default=0.0, help="run each set on an arm this far off its model"
+    )
     a = ap.parse_args()
     periods = [float(v) / 1e3 for v in a.periods.split(",")]
     delays = [int(v) for v in a.delays.split(",")]
     t0 = time.perf_counter()
-    cases = campaign(a.sets, a.seed, periods, delays, a.duration, a.arm)
+    cases = campaign(
+        a.sets, a.seed, periods, delays, a.duration, a.arm, not a.no_move, a.perturb, pool=True
+    )
     what = "the paper's 2-DOF arm" if a.arm == "arm2dof" else "the 3-DOF URDF arm"
-    print(f"{a.sets} gain sets, seed {a.seed}, {a.duration:g} s runs, {what}")
+    how = "conditions alone" if a.no_move else "conditions and the move tried"
+    off = f", runs on arms off the model by {a.perturb:g}" if a.perturb else ""
+    print(f"{a.sets} gain sets, seed {a.seed}, {a.duration:g} s runs, {what}, {how}{off}")
     print(HEAD)
     for T in periods:
         for d in delays:

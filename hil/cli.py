@@ -45,6 +45,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
     args.config = resolve(args.config)
     tau_max: Sequence[float] | None = None  # a run config's safety.tau_max
+    start: tuple[Any, ...] = ()  # a run's or experiment's start, duration, band and limits
     data = read_toml(args.config)
     kind = next((k for k in ("robot", "controller") if set(data) == {k}), "")
     for flag, wants in (("robot", "controller"), ("controller", "robot")):
@@ -63,6 +64,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         runs: list[tuple[Any, Any, float | None, Any, Any]] = [
             (exp.robot, gains, exp.period_s, exp.q_d, None) for gains in exp.controllers.values()
         ]
+        start = (exp.q0, exp.duration_s, exp.settle_band_deg, None)
     elif set(data) == {"robot"}:
         robot = load_robot(args.config)
         plant = "validated" if robot.plant is not None else "none (real rig only)"
@@ -90,6 +92,8 @@ def cmd_check(args: argparse.Namespace) -> int:
             print("tuning conditions not checked: give the robot with --robot FILE")
     else:
         from .budget import bus_loads
+        from .settling import SETTLE_BAND_DEG
+        from .trial import RigLimits
 
         cfg = load_run_config(args.config)
         if "certify" in data:  # the ranges of a `hil certify` campaign on this rig
@@ -98,16 +102,37 @@ def cmd_check(args: argparse.Namespace) -> int:
             load_certify(args.config)
         runs = [(cfg.robot, cfg.gains, cfg.run.period_s, cfg.q_d, cfg.loop_timing())]
         tau_max = cfg.safety.tau_max
+        sf = cfg.safety
+        limits = RigLimits(sf.max_speed_deg_s, sf.soft_limits_deg, tuple(sf.tau_max))
+        start = (cfg.q0, cfg.run.duration_s, SETTLE_BAND_DEG, limits)
         loads, notes = bus_loads(cfg)
         for line in [ld.line() for ld in loads] + [f"bus budget: {n}" for n in notes]:
             print(line)
     for robot, gains, period_s, q_d, timing in runs:
-        report = check(robot, gains, period_s, q_d, timing)
+        move = _move(robot, gains, period_s, q_d, timing, start) if start else None
+        report = check(robot, gains, period_s, q_d, timing, move)
         print("\n".join(report.lines()))
         for w in clamp_warnings(report, tau_max) if tau_max is not None else ():
             print(f"  warning: {w}")
     print(f"{args.config}: ok")
     return 0
+
+
+def _move(
+    robot: Any, gains: Any, period_s: float | None, q_d: Any, timing: Any, start: tuple[Any, ...]
+) -> Any:
+    """The run's move tried on the simulated arm (:mod:`hil.trial`), where there is one."""
+    from .plugins import controllers
+    from .regulation import Timing
+    from .trial import move
+
+    if period_s is None or controllers.get(gains.kind).linear is None:
+        return None
+    timing = timing or Timing.uniform(robot.n, 0, 0, "no drive profile: the CAN-free loop")
+    q0, duration_s, band_deg, limits = start
+    at = f"T_s = {period_s * 1e3:g} ms, {timing.text()}"
+    delay = max(timing.total)
+    return move(robot, gains, period_s, q0, q_d, delay, duration_s, band_deg, at, limits)
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -126,7 +151,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
         robot, robot_path, q_d = cfg.robot, cfg.files[1], cfg.q_d
         period_s = args.period or cfg.run.period_s
         timing = cfg.loop_timing()
-        rig = RigRun(tuple(cfg.q0), cfg.safety.max_speed_deg_s)
+        sf = cfg.safety
+        rig = RigRun(tuple(cfg.q0), sf.max_speed_deg_s, sf.soft_limits_deg, tuple(sf.tau_max),
+                     cfg.run.duration_s)  # fmt: skip
     elif set(data) == {"robot"}:
         robot, robot_path, q_d = load_robot(args.config), args.config, None
         period_s, timing, rig = args.period or 0.0025, None, None

@@ -44,6 +44,7 @@ def closed_loop(
     actuation_delay: int = 0,
     jitter: Sequence[float] | None = None,
     missed: Sequence[bool] | None = None,
+    clamp: Sequence[float] | None = None,
 ) -> Trajectory:
     """Sample, compute, hold, integrate: ``steps`` periods from ``q0`` (at rest unless ``dq0``).
 
@@ -54,7 +55,8 @@ def closed_loop(
 
     Timing faults (`hil certify`): sample ``k`` taken ``jitter[k]`` (< ``T_s``) late, the
     plant running that long on the previous torque first; ``missed[k]``: the controller
-    does not run, ``u`` and its states are held.
+    does not run, ``u`` and its states are held. ``clamp``: the host's ``safety.tau_max``,
+    each torque sent cut to ``±clamp_i`` (the controller's ``u`` recorded uncut).
     """
     n, p, Ts = controller.n, controller.p, controller.period_s
     traj = Trajectory.allocate(controller.name, Ts, steps, n, p, tuple(torque_bounds))
@@ -76,7 +78,8 @@ def closed_loop(
             q = [position_quantizer(v) for v in q]
         if missed is None or not missed[k]:
             u = controller.step(q)
-        queue.append([v if torque_quantizer is None else torque_quantizer(v) for v in u])
+        sent = u if clamp is None else [max(-c, min(c, v)) for v, c in zip(u, clamp)]
+        queue.append([v if torque_quantizer is None else torque_quantizer(v) for v in sent])
         plant.apply(queue.pop(0))
         traj.q[k] = q
         traj.q_d[k] = controller.q_d

@@ -232,10 +232,13 @@ class Target:
     describing: tuple[tuple[float, float], ...]  # part 3: (amplitude rad, ρ)
     oscillation: float  # part 4: the slowest oscillating mode's decay rate, 1/s (inf: none)
     held: tuple[int, ...] = ()  # the parameters (0-based) at ±M_a, where σ_a' ≈ 0
+    reached: bool = False  # the estimates where the move tried (hil.trial) ends
 
     @property
     def name(self) -> str:
         which = ", ".join(str(j + 1) for j in self.held)
+        if self.reached:
+            return "theta_hat where the move ends" + (f" ({which} at a bound)" if which else "")
         return f"theta_hat {which} held at a bound" if self.held else "theta_hat = theta"
 
 
@@ -251,6 +254,9 @@ class Regulation:
     note: str = ""  # what the controller's linear form leaves out
     target: Target | None = None  # at θ̂ = θ; None: no target, or the model has no H(q)
     rests: tuple[Target, ...] = ()  # at the equilibria with parameters held at a bound
+    #: At the estimates where the rig's move, tried, settles (``hil check`` of a run
+    #: config): the equilibrium the arm reaches, judged instead of the others.
+    reached: Target | None = None
 
     @property
     def rho_target(self) -> float | None:
@@ -294,10 +300,13 @@ class Regulation:
 
     @property
     def judged_at(self) -> Target:
-        """The equilibrium judged: ``θ̂ = θ`` where an oscillation grows there; otherwise the
-        one whose decisive ρ is least (settling needs one stable equilibrium, and a
-        non-oscillating growth at ``θ̂ = θ`` is the free parameters' drift to a bound)."""
+        """The equilibrium judged: the one the tried move settles at, where there is one;
+        else ``θ̂ = θ`` where an oscillation grows there; otherwise the one whose decisive
+        ρ is least (settling needs one stable equilibrium, and a non-oscillating growth at
+        ``θ̂ = θ`` is the free parameters' drift to a bound)."""
         assert self.target is not None
+        if self.reached is not None:
+            return self.reached
         if self.target.oscillation <= 0.0:
             return self.target
         return min((self.target, *self.rests), key=lambda t: max(v for _, v in self.decisive(t)))
@@ -332,10 +341,13 @@ class Regulation:
         return out
 
     def judged(self) -> tuple[list[Finding], list[Finding], list[Finding]]:
-        """``(refused, warned, slow)``.
+        """``(refused, warned, slow)`` at :attr:`judged_at`.
 
         Refused: the whole loop at the target (part 2), or a limit cycle within the
-        settling band growing at :data:`CYCLE_GROWTH` or more (part 3); with no part 2 (no
+        settling band growing at :data:`CYCLE_GROWTH` or more (part 3; only warned where
+        the tried move settles there: the one-harmonic scan is an approximation, the move
+        the loop itself: on an arm 10 % off its model 5 of 14 such sets cycled, 9 settled,
+        their growth no guide); with no part 2 (no
         ``H(q)`` or no target), a joint (part 1). Warned: a joint over its inertia range
         when part 2 holds (the joints couple: measured, a joint alone may be unstable where
         the whole loop is not), a limit cycle beyond the band, or one within it that grows
@@ -347,9 +359,17 @@ class Regulation:
             return [(w, r, "") for w, r in joints if r >= RHO_REFUSE], [], []
         at = self.judged_at
         how = "" if at is self.target else f" ({at.name})"
-        refused = [(w + how, r, "") for w, r in self.decisive(at) if r >= RHO_REFUSE]
+        decisive = self.decisive(at)
+        cycles: list[Finding] = []
+        if at.reached:  # the tried move settled within the band: part 3's cycle did not come
+            decisive, cycles = decisive[:1], [
+                (w + how, r, "the move tried on the model settles, but an arm off its model"
+                 " may end in this cycle (measured: 5 of 14 such sets did, 10 % off)")
+                for w, r in decisive[1:] if r >= RHO_REFUSE
+            ]  # fmt: skip
+        refused = [(w + how, r, "") for w, r in decisive if r >= RHO_REFUSE]
         elsewhere = "it may not settle at another target where the joint has that inertia"
-        warned = [(w, r, elsewhere) for w, r in joints if r >= RHO_REFUSE]
+        warned = [(w, r, elsewhere) for w, r in joints if r >= RHO_REFUSE] + cycles
         far = self.cycle(at, within=False)
         if far is not None and far[1] >= RHO_REFUSE:
             warned.append((
@@ -363,12 +383,15 @@ class Regulation:
                 f"it grows at {self.growth(weak[1]):.2g} 1/s, below {CYCLE_GROWTH:g}: within"
                 " the one-harmonic scan's error, it may settle or not",
             ))  # fmt: skip
-        if at is not self.target:
-            worst = max(self.decisive(self.target), key=lambda c: c[1])
+        worst = max(self.decisive(self.target), key=lambda c: c[1])
+        if at is not self.target and worst[1] >= RHO_REFUSE:
+            where = "at the estimates the move ends with" if at.reached else (
+                f"where the adaptation holds {at.name.split(' held')[0]} at a bound"
+            )  # fmt: skip
             warned.append((
                 f"{worst[0]} at theta_hat = theta", worst[1],
-                f"it settles only where the adaptation holds {at.name.split(' held')[0]} at a"
-                f" bound (rho = {max(v for _, v in self.decisive(at)):.4f} there)",
+                f"it settles only {where} (rho = {max(v for _, v in self.decisive(at)):.4f}"
+                " there)",
             ))  # fmt: skip
         rate = at.oscillation
         slow = []
@@ -377,7 +400,7 @@ class Regulation:
                 f"the slowest oscillation at q_d{how}", rate,
                 f"an oscillation the move excites at 10 deg takes"
                 f" {math.log(10.0 / 0.1) / max(rate, 1e-9):.3g} s to fall within 0.2 deg"
-                " peak to peak: too slow to settle in a run",
+                " peak to peak: it may not settle within a run (hil check tries the move)",
             ))  # fmt: skip
         return refused, warned, slow
 
@@ -577,6 +600,9 @@ class LinearForm:
     describing: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None
     #: Part 2's other equilibria: the parameters held at a bound, and the adaptation there.
     rests: tuple[tuple[tuple[int, ...], Adaptation], ...] = ()
+    #: The adaptation linearised at given estimates ``θ̂`` (where a move ends); None: the
+    #: controller has none.
+    at_estimates: Callable[[Sequence[float]], Adaptation] | None = None
 
     def scaled(self, alpha: np.ndarray, beta: np.ndarray) -> LinearForm:
         """The P paths at ``alpha``, the D paths at ``beta`` of their linear gains (a
@@ -636,9 +662,19 @@ def spsdc_ga_form(model: Any, g: Any, period_s: float, q_d: Sequence[float] | No
         K_y = C @ Gam @ Gd.T
         return K_y, W, period_s * g.epsilon * W.T @ C @ Gam @ Gd.T @ P
 
-    S = np.array([slope(s, s.inverse(th), s.bound) for s, th in zip(sa, theta)])
+    def at_estimates(theta_hat: Sequence[float]) -> Adaptation:
+        inside = [min(max(t, -s.bound * (1 - 1e-12)), s.bound * (1 - 1e-12))
+                  for s, t in zip(sa, theta_hat)]  # fmt: skip
+        return adaptation(np.array([slope(s, s.inverse(t), s.bound) for s, t in zip(sa, inside)]))
+
     rests = tuple((held, adaptation(sh)) for held, sh in held_at_bounds(Gd, theta, sa))
-    return LinearForm(loops, adaptation(S), describing=describing, rests=rests)
+    return LinearForm(
+        loops,
+        at_estimates(theta.tolist()),
+        describing=describing,
+        rests=rests,
+        at_estimates=at_estimates,
+    )
 
 
 def held_at_bounds(
@@ -751,11 +787,12 @@ def target_of(
     period_s: float,
     timing: Timing,
     held: tuple[int, ...] = (),
+    reached: bool = False,
 ) -> Target:
     """Parts 2 to 4 at ``q_d``, the adaptation as ``form`` has it linearised."""
     M = target_matrix(dyn, form, q_d, period_s, timing)
     scan = describing_scan(dyn, form, q_d, period_s, timing)
-    return Target(spectral_radius(M), scan, oscillation_rate(M, period_s), held)
+    return Target(spectral_radius(M), scan, oscillation_rate(M, period_s), held, reached)
 
 
 def describing_gain(s: Callable[[float], float], x: float, scale: float) -> float:
@@ -775,22 +812,30 @@ def regulation(
     period_s: float,
     q_d: Sequence[float] | None,
     timing: Timing,
+    reached: tuple[Sequence[float], tuple[int, ...]] | None = None,
 ) -> Regulation:
-    """Both parts for a model (``model.dynamics()``: its ``H(q)``, or None for Property 1)."""
+    """Both parts for a model (``model.dynamics()``: its ``H(q)``, or None for Property 1);
+    ``reached``: the estimates where the rig's move, tried, settles, and those of them at a
+    bound (:attr:`Regulation.reached`)."""
     dyn = model.dynamics()
     ranges, source = inertia_range(dyn, model.n, model.joint_ranges, model.property1)
     viscous = dyn.viscous if dyn is not None else _viscous_bound(model)
     joints = joint_margins(model.cfg.joints, form.loops, ranges, viscous, period_s, timing)
     target: Target | None = None
     rests: tuple[Target, ...] = ()
+    end: Target | None = None
     if dyn is not None and q_d is not None:
         target = target_of(dyn, form, q_d, period_s, timing)
         rests = tuple(
             target_of(dyn, form.at_rest(ad), q_d, period_s, timing, held) for held, ad in form.rests
         )
+        if reached is not None and form.at_estimates is not None:
+            ad = form.at_estimates(reached[0])
+            end = target_of(dyn, form.at_rest(ad), q_d, period_s, timing, reached[1], True)
     return Regulation(
-        timing, period_s, joints, source, form.adaptation is not None, form.note, target, rests
-    )
+        timing, period_s, joints, source, form.adaptation is not None, form.note, target, rests,
+        end,
+    )  # fmt: skip
 
 
 def _viscous_bound(model: Any) -> tuple[float, ...]:

@@ -48,6 +48,8 @@ from .discrete import EDGE, adaptation_rate
 from .errors import TuningError
 from .model import RobotModel, make_model
 from .regulation import INERTIA_POINTS, JointLoop, Timing, inertia_range, joint_rho
+from .trial import Trial, positions, speeds
+from .trial import run as run_trial
 from .tuning import TuningReport, check, check_spsdc_ga
 
 M_A_FACTOR = 1.1  # M_a = 1.1 × the θ bound, (3a)
@@ -190,10 +192,20 @@ def joint_design(
 
 @dataclass(frozen=True)
 class RigRun:
-    """What a proposal is simulated against: the rig's start pose [rad] and speed limit."""
+    """What a proposal is simulated against: the rig's start pose [rad], its ``[safety]``
+    speed limit, soft limits and host clamp, and its run's duration (0: none)."""
 
     q0: tuple[float, ...]
     max_speed_deg_s: float
+    soft_limits_deg: tuple[tuple[float, float], ...] = ()
+    tau_max: tuple[float, ...] = ()
+    duration_s: float = 0.0
+
+    @property
+    def trial_s(self) -> float:
+        """:data:`TRIAL_S`, or the run's duration where it is shorter (``hil check`` tries
+        the move for the run's duration)."""
+        return min(TRIAL_S, self.duration_s) if self.duration_s > 0 else TRIAL_S
 
 
 @dataclass(frozen=True)
@@ -213,62 +225,20 @@ class TuneTarget:
         return f"T_s = {self.period_s * 1e3:g} ms, {self.timing.text()}"
 
 
-@dataclass(frozen=True)
-class Trial:
-    settled: bool
-    final_deg: float
-    swing_deg: float
-    speeds: tuple[float, ...]  # each joint's peak, deg/s (a period's step over the period)
-    #: The parameters whose θ̂ ends in s_a's saturated zone (beyond ``L_a``), 0-based: held
-    #: near ``±M_a`` by the transient's wind-up of ``φ_c``, which unwinds only slowly.
-    held: tuple[int, ...] = ()
-
-    @property
-    def peak_speed_deg_s(self) -> float:
-        return max(self.speeds)
-
-
 def simulate(target: TuneTarget, gains: SpsdcGaGains) -> Trial:
-    """The CAN-free closed loop for :data:`TRIAL_S` from the rig's start, with its delay:
-    settled when every joint ends within :data:`TRIAL_BAND_DEG` and swings ≤ 0.2° over the
-    last 2 s. Its first :data:`SPEED_PROBE_S` run alone first: a candidate too fast
-    there is not run on (its final error and swing are then ``inf``)."""
-    probe, _ = _closed_loop(target, gains, SPEED_PROBE_S)
-    if too_fast(target, Trial(False, math.inf, math.inf, _speeds(target, probe))):
-        return Trial(False, math.inf, math.inf, _speeds(target, probe))
-    q, theta_hat = _closed_loop(target, gains, TRIAL_S)
-    err = np.degrees(q - np.asarray(target.q_d))
-    tail = err[-round(2.0 / target.period_s) :]
-    final = float(np.abs(err[-1]).max())
-    swing = float((tail.max(axis=0) - tail.min(axis=0)).max())
-    settled = final <= TRIAL_BAND_DEG and swing <= 0.2
-    l_a = gains.L_a_fraction * np.asarray(gains.M_a)
-    held = tuple(int(j) for j in np.flatnonzero(np.abs(theta_hat[-1]) > l_a))
-    return Trial(settled, final, swing, _speeds(target, q), held)
-
-
-def _closed_loop(
-    target: TuneTarget, gains: SpsdcGaGains, seconds: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """The run's positions and θ̂, one row a period."""
-    from .controllers import make_controller
-    from .experiment import closed_loop
-    from .plugins import load_simulator
-
-    robot, period_s, rig = target.robot, target.period_s, target.rig
+    """The CAN-free closed loop for :data:`TRIAL_S` from the rig's start, with its delay
+    (:mod:`hil.trial`): settled when every joint ends within :data:`TRIAL_BAND_DEG` and
+    swings ≤ 0.2° over the last 2 s. Its first :data:`SPEED_PROBE_S` run alone first: a
+    candidate too fast there is not run on (its final error and swing are then ``inf``)."""
+    rig = target.rig
     assert rig is not None and target.q_d is not None
-    ctrl = make_controller(make_model(robot), gains, period_s, target.q_d)
-    plant = load_simulator().make_plant(robot)
-    steps = round(seconds / period_s)
-    delay = max(target.timing.total)
-    tr = closed_loop(ctrl, plant, rig.q0, steps, robot.torque_bounds, actuation_delay=delay)
-    return np.asarray(tr.q), np.asarray(tr.theta_hat)
-
-
-def _speeds(target: TuneTarget, q: np.ndarray) -> tuple[float, ...]:
-    """Each joint's peak of ``|Δq| / T_s``, deg/s (what the rig's jump check measures)."""
-    v = np.degrees(np.abs(np.diff(q, axis=0)).max(axis=0)) / target.period_s
-    return tuple(float(x) for x in v)
+    args = (target.robot, gains, target.period_s, rig.q0, target.q_d, max(target.timing.total))
+    clamp = rig.tau_max or None
+    probe, _ = positions(*args, min(SPEED_PROBE_S, rig.trial_s), clamp)
+    fast = Trial(False, math.inf, math.inf, speeds(probe, target.period_s))
+    if too_fast(target, fast):
+        return fast
+    return run_trial(*args, rig.trial_s, TRIAL_BAND_DEG, clamp)
 
 
 @dataclass(frozen=True)
@@ -573,7 +543,7 @@ def candidates(
             if target.rig is None:
                 return found
             trial = simulate(target, cand)
-            if trial.settled and not too_fast(target, trial):
+            if trial.settled and not too_fast(target, trial) and not outside(target, trial):
                 return replace(found, trial=trial)
             trials.append(trial)
             budget[0] -= 0 if math.isinf(trial.final_deg) else 1
@@ -585,6 +555,14 @@ def candidates(
 def too_fast(target: TuneTarget, trial: Trial) -> bool:
     assert target.rig is not None
     return trial.peak_speed_deg_s >= SPEED_USE * target.rig.max_speed_deg_s
+
+
+def outside(target: TuneTarget, trial: Trial) -> bool:
+    """The trial leaves the rig's soft limits on the way (``hil check`` refuses that)."""
+    assert target.rig is not None
+    return any(
+        a < lo or b > hi for (lo, hi), (a, b) in zip(target.rig.soft_limits_deg, trial.reach_deg)
+    )
 
 
 def _refused(target: TuneTarget, trials: list[Trial], first_refusal: str) -> Found:
@@ -607,19 +585,16 @@ def _refused(target: TuneTarget, trials: list[Trial], first_refusal: str) -> Fou
         )
     best = min(trials, key=lambda t: t.final_deg + t.swing_deg)  # a probe's inf: not best
     raise NotSettling(
-        f"at {target.at}, none settles within {TRIAL_BAND_DEG:g} deg in {TRIAL_S:g} s"
-        f" from the start (best: {closest(best)}): sample faster or shorten the delay",
+        f"at {target.at}, none settles within {TRIAL_BAND_DEG:g} deg in {target.rig.trial_s:g}"
+        f" s from the start inside the soft limits (best: {closest(best)}): sample faster,"
+        " shorten the delay or lengthen run.duration_s",
         best,
     )
 
 
-def closest(trial: Trial) -> str:
+def closest(t: Trial) -> str:
     """A trial's end: its final error and swing, and the estimates held at a bound."""
-    out = f"final {trial.final_deg:.3g} deg, swing {trial.swing_deg:.3g} deg over the last 2 s"
-    if trial.held:
-        js = ", ".join(f"theta_hat_{j + 1}" for j in trial.held)
-        out += f", {js} held at the bound M_a by the transient's wind-up of phi_c"
-    return out
+    return t.end()
 
 
 def _why(target: TuneTarget, model: RobotModel, found: Found) -> dict[str, str]:

@@ -34,6 +34,7 @@ from .regulation import (
     regulation,
 )
 from .saturation import make_saturation
+from .trial import Move
 
 if TYPE_CHECKING:
     from .controllers.base import Gains
@@ -65,6 +66,7 @@ class TuningReport:
     gram_condition: float | None = None  # cond(G(q_d)ᵀG(q_d)) of Corollary 1
     robot_notes: tuple[str, ...] = ()  # how the robot model obtained what it computed
     regulation: Regulation | None = None  # the sampled-data conditions (hil.regulation)
+    move: Move | None = None  # the rig's move tried (hil.trial), where check was given it
 
     def lines(self) -> list[str]:
         out = [f"{self.controller}: torque bounds T = {_fmt(self.torque_bounds)} N m"]
@@ -96,6 +98,8 @@ class TuningReport:
             out.extend(f"    {m.line()}, rate {m.rate:.4g} 1/s" for m in self.discrete)
         if self.regulation is not None:
             out.extend(self.regulation.lines())
+        if self.move is not None:
+            out.append(self.move.line())
         if self.gram_condition is not None:
             out.append(
                 f"  Corollary 1: cond(G(q_d)^T G(q_d)) = {self.gram_condition:.3g}"
@@ -294,6 +298,7 @@ def check(
     period_s: float | None = None,
     q_d: Sequence[float] | None = None,
     timing: Timing | None = None,
+    move: Move | None = None,
 ) -> TuningReport:
     """Refuse a config that breaks a guarantee; report bounds, margins and warnings otherwise.
 
@@ -302,7 +307,9 @@ def check(
     the adaptation loop at the target rather than its bound for any target). With a
     period, the sampled-data conditions of :mod:`hil.regulation` follow, at the rig's
     ``timing`` (its drive profiles' delays, :meth:`hil.runconfig.RunConfig.loop_timing`;
-    None: the CAN-free loop's, no delay).
+    None: the CAN-free loop's, no delay). With the rig's ``move`` tried (:mod:`hil.trial`),
+    a move that does not settle or trips ``[safety]`` refuses, and the conditions are
+    judged at the equilibrium it settles at.
     """
     from .plugins import controllers
 
@@ -331,8 +338,13 @@ def check(
                 " has no H(q) and the robot file no [robot.property1]",
             ),
         )
-    reg = regulation(model, plugin.linear(model, gains, period_s, q_d), period_s, q_d, timing)
-    return replace(report, regulation=reg, warnings=(*report.warnings, *judge(reg)))
+    reached = None
+    if move is not None and move.trial.settled and move.trial.theta_hat_end:
+        reached = (move.trial.theta_hat_end, move.trial.held)
+    form = plugin.linear(model, gains, period_s, q_d)
+    reg = regulation(model, form, period_s, q_d, timing, reached)
+    warned = judge(reg, move)
+    return replace(report, regulation=reg, move=move, warnings=(*report.warnings, *warned))
 
 
 def _property1(model: RobotModel) -> tuple[str, ...]:
@@ -347,25 +359,40 @@ def _property1(model: RobotModel) -> tuple[str, ...]:
     return tuple(f"{w}: rounded, within half its last digit" for w in warned)
 
 
-def judge(reg: Regulation) -> tuple[str, ...]:
-    """Refuse (:class:`TuningError`) what :meth:`Regulation.judged` refuses; warnings for
-    the rest it flags, a loop too slow to settle among them (``regulation: too slow``)."""
+def judge(reg: Regulation, move: Move | None = None) -> tuple[str, ...]:
+    """Refuse (:class:`TuningError`) what :meth:`Regulation.judged` refuses (at the
+    equilibrium the tried move settles at, if it does), or a ``move`` that does not settle
+    or trips the rig's ``[safety]``; warnings for the rest flagged, a loop too slow to settle among
+    them (``regulation: too slow``; where the move settles, only a warning that a
+    disturbance would settle slowly)."""
     refused, warned, slow = reg.judged()
     at = f"T_s = {reg.period_s * 1e3:g} ms, {reg.timing.text()}"
+    moved = move.findings() if move is not None else []
     if refused:
         what, rho, _ = max(refused, key=lambda c: c[1])
+        agrees = f"; the simulated move agrees: {moved[0]}" if moved else ""
+        if move is not None and move.trial.settled:
+            agrees = "; the simulated move settles within its run, but does not stay there"
         raise TuningError(
             f"regulation: {what} has rho = {rho:.4f} >= {RHO_REFUSE:g} at {at}: the sampled loop"
             " is unstable at its equilibrium and cannot settle there (it limit-cycles); lower"
-            " K_D or K_P, or sample faster"
+            f" K_D or K_P, or sample faster{agrees}"
         )
+    if moved and move is not None and move.binding:
+        raise TuningError(f"regulation: the move at {at}: {moved[0]}")
+    settles = move is not None and move.trial.settled
     return (
+        *(f"regulation: the move at {at}: {m}" for m in moved),
         *(
             f"regulation: {w} has rho = {rho:.4f} >= {RHO_REFUSE:g} at {at}: {why}"
             for w, rho, why in warned
         ),
         *(
-            f"regulation: too slow: {w} decays at {rate:.3g} 1/s < {SETTLE_RATE:g} at {at}: {why}"
+            f"regulation: {w} decays at {rate:.3g} 1/s < {SETTLE_RATE:g} at {at}: the move"
+            " settles, but an oscillation a disturbance excites there settles slowly"
+            if settles
+            else f"regulation: too slow: {w} decays at {rate:.3g} 1/s < {SETTLE_RATE:g} at {at}:"
+            f" {why}"
             for w, rate, why in slow
         ),
     )

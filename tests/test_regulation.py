@@ -126,9 +126,10 @@ def test_accepted_gains_settle_and_refused_ones_do_not_over_random_draws():
     of the docs, smaller). Accepted: neither refused nor "too slow" (which counts with the
     refused: check says the set will not settle within a run). What check accepts without
     a warning settles; with a warning, most do (docs/regulation.md: 6.2 % of all accepted
-    do not, on 200 sets; 8.0 % on this sample)."""
+    do not, on 200 sets; 8.0 % on this sample). The conditions alone: what a run's
+    start-up checks (``hil check`` tries the move as well, below)."""
     rc = campaign_module()
-    cases = rc.campaign(60, 11, [0.0025, 0.005, 0.01], [0, 1], 12.0)
+    cases = rc.campaign(60, 11, [0.0025, 0.005, 0.01], [0, 1], 12.0, move=False)
     considered = [c for c in cases if c.torque_ok]
     passed = [c for c in considered if c.verdict == "accept"]
     accepted = [c for c in considered if c.verdict in ("accept", "warn")]
@@ -141,6 +142,23 @@ def test_accepted_gains_settle_and_refused_ones_do_not_over_random_draws():
     assert sum(not c.settled for c in refused) >= 0.9 * len(refused)
     # the torque-bound conditions alone accept most sets that never settle
     assert sum(not c.settled for c in considered) >= 0.5 * len(considered)
+
+
+def test_with_the_move_tried_accepted_gains_settle_on_an_arm_off_its_model():
+    """``hil check`` of a run config tries the move on the model (hil/trial.py). On the
+    model itself its verdict is the run's by construction (tests/test_move.py holds the
+    move to the rig's run); the measure is an arm that is not its model: 40 sets, each
+    run on the 2-DOF arm with masses, inertias and centres of mass 10 % off (viscous
+    friction 20 %), what check tries still the model. docs/regulation.md, 200 sets: 7.2 %
+    of the accepted do not settle (6.6 % with the conditions alone), 8.3 % of those that
+    settle refused (15.9 %); on this sample 8.0 % (4 of 50) and 2.1 % (1 of 47)."""
+    rc = campaign_module()
+    cases = rc.campaign(40, 12, [0.0025, 0.005, 0.01], [0, 1], 12.0, move=True, perturb=0.1)
+    t = rc.Tally.of(cases)
+    assert t.acc_settled >= 35 and t.ref_unsettled >= 100, t
+    assert t.unsettled_among_accepted <= 0.10, t
+    assert t.refused_among_settled <= 0.20, t
+    assert t.slow_settled + t.slow_unsettled == 0  # the move decides what was "too slow"
 
 
 def test_a_loop_too_slow_to_settle_is_said_so_and_its_rate_is_the_closed_loop_s(exp):
@@ -156,7 +174,7 @@ def test_a_loop_too_slow_to_settle_is_said_so_and_its_rate_is_the_closed_loop_s(
     )  # fmt: skip
     rep = check(exp.robot, g, 0.0025, exp.q_d, Timing.uniform(2, 0))
     slow = [w for w in rep.warnings if w.startswith("regulation: too slow")]
-    assert len(slow) == 1 and "too slow to settle in a run" in slow[0]
+    assert len(slow) == 1 and "it may not settle within a run (hil check tries the move)" in slow[0]
     from hil.regulation import SETTLE_RATE
 
     rate = rep.regulation.target.oscillation
