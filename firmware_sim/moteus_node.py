@@ -15,9 +15,14 @@ and so this twin:
 * a command is the mode write (0x000) and what follows it: a new mode starts from the
   defaults (kp scale 1, kd scale 1, no torque limit, position and feed-forward 0), so
   writes before it are not a command; mode 0 (stopped) clears a fault; position mode
-  (10) applies ``τ = kp_scale·kp·(p_cmd − p) + kd_scale·kd·(v_cmd − v) + τ_ff``, limited to
+  (10) applies ``τ = kp_scale·kp·(p_c − p) + kd_scale·kd·(v_cmd − v) + τ_ff``, limited to
   the command's maximum torque and the actuator's bound, with kp = 4 N m/rev and
   kd = 0.05 N m s/rev (``servo.pid_position`` defaults, ``fw/bldc_servo_structs.h``);
+  the control position ``p_c`` is the command's position, advancing at its velocity
+  (``fw/bldc_servo_position.h`` ``UpdateCommand``, as registers.md states it); a NaN
+  position keeps it, or starts it at the measured position on entering position mode,
+  and a NaN velocity is 0 (registers.md 0x020, 0x021: what mjbots' ``moteus`` client
+  sends when a position is left out); the torque is held between the host's frames;
   modes the profile never sends (PWM, voltage, current, …) are not simulated and ignored;
 * from fault (1) or timeout (11) only a stop leaves (a position command is ignored);
 * the watchdog: a position command not followed by another within
@@ -129,13 +134,32 @@ class Servo:
     temperature: float = 30.0
     voltage: float = 24.0
     torque: float = 0.0  # applied, N m
+    control: float = math.nan  # the control position (rev) when last set, and when
+    control_t: float = 0.0  # (it then advances at the commanded velocity)
 
     @property
     def state(self) -> str:
         """The mode by name (``hil sim``'s final report)."""
         return Mode(self.mode).name if self.mode in Mode._value2member_map_ else str(self.mode)
 
-    def compute(self, p_rev: float, v_rev: float) -> float:
+    def control_position(self, now: float) -> float:
+        """Where position mode holds the servo at ``now`` (rev)."""
+        return self.control + self.cmd.velocity * (now - self.control_t)
+
+    def take(self, cmd: Command, p_rev: float, now: float) -> None:
+        """A position command, as ``BldcServoPosition::UpdateCommand`` takes it: a
+        position sets the control position; NaN (or the most negative integer) keeps it,
+        or, entering position mode, starts it at the measured position (registers.md
+        0x020: "use the current position value"); a NaN velocity is 0 (0x021)."""
+        held = self.control_position(now) if self.mode == Mode.POSITION else math.nan
+        if math.isnan(cmd.velocity):
+            cmd.velocity = 0.0
+        if not math.isnan(cmd.position):
+            held = cmd.position
+        self.control, self.control_t = (p_rev if math.isnan(held) else held), now
+        self.mode, self.cmd, self.last_cmd = Mode.POSITION, cmd, now
+
+    def compute(self, p_rev: float, v_rev: float, now: float) -> float:
         if self.mode != Mode.POSITION:
             return 0.0
         c = self.cmd
@@ -143,7 +167,7 @@ class Servo:
         kd = min(c.kd_scale, c.kp_scale) * KD  # "limited to be no more than the kp scale"
         t = c.ff
         if kp:
-            t += kp * (c.position - p_rev)
+            t += kp * (self.control_position(now) - p_rev)
         if kd:
             t += kd * (c.velocity - v_rev)
         lim = self.bound if math.isnan(c.max_torque) else min(abs(c.max_torque), self.bound)
@@ -162,9 +186,9 @@ class MoteusNode(BusNode):
 
     # ------------------------------------------------------------------ plant
     def _apply(self) -> None:
-        q, dq = self.plant.q, self.plant.dq
+        q, dq, now = self.plant.q, self.plant.dq, self.now()
         for i, s in enumerate(self.servos):
-            s.torque = s.compute(q[i] / _TURN, dq[i] / _TURN)
+            s.torque = s.compute(q[i] / _TURN, dq[i] / _TURN, now)
             self.plant.apply_joint(i, s.torque)
 
     def _deadline(self, s: Servo) -> float:
@@ -295,7 +319,7 @@ class MoteusNode(BusNode):
             elif s.condition:
                 s.mode, s.fault = Mode.FAULT, s.condition
             else:
-                s.mode, s.cmd, s.last_cmd = Mode.POSITION, cmd, self.now()
+                s.take(cmd, self.plant.q[self._joint_of[s.node]] / _TURN, self.now())
                 self.counters.commands += 1
         else:
             self.counters.ignored_commands += 1

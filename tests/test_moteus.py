@@ -29,7 +29,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from firmware_sim.bus_node import NodeTiming, TimeMode
-from firmware_sim.moteus_node import MoteusNode
+from firmware_sim.moteus_node import KD, KP, Command, MoteusNode, Servo
 from hil.drives.moteus import MoteusIO
 from hil.errors import ConfigError, ProtocolError, StartupError
 from hil.plugins import load_simulator
@@ -282,6 +282,53 @@ def test_the_servo_refuses_what_the_firmware_refuses(rig):
     # mode 16 does not exist: unknown-register error, nothing changes
     m = _ask(other, b"\x01\x00\x10")
     assert mp.parse(m.data)[0] == ("write_error", 0, 0, 1) and node.servos[0].mode == 10
+
+
+def test_a_nan_position_holds_the_control_position_and_a_nan_velocity_is_zero():
+    """registers.md 0x020: NaN (or the most negative integer) is "use the current position
+    value": entering position mode, the measured one; in it, the control position the
+    last command left, advanced at its velocity. 0x021: NaN velocity is 0.0."""
+    s = Servo(1, 15.0)
+    s.take(Command(position=math.nan, velocity=math.nan), 0.25, 1.0)
+    assert s.control == 0.25 and s.cmd.velocity == 0.0
+    assert s.compute(0.25, 0.0, 1.5) == 0.0  # where it was: no torque
+    assert s.compute(0.20, 0.1, 1.5) == pytest.approx(KP * 0.05 - KD * 0.1)  # pulled back
+    s.take(Command(position=0.5, velocity=0.1), 0.2, 2.0)  # a position sets it, and it moves
+    assert s.control_position(2.5) == pytest.approx(0.55)
+    s.take(Command(position=math.nan), 0.9, 3.0)  # NaN in position mode: kept, not measured
+    assert s.control == pytest.approx(0.6) and s.control_position(4.0) == pytest.approx(0.6)
+
+
+@pytest.mark.parametrize("data", [
+    struct.pack("<ff", math.nan, math.nan), struct.pack("<hh", -32768, -32768),
+], ids=["float NaN", "int16 most negative"])  # fmt: skip
+def test_a_position_left_out_on_the_wire_holds_the_servo_where_it_is(rig, data):
+    """A position command with position and velocity "unset" (as mjbots' client sends a
+    position left out) holds the servo where it is: a finite torque, the arm finite."""
+    typ = b"\x0e" if len(data) == 8 else b"\x06"  # write 2 floats / 2 int16 from 0x020
+    _held_where_it_was(rig, b"\x01\x00\x0a" + typ + b"\x20" + data + b"\x11\x00")
+
+
+def test_the_moteus_clients_position_left_out_holds_the_servo(rig):
+    """mjbots' own client: ``make_position()`` with position and velocity left out, its
+    frame as the package builds it, sent to the twin."""
+    moteus = pytest.importorskip("moteus")
+    pkg = moteus.Controller(id=1).make_position(position=math.nan, velocity=math.nan, query=True)
+    _held_where_it_was(rig, pkg.data)
+
+
+def _held_where_it_was(rig, frame):
+    """``frame`` enters position mode at servo 1 with the position left out: the control
+    position is where the servo was, the velocity 0, the torque and the arm finite."""
+    _, node, other = rig
+    node.watchdog_s = 60.0
+    before = node.plant.q[0] / (2 * math.pi)
+    assert _ask(other, frame) is not None
+    assert until(lambda: node.servos[0].mode == 10)
+    time.sleep(0.2)
+    assert all(math.isfinite(v) for v in [*node.plant.q, *node.plant.tau])
+    assert abs(node.servos[0].control - before) < 0.01 and node.servos[0].cmd.velocity == 0.0
+    assert abs(node.plant.tau[0]) <= 15.0
 
 
 def test_a_fault_refuses_enable_with_its_code_and_a_stop_clears_it(rig):
