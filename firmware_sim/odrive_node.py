@@ -6,13 +6,18 @@
   ``encoder_msg_rate_ms = 0`` the host's profile asks for);
 * Set_Controller_Mode, Set_Axis_State, Set_Input_Torque, Clear_Errors; a payload shorter
   than its signals is refused and changes nothing, and so is a torque that is not finite
-  (the twin's choice: the documentation does not say what the firmware does with one);
+  (the twin's choice: the documentation does not say what the firmware does with one),
+  except Set_Axis_State's, which the open 0.5.x firmware reads with the bytes it lacks as
+  0 (``can_simple.cpp``, ``can_helpers.hpp``: pyodrivecan sends its state in 1 byte);
 * torque only in CLOSED_LOOP_CONTROL with TORQUE_CONTROL and PASSTHROUGH, limited to the
   actuator's bound; CLOSED_LOOP_CONTROL is refused (the axis stays IDLE) while an axis
   error is set, which Clear_Errors clears;
 * the axis watchdog (``enable_watchdog``, ``watchdog_timeout`` = ``[sim]
   watchdog_timeout_s``): fed by Set_Input_Torque (the twin's reading of "fed by the
   input"), armed on entering closed loop; on expiry WATCHDOG_TIMER_EXPIRED and IDLE.
+  Stricter than the open 0.5.x firmware, whose ``handle_can_message`` feeds it on every
+  frame to the axis' node id, RTR polls included: a host that stops commanding torque
+  but keeps polling trips it here, not there.
 
 Lockstep: each RTR for the first axis' estimates (the host's poll, once per cycle)
 after the first is one period; the first samples time 0.
@@ -39,8 +44,8 @@ from hil.protocols.odrive import (
     InputMode,
     OdriveConfig,
     decode_modes,
+    decode_requested_state,
     decode_torque,
-    decode_u32,
     encode_estimates,
     encode_heartbeat,
     frame_id,
@@ -177,7 +182,7 @@ class OdriveNode(BusNode):
             if cmd == Cmd.SET_INPUT_TORQUE:
                 self._on_torque(a, decode_torque(msg.data))
             elif cmd == Cmd.SET_AXIS_STATE:
-                self._on_state(a, decode_u32(msg.data, "Set_Axis_State"))
+                self._on_state(a, decode_requested_state(msg.data))
             elif cmd == Cmd.SET_CONTROLLER_MODE:
                 control, input_mode = decode_modes(msg.data)
                 a.control, a.input_mode = ControlMode(control), InputMode(input_mode)

@@ -219,6 +219,22 @@ def test_bad_frames_are_not_obeyed_by_the_axis(rig):
     assert node.plant.tau[1] == 0.5 and node.axes[1].control == od.ControlMode.TORQUE_CONTROL
 
 
+def test_a_one_byte_set_axis_state_is_obeyed_as_the_open_firmware_reads_it(rig):
+    """pyodrivecan sends Set_Axis_State in 1 byte; ODrive's open 0.5.x firmware reads the
+    32-bit state from a zeroed 8-byte buffer, so it obeys: closed loop (8), then idle (1)."""
+    assert [od.decode_requested_state(d) for d in (b"\x08", b"\x01\x00", b"", bytes(8))] == [
+        8, 1, 0, 0,
+    ]  # fmt: skip
+    io, node, other = rig
+    io.startup(1.0, enable=False)
+    arb = od.frame_id(1, od.Cmd.SET_AXIS_STATE)
+    other.send(can.Message(arbitration_id=arb, data=b"\x08", is_extended_id=False))
+    assert until(lambda: node.axes[1].state == od.AxisState.CLOSED_LOOP_CONTROL)
+    assert node.axes[0].state == od.AxisState.IDLE and node.counters.bad_frames == 0
+    other.send(can.Message(arbitration_id=arb, data=b"\x01", is_extended_id=False))
+    assert until(lambda: node.axes[1].state == od.AxisState.IDLE)
+
+
 def test_the_host_flags_another_master_and_bad_estimates(rig):
     io, _, other = rig
     io.startup(1.0, enable=False)

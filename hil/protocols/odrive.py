@@ -186,6 +186,14 @@ def decode_u32(data: bytes | bytearray, what: str) -> int:
     return int(U32.unpack(_need(data, U32, what))[0])
 
 
+def decode_requested_state(data: bytes | bytearray) -> int:
+    """Set_Axis_State's Axis_Requested_State as the firmware reads it: 32 bits whatever
+    the payload's length (0.5.x ``can_simple.cpp``: ``can_getSignal<int32_t>(msg, 0, 32,
+    true)`` over the frame's 8-byte buffer, zeroed in ``can_helpers.hpp``), so a shorter
+    payload, the 1 byte pyodrivecan sends, is the state with the bytes it lacks as 0."""
+    return int(U32.unpack(bytes(data[: U32.size]).ljust(U32.size, b"\0"))[0])
+
+
 def encode_modes(control: ControlMode, input_mode: InputMode) -> bytes:
     return TWO_U32.pack(control, input_mode)
 
