@@ -99,6 +99,23 @@ def test_the_run_settles_when_checks_move_says(base):
     assert abs(float(promised) - float(settled)) <= 0.02, (promised, settled)
 
 
+def check_then_run(cfg, refused: bool, trip: str, names: str) -> None:
+    """``hil check`` of ``cfg`` and a 2 s lockstep run of it: refused, in one line naming
+    ``names`` and the fault ``trip``, which the run then latches; or passed, and the run
+    does not latch it."""
+    r = hil("check", str(cfg))
+    run = hil("demo", "--config", str(cfg), "--lockstep", "--no-telemetry", "--no-log",
+              "--duration", "2")  # fmt: skip
+    if refused:
+        assert r.returncode != 0 and "Traceback" not in r.stderr, r.stdout + r.stderr
+        (line,) = r.stderr.strip().splitlines()
+        assert names in line and trip in line, line
+        assert trip in run.stdout, run.stdout  # the rig trips where check said
+    else:
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert run.returncode == 0 and trip not in run.stdout, run.stdout
+
+
 @pytest.mark.parametrize(("factor", "refused"), [(0.95, True), (1.05, False)])
 def test_a_speed_limit_below_the_moves_peak_is_refused_and_the_run_latches(
     tmp_path, move, factor, refused
@@ -106,17 +123,7 @@ def test_a_speed_limit_below_the_moves_peak_is_refused_and_the_run_latches(
     peak = move[0]
     limit = f"{factor * peak:.1f}"
     cfg = config(tmp_path, "demo.toml", {"max_speed_deg_s = 1000.0": f"max_speed_deg_s = {limit}"})
-    r = hil("check", str(cfg))
-    run = hil("demo", "--config", str(cfg), "--lockstep", "--no-telemetry", "--no-log",
-              "--duration", "2")  # fmt: skip
-    if refused:
-        assert r.returncode != 0 and "Traceback" not in r.stderr, r.stdout + r.stderr
-        (line,) = r.stderr.strip().splitlines()
-        assert f"safety.max_speed_deg_s = {float(limit):g}" in line and "POSITION_JUMP" in line
-        assert "POSITION_JUMP" in run.stdout, run.stdout  # the rig trips where check said
-    else:
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert run.returncode == 0 and "POSITION_JUMP" not in run.stdout, run.stdout
+    check_then_run(cfg, refused, "POSITION_JUMP", f"safety.max_speed_deg_s = {float(limit):g}")
 
 
 @pytest.mark.parametrize(("margin", "refused"), [(-0.5, True), (0.5, False)])
@@ -128,17 +135,7 @@ def test_a_soft_limit_inside_the_moves_reach_is_refused_and_the_run_latches(
     cfg = config(
         tmp_path, "demo.toml", {soft: f"soft_limits_deg = [[-170.0, 170.0], [-160.0, {hi}]]"}
     )
-    r = hil("check", str(cfg))
-    run = hil("demo", "--config", str(cfg), "--lockstep", "--no-telemetry", "--no-log",
-              "--duration", "2")  # fmt: skip
-    if refused:
-        assert r.returncode != 0 and "Traceback" not in r.stderr, r.stdout + r.stderr
-        (line,) = r.stderr.strip().splitlines()
-        assert "joint 2 reaches" in line and "SOFT_LIMIT" in line, line
-        assert "SOFT_LIMIT" in run.stdout, run.stdout
-    else:
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert run.returncode == 0 and "SOFT_LIMIT" not in run.stdout, run.stdout
+    check_then_run(cfg, refused, "SOFT_LIMIT", "joint 2 reaches")
 
 
 def test_a_run_too_short_to_settle_is_refused_and_the_run_does_not_settle(tmp_path):
